@@ -1,0 +1,1 @@
+"""Learning agents. ``pearl``: context-encoder SAC (PEARL), also plain SAC at latent size 0."""

@@ -1,0 +1,514 @@
+"""The MJX quadruped environment with per-environment motor locks (method.md §1-3).
+
+Functional API in the style of Brax / MuJoCo Playground:
+
+* ``env.reset(rng, fault, task_id) -> State`` and ``env.step(state, action) -> State`` act on one
+  environment and are pure; ``jax.vmap`` them for a batch (:class:`VecEnv` does, with auto-reset
+  and a fault distribution).
+* A lock is mechanical: a joint equality constraint per motor (``mjcf/lite3.xml``), switched on per
+  environment through ``data.eq_active`` and holding the fault's angle (``model.eq_data``, set per
+  environment inside the vmapped step), while that motor's torque is zero. The faults are data,
+  so batches with different faults share one compiled program.
+* Control: the policy action (12,) is mapped to joint targets by :mod:`faultquad.actions`
+  (``residual`` adds it to the trot reference pi_G of :mod:`faultquad.gait`), and our PD law
+  ``tau = kp (q* - q) - kd qd`` (clipped to the torque limits, zero beyond the speed limits in the
+  driving direction) runs at every physics step.
+* Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
+  base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
+  (12, rad/s), foot contacts (4, 0/1) — docs/architecture.md.
+* Reward: six named terms (paper §III-A), each a small function below, weighted by
+  :class:`RewardConfig` and logged as ``metrics["reward/<term>"]`` (weighted values; they sum to
+  the reward).
+* An environment whose state turns non-finite or explodes is reset on that step and flagged
+  (``info["nan_reset"] = 1``); no NaN leaves ``step``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+from mujoco.mjx._src import support as mjx_support
+
+from faultquad import actions, gait, robot
+from faultquad.faults import Fault, FaultSet
+
+OBS_SIZE = 37
+ACTION_SIZE = robot.NUM_JOINTS
+OBS_SLICES: dict[str, slice] = {
+    "base_lin_vel": slice(0, 3),
+    "rpy": slice(3, 6),
+    "base_ang_vel": slice(6, 9),
+    "joint_pos": slice(9, 21),
+    "joint_vel": slice(21, 33),
+    "foot_contact": slice(33, 37),
+}
+REWARD_TERMS: tuple[str, ...] = (
+    "forward_velocity",
+    "roll_pitch",
+    "foot_direction",
+    "motor_cost",
+    "body_contact",
+    "foot_contact",
+)
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the six reward terms (paper §III-A); each term's unit is in its docstring."""
+
+    forward_velocity: float = field(
+        default=1.0, metadata={"help": "weight of (min(v_x, v_d) - |v_y|) / v_d, world frame"}
+    )
+    roll_pitch: float = field(
+        default=1.0, metadata={"help": "weight of -(roll^2 + pitch^2), rad^2"}
+    )
+    foot_direction: float = field(
+        default=0.1, metadata={"help": "weight of the mean foot forward velocity / v_d (clipped)"}
+    )
+    motor_cost: float = field(
+        default=0.002, metadata={"help": "weight of -sum |tau * qd| (mechanical power, W)"}
+    )
+    body_contact: float = field(
+        default=0.5, metadata={"help": "weight of -(number of torso/knee points on the ground)"}
+    )
+    foot_contact: float = field(
+        default=0.1, metadata={"help": "weight of the fraction of feet in contact"}
+    )
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Environment settings. Times in s, lengths in m, angles in rad."""
+
+    ctrl_dt: float = field(
+        default=0.02, metadata={"help": "control period (s), a multiple of the physics dt"}
+    )
+    episode_length_s: float = field(
+        default=5.0, metadata={"help": "truncation time of an episode (s)"}
+    )
+    target_velocity: float = field(
+        default=0.5, metadata={"help": "commanded forward speed v_d (m/s)"}
+    )
+    fall_height: float = field(
+        default=0.14, metadata={"help": "torso height (m) below which the robot has fallen"}
+    )
+    fall_tilt: float = field(
+        default=0.8, metadata={"help": "|roll| or |pitch| (rad) above which the robot has fallen"}
+    )
+    init_joint_noise: float = field(
+        default=0.05, metadata={"help": "uniform noise (rad) on the initial joint angles"}
+    )
+    contact_force_threshold: float = field(
+        default=5.0, metadata={"help": "vertical foot force (N) above which a foot is in contact"}
+    )
+    body_contact_height: float = field(
+        default=0.03,
+        metadata={
+            "help": "height (m) under which a torso corner or knee counts as touching the ground"
+        },
+    )
+    pd_kp: tuple[float, float, float] = field(
+        default=tuple(robot.PD_KP[:3]),
+        metadata={"help": "PD stiffness (N·m/rad) for (abd, hip, knee)"},
+    )
+    pd_kd: tuple[float, float, float] = field(
+        default=tuple(robot.PD_KD[:3]),
+        metadata={"help": "PD damping (N·m·s/rad) for (abd, hip, knee)"},
+    )
+    max_joint_speed: float = field(
+        default=100.0, metadata={"help": "|qd| (rad/s) beyond which the state counts as exploded"}
+    )
+    action: actions.ActionConfig = field(default_factory=actions.ActionConfig)
+    gait: gait.GaitConfig = field(default_factory=gait.GaitConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("ctrl_dt", "episode_length_s", "target_velocity", "fall_height", "fall_tilt"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)}")
+
+
+@struct.dataclass
+class State:
+    """One environment's state (or a batch of them, with a leading axis)."""
+
+    data: mjx.Data
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+# --------------------------------------------------------------------------- small math
+
+
+def quat_to_rpy(quat: jax.Array) -> jax.Array:
+    """(w, x, y, z) unit quaternion -> roll, pitch, yaw (rad), ZYX convention."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw])
+
+
+def quat_to_mat(quat: jax.Array) -> jax.Array:
+    """(w, x, y, z) unit quaternion -> 3x3 rotation matrix (body -> world)."""
+    w, x, y, z = quat[0], quat[1], quat[2], quat[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# --------------------------------------------------------------------------- reward terms
+
+
+def reward_forward_velocity(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
+    """Term (1): velocity along the commanded direction +x, capped at v_d, minus lateral speed."""
+    vx, vy = base_vel_world[0], base_vel_world[1]
+    return (jnp.minimum(vx, target_velocity) - jnp.abs(vy)) / target_velocity
+
+
+def reward_roll_pitch(rpy: jax.Array) -> jax.Array:
+    """Term (2): -(roll^2 + pitch^2), rad^2."""
+    return -(rpy[0] ** 2 + rpy[1] ** 2)
+
+
+def reward_foot_direction(foot_vel_x: jax.Array, target_velocity: float) -> jax.Array:
+    """Term (3): mean forward foot velocity (world x) over the 4 feet in units of v_d, clipped."""
+    return jnp.mean(jnp.clip(foot_vel_x / target_velocity, -2.0, 2.0))
+
+
+def reward_motor_cost(power_w: jax.Array) -> jax.Array:
+    """Term (4): -sum_j |tau_j qd_j| (W), averaged over the physics steps of a control step."""
+    return -power_w
+
+
+def reward_body_contact(point_heights: jax.Array, threshold: float) -> jax.Array:
+    """Term (5): -(number of torso corners and knees below ``threshold`` m)."""
+    return -jnp.sum(point_heights < threshold).astype(jnp.float32)
+
+
+def reward_foot_contact(foot_contact: jax.Array) -> jax.Array:
+    """Term (6): fraction of the 4 feet in contact with the ground."""
+    return jnp.mean(foot_contact)
+
+
+def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """The part of the reward that is a function of the observation alone (for MPC baselines).
+
+    Terms (1), (2) and (6) with the env's weights; the world-frame velocity is the base-frame
+    velocity turned by yaw (roll and pitch ignored). Terms (3)-(5) need simulator state that the
+    observation does not hold and are left out.
+    """
+    del obs
+    v_b = next_obs[OBS_SLICES["base_lin_vel"]]
+    rpy = next_obs[OBS_SLICES["rpy"]]
+    c, s = jnp.cos(rpy[2]), jnp.sin(rpy[2])
+    v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1]])
+    w = cfg.reward
+    return (
+        w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
+        + w.roll_pitch * reward_roll_pitch(rpy)
+        + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
+    )
+
+
+# --------------------------------------------------------------------------- the env
+
+
+class FaultQuadEnv:
+    """Lite3-class quadruped on flat ground, walking forward at ``v_d`` with motor locks."""
+
+    observation_size = OBS_SIZE
+    action_size = ACTION_SIZE
+
+    def __init__(self, config: EnvConfig | None = None, scene: str = "scene.xml") -> None:
+        self.config = config or EnvConfig()
+        self.mj_model = robot.load_model(scene)
+        physics_dt = float(self.mj_model.opt.timestep)
+        n = self.config.ctrl_dt / physics_dt
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(
+                f"EnvConfig.ctrl_dt={self.config.ctrl_dt} s must be a positive multiple of the "
+                f"physics dt {physics_dt} s"
+            )
+        self.n_substeps = int(round(n))
+        self.episode_steps = int(round(self.config.episode_length_s / self.config.ctrl_dt))
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self._check_model()
+        home = mujoco.MjData(self.mj_model)
+        mujoco.mj_resetDataKeyframe(self.mj_model, home, self.mj_model.key("home").id)
+        mujoco.mj_forward(self.mj_model, home)
+        self._home_data = mjx.put_data(self.mj_model, home, impl="jax")
+        self._home_qpos = jnp.asarray(home.qpos, jnp.float32)
+        m = self.mj_model
+        self._foot_site_ids = np.array([m.site(f"{leg}_foot_site").id for leg in robot.LEG_NAMES])
+        points = [f"torso_corner{i}" for i in range(4)] + [
+            f"{leg}_knee_site" for leg in robot.LEG_NAMES
+        ]
+        self._body_point_ids = np.array([m.site(p).id for p in points])
+        self._kp = jnp.asarray(np.tile(self.config.pd_kp, robot.NUM_LEGS), jnp.float32)
+        self._kd = jnp.asarray(np.tile(self.config.pd_kd, robot.NUM_LEGS), jnp.float32)
+        self._tau_max = jnp.asarray(robot.TORQUE_LIMIT, jnp.float32)
+        self._speed_max = jnp.asarray(robot.SPEED_LIMIT, jnp.float32)
+
+    def _check_model(self) -> None:
+        m = self.mj_model
+        names = [m.joint(i).name for i in range(1, m.njnt)]
+        if tuple(names) != robot.JOINT_NAMES:
+            raise ValueError(f"MJCF joint order {names} differs from robot.JOINT_NAMES")
+        eq_joints = [m.joint(int(m.eq_obj1id[i])).name for i in range(m.neq)]
+        if tuple(eq_joints) != robot.JOINT_NAMES:
+            raise ValueError(f"MJCF lock equalities {eq_joints} differ from robot.JOINT_NAMES")
+        pairs = [
+            m.geom(int(g1)).name if m.geom(int(g2)).name == "floor" else m.geom(int(g2)).name
+            for g1, g2 in zip(m.pair_geom1, m.pair_geom2, strict=True)
+        ]
+        if pairs != [f"{leg}_foot" for leg in robot.LEG_NAMES]:
+            raise ValueError(f"MJCF contact pairs {pairs} must be the four feet in leg order")
+
+    # -- physics helpers ------------------------------------------------------------------
+    def model_for(self, fault: Fault) -> mjx.Model:
+        """The MJX model with this fault's lock angles (eq_data[:, 0], relative to qpos0 = 0)."""
+        eq_data = self.mjx_model.eq_data.at[:, 0].set(fault.lock_angle)
+        return self.mjx_model.replace(eq_data=eq_data)
+
+    def foot_force_z(self, data: mjx.Data) -> jax.Array:
+        """Normal force (N) of each foot's floor contact (the floor is horizontal)."""
+        return jnp.stack(
+            [mjx_support.contact_force(self.mjx_model, data, i)[0] for i in range(robot.NUM_LEGS)]
+        )
+
+    def _observe(self, data: mjx.Data, foot_contact: jax.Array) -> jax.Array:
+        quat = data.qpos[3:7]
+        rot = quat_to_mat(quat)
+        obs = jnp.concatenate(
+            [
+                rot.T @ data.qvel[0:3],
+                quat_to_rpy(quat),
+                data.qvel[3:6],
+                data.qpos[7:],
+                data.qvel[6:],
+                foot_contact,
+            ]
+        )
+        return obs.astype(jnp.float32)
+
+    def pd_torque(
+        self, q_target: jax.Array, q: jax.Array, qd: jax.Array, locked: jax.Array
+    ) -> jax.Array:
+        """Our PD law with torque and speed limits; a locked motor gives no torque (N·m)."""
+        tau = jnp.clip(self._kp * (q_target - q) - self._kd * qd, -self._tau_max, self._tau_max)
+        over_speed = (jnp.abs(qd) > self._speed_max) & (tau * qd > 0)
+        return jnp.where(locked | over_speed, 0.0, tau)
+
+    def physics(self, model: mjx.Model, data: mjx.Data, q_target: jax.Array, locked: jax.Array):
+        """Run the physics steps of one control step; returns (data, mean mechanical power W)."""
+
+        def substep(d, _):
+            tau = self.pd_torque(q_target, d.qpos[7:], d.qvel[6:], locked)
+            d = mjx.step(model, d.replace(ctrl=tau))
+            return d, jnp.sum(jnp.abs(tau * d.qvel[6:]))
+
+        data, power = jax.lax.scan(substep, data, None, length=self.n_substeps)
+        return data, jnp.mean(power)
+
+    # -- reset / step ---------------------------------------------------------------------
+    def reset(self, rng: jax.Array, fault: Fault, task_id: jax.Array | int = -1) -> State:
+        """A fresh episode in the standing pose (with small joint noise) under ``fault``."""
+        rng, noise_rng = jax.random.split(rng)
+        cfg = self.config
+        noise = jax.random.uniform(
+            noise_rng,
+            (robot.NUM_JOINTS,),
+            minval=-cfg.init_joint_noise,
+            maxval=cfg.init_joint_noise,
+        )
+        joints = self._home_qpos[7:] + noise
+        locked0 = fault.active(jnp.float32(0.0))
+        joints = jnp.where(locked0, fault.lock_angle, joints)
+        qpos = self._home_qpos.at[7:].set(joints)
+        model = self.model_for(fault)
+        data = self._home_data.replace(
+            qpos=qpos,
+            qvel=jnp.zeros_like(self._home_data.qvel),
+            ctrl=jnp.zeros_like(self._home_data.ctrl),
+            eq_active=locked0,
+            time=jnp.zeros_like(self._home_data.time),
+        )
+        data = mjx.kinematics(model, data)
+        foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)
+        foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
+        gait_state = gait.init_gait_state(locked0, 0.0)
+        _, q_ref = gait.reference_targets(gait_state, jnp.float32(0.0), foot_force, cfg.gait)
+        obs = self._observe(data, foot_contact)
+        zero = jnp.float32(0.0)
+        info = {
+            "rng": rng,
+            "fault": fault,
+            "task_id": jnp.asarray(task_id, jnp.int32),
+            "gait": gait_state,
+            "time": zero,
+            "step": jnp.int32(0),
+            "terminated": zero,
+            "truncated": zero,
+            "nan_reset": zero,
+            "foot_contact": foot_contact,
+            "foot_force_z": foot_force,
+            "base_pos": data.qpos[0:3],
+            "yaw": obs[OBS_SLICES["rpy"]][2],
+            "q_ref": q_ref,
+            "q_target": q_ref,
+            "next_obs": obs,
+        }
+        metrics = {f"reward/{k}": zero for k in REWARD_TERMS}
+        return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One control step (``ctrl_dt`` s) with policy ``action`` (12,) in [-1, 1]."""
+        cfg = self.config
+        info = state.info
+        fault: Fault = info["fault"]
+        time = info["time"]
+        locked = fault.active(time)
+        gait_state = gait.set_reference_leg(info["gait"], locked, time, cfg.gait)
+        gait_state, q_ref = gait.reference_targets(gait_state, time, info["foot_force_z"], cfg.gait)
+        q_target = actions.joint_targets(action, q_ref, cfg.action)
+        model = self.model_for(fault)
+        data0 = state.data.replace(eq_active=locked)
+        feet_before = data0.site_xpos[self._foot_site_ids]
+        data, power = self.physics(model, data0, q_target, locked)
+
+        foot_force = self.foot_force_z(data)
+        foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
+        obs = self._observe(data, foot_contact)
+        rpy = obs[OBS_SLICES["rpy"]]
+        foot_vel_x = (data.site_xpos[self._foot_site_ids, 0] - feet_before[:, 0]) / cfg.ctrl_dt
+        heights = data.site_xpos[self._body_point_ids, 2]
+        w = cfg.reward
+        terms = {
+            "forward_velocity": w.forward_velocity
+            * reward_forward_velocity(data.qvel[0:3], cfg.target_velocity),
+            "roll_pitch": w.roll_pitch * reward_roll_pitch(rpy),
+            "foot_direction": w.foot_direction
+            * reward_foot_direction(foot_vel_x, cfg.target_velocity),
+            "motor_cost": w.motor_cost * reward_motor_cost(power),
+            "body_contact": w.body_contact * reward_body_contact(heights, cfg.body_contact_height),
+            "foot_contact": w.foot_contact * reward_foot_contact(foot_contact),
+        }
+        reward = sum(terms.values())
+
+        step_count = info["step"] + 1
+        fallen = (
+            (data.qpos[2] < cfg.fall_height)
+            | (jnp.abs(rpy[0]) > cfg.fall_tilt)
+            | (jnp.abs(rpy[1]) > cfg.fall_tilt)
+        )
+        truncated = step_count >= self.episode_steps
+        exploded = (
+            ~jnp.all(jnp.isfinite(data.qpos))
+            | ~jnp.all(jnp.isfinite(data.qvel))
+            | ~jnp.all(jnp.isfinite(obs))
+            | ~jnp.isfinite(reward)
+            | jnp.any(jnp.abs(data.qvel[6:]) > cfg.max_joint_speed)
+        )
+        new_info = dict(info)
+        new_info.update(
+            gait=gait_state,
+            time=time + cfg.ctrl_dt,
+            step=step_count,
+            terminated=fallen.astype(jnp.float32),
+            truncated=(truncated & ~fallen).astype(jnp.float32),
+            nan_reset=jnp.float32(0.0),
+            foot_contact=foot_contact,
+            foot_force_z=foot_force,
+            base_pos=data.qpos[0:3],
+            yaw=rpy[2],
+            q_ref=q_ref,
+            q_target=q_target,
+            next_obs=obs,
+        )
+        stepped = State(
+            data=data,
+            obs=obs,
+            reward=reward,
+            done=(fallen | truncated).astype(jnp.float32),
+            metrics={f"reward/{k}": v for k, v in terms.items()},
+            info=new_info,
+        )
+        return _replace_where(exploded, self._exploded_state(state, fault), stepped)
+
+    def _exploded_state(self, state: State, fault: Fault) -> State:
+        """What ``step`` returns for an env whose physics blew up: a fresh reset, flagged."""
+        rng, reset_rng = jax.random.split(state.info["rng"])
+        fresh = self.reset(reset_rng, fault, state.info["task_id"])
+        info = dict(fresh.info)
+        info.update(rng=rng, nan_reset=jnp.float32(1.0), truncated=jnp.float32(1.0))
+        return fresh.replace(done=jnp.float32(1.0), info=info)
+
+
+def _replace_where(cond: jax.Array, if_true: State, if_false: State) -> State:
+    """Per-environment select between two states (``cond`` is a scalar inside a vmap)."""
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), if_true, if_false)
+
+
+class VecEnv:
+    """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``.
+
+    ``info["next_obs"]`` holds the true next observation of the transition just taken (before an
+    auto-reset replaced ``obs``); ``info["nan_reset"]`` marks transitions that must not be learnt
+    from.
+    """
+
+    def __init__(self, env: FaultQuadEnv, fault_set: FaultSet, num_envs: int) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.env = env
+        self.fault_set = fault_set
+        self.num_envs = num_envs
+
+    def _reset_one(self, rng: jax.Array) -> State:
+        fault_rng, reset_rng = jax.random.split(rng)
+        task_id, fault = self.fault_set.sample(fault_rng)
+        return self.env.reset(reset_rng, fault, task_id)
+
+    def reset(self, rng: jax.Array) -> State:
+        """Reset all ``num_envs`` environments, each with a fault drawn uniformly."""
+        return jax.vmap(self._reset_one)(jax.random.split(rng, self.num_envs))
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Step every environment; those that are done are reset with a newly drawn fault."""
+
+        def one(s: State, a: jax.Array) -> State:
+            stepped = self.env.step(s, a)
+            rng, reset_rng = jax.random.split(stepped.info["rng"])
+            fresh = self._reset_one(reset_rng)
+            # Keep the transition's own record (reward, done, flags, next_obs) and swap in the
+            # fresh episode's simulator state, observation and per-episode data.
+            keep = {"terminated", "truncated", "nan_reset", "next_obs"}
+            info = {k: (stepped.info[k] if k in keep else fresh.info[k]) for k in stepped.info}
+            info["rng"] = rng
+            reset_state = stepped.replace(data=fresh.data, obs=fresh.obs, info=info)
+            stepped = stepped.replace(info={**stepped.info, "rng": rng})
+            return _replace_where(stepped.done > 0, reset_state, stepped)
+
+        return jax.vmap(one)(state, action)
+
+
+def make_env(config: EnvConfig | None = None, **overrides: Any) -> FaultQuadEnv:
+    """Build the default-scene env; keyword overrides replace top-level EnvConfig fields."""
+    cfg = dataclasses.replace(config or EnvConfig(), **overrides)
+    return FaultQuadEnv(cfg)

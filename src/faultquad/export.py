@@ -1,0 +1,283 @@
+"""Export trained policy parameters to a portable directory (``params.npz`` + ``manifest.json``)
+that :mod:`faultquad.inference` runs with numpy alone.
+
+``params.npz`` keys are the flax parameter paths joined with ``/`` under a network prefix,
+e.g. ``actor/params/mlp/hidden_0/kernel``. ``manifest.json`` records the observation layout,
+the joint order, the action mode and its per-joint bounds (plus J_init and the joint ranges
+the targets are clipped to), the reference generator's parameters, the latent size, the
+package version, and each network's ordered layer list with activations.
+
+CLI (``python -m faultquad.export RUN_DIR OUT [--overwrite]``): loads the run's policy with
+``faultquad.train.load_run_policy(run_dir) -> (actor_params, encoder_params | None,
+manifest)``, which raises FileNotFoundError when the run has no checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from faultquad import __version__, robot
+from faultquad.inference import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, PARAMS_NAME
+
+OBSERVATION_LAYOUT: tuple[dict[str, Any], ...] = (
+    {"name": "base_lin_vel", "start": 0, "stop": 3, "unit": "m/s", "frame": "base"},
+    {"name": "roll_pitch_yaw", "start": 3, "stop": 6, "unit": "rad"},
+    {"name": "base_ang_vel", "start": 6, "stop": 9, "unit": "rad/s", "frame": "base"},
+    {"name": "joint_pos", "start": 9, "stop": 21, "unit": "rad"},
+    {"name": "joint_vel", "start": 21, "stop": 33, "unit": "rad/s"},
+    {"name": "foot_contact", "start": 33, "stop": 37, "unit": "0/1", "order": "FL FR HL HR"},
+)
+OBS_SIZE = 37
+DEFAULT_MIN_VAR = 1e-6  # faultquad.agents.pearl.networks.ContextEncoder.min_var default
+
+
+def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    """Flatten a nested (flax) param mapping to ``{"a/b/kernel": array}`` (insertion order)."""
+    flat: dict[str, np.ndarray] = {}
+    for key, value in params.items():
+        name = f"{prefix}/{key}" if prefix else str(key)
+        if isinstance(value, Mapping):
+            flat.update(flatten_params(value, name))
+        else:
+            flat[name] = np.asarray(value)
+    return flat
+
+
+def _natural_key(name: str) -> list[Any]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+def dense_layers(flat: Mapping[str, np.ndarray]) -> list[dict[str, Any]]:
+    """Ordered Dense layers ``[{"name", "in", "out"}]`` of a flattened MLP.
+
+    Layers are taken in parameter insertion order (flax keeps call order); if that order does
+    not chain (out of one = in of the next), natural name order (``Dense_2 < Dense_10``) is
+    tried. Raises ValueError if neither chains.
+    """
+    names = [k[: -len("/kernel")] for k in flat if k.endswith("/kernel")]
+    for n in names:
+        if f"{n}/bias" not in flat:
+            raise ValueError(f"layer {n} has a kernel but no bias")
+        if flat[f"{n}/kernel"].ndim != 2:
+            raise ValueError(f"layer {n}: kernel must be 2-D, got {flat[f'{n}/kernel'].shape}")
+    for order in (names, sorted(names, key=_natural_key)):
+        shapes = [flat[f"{n}/kernel"].shape for n in order]
+        if all(a[1] == b[0] for a, b in zip(shapes, shapes[1:], strict=False)):
+            return [
+                {"name": n, "in": int(s[0]), "out": int(s[1])}
+                for n, s in zip(order, shapes, strict=True)
+            ]
+    raise ValueError(f"dense layers {names} do not form a chain")
+
+
+def _layer_spec(flat: Mapping[str, np.ndarray], prefix: str, hidden: str) -> dict[str, Any]:
+    layers = dense_layers(flat)
+    if not layers:
+        raise ValueError(f"{prefix}: no Dense layers (keys ending in /kernel) in the params")
+    for i, layer in enumerate(layers):
+        layer["activation"] = hidden if i < len(layers) - 1 else "linear"
+    return {"prefix": prefix, "layers": layers, "hidden_activation": hidden}
+
+
+def _jsonable(x: Any) -> Any:
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if hasattr(x, "__array__"):
+        return np.asarray(x).tolist()
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    raise TypeError(f"manifest value {x!r} of type {type(x).__name__} is not JSON-serialisable")
+
+
+def _per_joint(values: Any, name: str) -> list[float]:
+    v = np.asarray(values, np.float64).ravel()
+    if v.size == 3:
+        v = np.tile(v, robot.NUM_LEGS)
+    if v.size != robot.NUM_JOINTS:
+        raise ValueError(f"manifest action.{name}: need 3 (per kind) or 12 values, got {v.size}")
+    return v.tolist()
+
+
+def build_manifest(
+    actor_flat: Mapping[str, np.ndarray],
+    encoder_flat: Mapping[str, np.ndarray] | None,
+    manifest: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Complete and validate a manifest against the flattened params.
+
+    ``manifest`` must give ``action.mode`` and (for residual/absolute) ``action.bound`` (3 per
+    kind or 12 values, rad); it may give ``generator`` (dict or dataclass), ``latent_size``,
+    ``observation``, ``networks.encoder.min_var`` and any extra keys, which are kept.
+    """
+    m: dict[str, Any] = _jsonable(dict(manifest))
+    action = dict(m.get("action") or {})
+    mode = action.get("mode")
+    if mode not in ("residual", "absolute", "joint"):
+        raise ValueError(f"manifest action.mode must be residual/absolute/joint, got {mode!r}")
+    if "bound" not in action:
+        if mode != "joint":
+            raise ValueError(f"manifest action.bound is required for mode {mode!r}")
+        action["bound"] = [0.0] * robot.NUM_JOINTS
+    action["bound"] = _per_joint(action["bound"], "bound")
+    action["j_init"] = _per_joint(action.get("j_init", robot.J_INIT), "j_init")
+    action["joint_range"] = np.asarray(
+        action.get("joint_range", robot.JOINT_RANGE), np.float64
+    ).tolist()
+    action.setdefault("joint_order", list(robot.JOINT_NAMES))
+    action.setdefault("size", robot.NUM_JOINTS)
+    action.setdefault("clip", "action to [-1, 1], targets to joint_range")
+    m["action"] = action
+
+    obs = dict(m.get("observation") or {})
+    obs.setdefault("size", OBS_SIZE)
+    obs.setdefault("layout", [dict(x) for x in OBSERVATION_LAYOUT])
+    obs.setdefault("dtype", "float32")
+    m["observation"] = obs
+
+    nets_in = dict(m.get("networks") or {})
+    actor = _layer_spec(actor_flat, "actor", "relu")
+    actor.update(
+        input="concat(obs, z)",
+        output="mean_log_std",
+        deterministic_action="tanh(mean)",
+        action_size=int(action["size"]),
+    )
+    actor.update({k: v for k, v in dict(nets_in.get("actor") or {}).items() if k not in actor})
+    nets: dict[str, Any] = {"actor": actor}
+    latent = 0
+    if encoder_flat:
+        enc = _layer_spec(encoder_flat, "encoder", "relu")
+        enc_in = dict(nets_in.get("encoder") or {})
+        latent = enc["layers"][-1]["out"] // 2
+        enc.update(
+            output="mu_var",
+            var_transform="softplus",
+            min_var=float(enc_in.get("min_var", DEFAULT_MIN_VAR)),
+            posterior="product_of_gaussians",
+            context_dim=enc["layers"][0]["in"],
+        )
+        enc.update({k: v for k, v in enc_in.items() if k not in enc})
+        nets["encoder"] = enc
+    m["networks"] = nets
+    if "latent_size" in m and int(m["latent_size"]) != latent:
+        raise ValueError(
+            f"manifest latent_size {m['latent_size']} != encoder's {latent} "
+            "(pass encoder_params for latent_size > 0)"
+        )
+    m["latent_size"] = latent
+    in_size = actor["layers"][0]["in"]
+    if in_size != int(obs["size"]) + latent:
+        raise ValueError(f"actor input {in_size} != obs {obs['size']} + latent {latent}")
+    if actor["layers"][-1]["out"] != 2 * int(action["size"]):
+        raise ValueError(
+            f"actor output {actor['layers'][-1]['out']} != 2 * action size {action['size']}"
+        )
+    m.setdefault("generator", None)
+    m["format"] = FORMAT_NAME
+    m["format_version"] = FORMAT_VERSION
+    m["package_version"] = __version__
+    return m
+
+
+def _unwrap(params: Any) -> Mapping[str, Any]:
+    if hasattr(params, "unfreeze"):
+        params = params.unfreeze()
+    if not isinstance(params, Mapping):
+        raise TypeError(f"params must be a nested mapping, got {type(params).__name__}")
+    return params
+
+
+def export_policy(
+    out_dir: str | os.PathLike[str],
+    actor_params: Any,
+    encoder_params: Any | None,
+    manifest: Mapping[str, Any],
+    overwrite: bool = False,
+) -> Path:
+    """Write ``params.npz`` and ``manifest.json`` into ``out_dir``; returns its path.
+
+    ``out_dir`` must not be an existing non-empty directory unless ``overwrite``; it is written
+    to a temporary sibling directory first and renamed into place, so a failed export leaves
+    nothing half-written. ``encoder_params`` is None (or empty) for plain SAC (latent size 0).
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"export path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"export directory {out} exists and is not empty (overwrite=True)")
+    actor_flat = flatten_params(_unwrap(actor_params))
+    encoder_flat = flatten_params(_unwrap(encoder_params)) if encoder_params else None
+    full = build_manifest(actor_flat, encoder_flat, manifest)
+    arrays = {f"actor/{k}": v for k, v in actor_flat.items()}
+    if encoder_flat:
+        arrays.update({f"encoder/{k}": v for k, v in encoder_flat.items()})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        with (tmp / PARAMS_NAME).open("wb") as f:
+            np.savez(f, **arrays)
+        (tmp / MANIFEST_NAME).write_text(json.dumps(full, indent=2) + "\n", encoding="utf-8")
+        old = None
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.replace(out, old / "x")
+        os.replace(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m faultquad.export RUN_DIR OUT [--overwrite]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m faultquad.export",
+        description="Export a training run's policy for numpy-only inference.",
+    )
+    parser.add_argument("run_dir", type=Path, help="training run directory (with a checkpoint)")
+    parser.add_argument("out", type=Path, help="export directory to create")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing export")
+    args = parser.parse_args(argv)
+    if not args.run_dir.is_dir():
+        parser.error(f"RUN_DIR {args.run_dir} is not a directory")
+    try:
+        from faultquad.train import load_run_policy
+    except ImportError as e:
+        print(f"error: faultquad.train.load_run_policy is not available ({e})", file=sys.stderr)
+        return 2
+    try:
+        actor_params, encoder_params, manifest = load_run_policy(args.run_dir)
+    except FileNotFoundError as e:
+        print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
+        return 2
+    try:
+        out = export_policy(args.out, actor_params, encoder_params, manifest, args.overwrite)
+    except (FileExistsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"exported {args.run_dir} -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,195 @@
+"""Motor-lock faults as per-environment data (method.md §3).
+
+A :class:`Fault` says, per motor (12, in :data:`faultquad.robot.JOINT_NAMES` order), whether it
+is locked, at which angle (rad) and from which time in the episode (s). It is a pytree of fixed
+shape, so a batch of environments with different faults runs in one compiled program and
+changing the fault never recompiles.
+
+Fault specs (strings, as the CLI takes them):
+
+* a motor name, ``HR_knee``: that motor locked at its default angle (hip -0.9 rad, knee 1.8 rad,
+  abduction 0 rad) from t = 0;
+* ``HR_knee@1.2``: locked at 1.2 rad; ``HR_knee@1.2:2.5`` or ``HR_knee:2.5``: the lock strikes at
+  t = 2.5 s (onset);
+* ``FL_hip+HR_knee``: several motors locked in one fault;
+* a named set, ``none`` (healthy), ``train``, ``test``, ``all8``, ``all12``: a list of faults,
+  one single lock each (``none`` is the one healthy fault);
+* a comma-separated list of any of the above: ``train,none`` or ``FL_hip,HR_knee@1.2``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from faultquad import robot
+
+DEFAULT_LOCK_ANGLE_BY_KIND = {"abd": 0.0, "hip": -0.9, "knee": 1.8}  # rad
+
+TRAIN_LOCKS: tuple[str, ...] = ("FL_hip", "FL_knee", "FR_hip", "FR_knee")
+TEST_LOCKS: tuple[str, ...] = ("HL_hip", "HL_knee", "HR_hip", "HR_knee")
+ALL8_LOCKS: tuple[str, ...] = TRAIN_LOCKS + TEST_LOCKS
+ALL12_LOCKS: tuple[str, ...] = ALL8_LOCKS + tuple(f"{leg}_abd" for leg in robot.LEG_NAMES)
+HEALTHY = "none"
+NAMED_SETS: dict[str, tuple[str, ...]] = {
+    HEALTHY: (HEALTHY,),
+    "train": TRAIN_LOCKS,
+    "test": TEST_LOCKS,
+    "all8": ALL8_LOCKS,
+    "all12": ALL12_LOCKS,
+}
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_LOCK_RE = re.compile(
+    rf"^(?P<motor>[A-Za-z_]+)(?:@(?P<angle>{_NUMBER}))?(?::(?P<onset>{_NUMBER}))?$"
+)
+
+
+class FaultSpecError(ValueError):
+    """A fault spec that cannot be parsed; the message says what is allowed."""
+
+
+@struct.dataclass
+class Fault:
+    """Per-motor lock data; arrays of shape (..., 12) in joint order.
+
+    Attributes:
+      lock_mask: bool, True where the motor is (or will be) locked.
+      lock_angle: float32 rad, the angle a locked joint is held at (ignored where unlocked).
+      onset_s: float32 s, the episode time from which the lock holds (0 = from the start).
+    """
+
+    lock_mask: jax.Array
+    lock_angle: jax.Array
+    onset_s: jax.Array
+
+    def active(self, time_s: jax.Array) -> jax.Array:
+        """Mask of the locks in force at episode time ``time_s`` (s)."""
+        return self.lock_mask & (jnp.asarray(time_s)[..., None] >= self.onset_s)
+
+
+def healthy() -> Fault:
+    """The fault with no locked motor."""
+    return Fault(
+        lock_mask=jnp.zeros(robot.NUM_JOINTS, bool),
+        lock_angle=jnp.asarray(robot.J_INIT, jnp.float32),
+        onset_s=jnp.zeros(robot.NUM_JOINTS, jnp.float32),
+    )
+
+
+def _allowed_text() -> str:
+    return (
+        f"allowed: a motor name ({', '.join(robot.JOINT_NAMES)}), optionally '@ANGLE' (rad) and "
+        f"':ONSET' (s), several joined with '+', or a named set ({', '.join(NAMED_SETS)}); "
+        "separate faults with ','"
+    )
+
+
+def parse_fault(spec: str) -> tuple[str, Fault]:
+    """Parse one fault (``none`` or motors joined by ``+``) into (canonical name, Fault)."""
+    text = spec.strip()
+    if not text:
+        raise FaultSpecError(f"empty fault spec; {_allowed_text()}")
+    if text == HEALTHY:
+        return HEALTHY, healthy()
+    mask = np.zeros(robot.NUM_JOINTS, bool)
+    angle = np.asarray(robot.J_INIT, np.float64).copy()
+    onset = np.zeros(robot.NUM_JOINTS)
+    names = []
+    for part in text.split("+"):
+        match = _LOCK_RE.match(part.strip())
+        if match is None:
+            raise FaultSpecError(
+                f"malformed lock {part!r} in fault spec {spec!r}; {_allowed_text()}"
+            )
+        motor = match["motor"]
+        if motor not in robot.JOINT_NAMES:
+            if motor in NAMED_SETS:
+                raise FaultSpecError(
+                    f"named set {motor!r} cannot be combined with '+' or '@' in {spec!r}; "
+                    f"{_allowed_text()}"
+                )
+            raise FaultSpecError(
+                f"unknown motor {motor!r} in fault spec {spec!r}; {_allowed_text()}"
+            )
+        j = robot.JOINT_NAMES.index(motor)
+        if mask[j]:
+            raise FaultSpecError(f"motor {motor!r} appears twice in fault spec {spec!r}")
+        kind = robot.JOINT_KINDS[j % 3]
+        value = (
+            DEFAULT_LOCK_ANGLE_BY_KIND[kind] if match["angle"] is None else float(match["angle"])
+        )
+        lo, hi = robot.JOINT_RANGE[j]
+        if not lo <= value <= hi:
+            raise FaultSpecError(
+                f"lock angle {value} rad for {motor} is outside the joint's range [{lo}, {hi}] rad"
+            )
+        start = 0.0 if match["onset"] is None else float(match["onset"])
+        if start < 0.0:
+            raise FaultSpecError(f"onset {start} s for {motor} must be >= 0")
+        mask[j], angle[j], onset[j] = True, value, start
+        names.append(part.strip())
+    fault = Fault(
+        lock_mask=jnp.asarray(mask),
+        lock_angle=jnp.asarray(angle, jnp.float32),
+        onset_s=jnp.asarray(onset, jnp.float32),
+    )
+    return "+".join(names), fault
+
+
+@struct.dataclass
+class FaultSet:
+    """An ordered list of named faults stacked along axis 0 (a task set for meta-RL).
+
+    The index into the set is the task id carried by each environment.
+    """
+
+    faults: Fault  # arrays (num_faults, 12)
+    names: tuple[str, ...] = struct.field(pytree_node=False)
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    def __getitem__(self, index: jax.Array | int) -> Fault:
+        return jax.tree.map(lambda x: x[index], self.faults)
+
+    def sample(self, rng: jax.Array, shape: Sequence[int] = ()) -> tuple[jax.Array, Fault]:
+        """Draw task ids uniformly and return (task_id int32, the matching Faults)."""
+        task_id = jax.random.randint(rng, tuple(shape), 0, self.size, dtype=jnp.int32)
+        return task_id, self[task_id]
+
+
+def parse_fault_set(spec: str | Sequence[str]) -> FaultSet:
+    """Parse a comma-separated list of faults and named sets into a :class:`FaultSet`.
+
+    Duplicates are refused, so task ids are unambiguous.
+    """
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    names: list[str] = []
+    faults: list[Fault] = []
+    for item in items:
+        item = item.strip()
+        expanded = NAMED_SETS.get(item, (item,))
+        for one in expanded:
+            name, fault = parse_fault(one)
+            if name in names:
+                raise FaultSpecError(f"fault {name!r} is listed twice in {spec!r}")
+            names.append(name)
+            faults.append(fault)
+    if not faults:
+        raise FaultSpecError(f"fault spec {spec!r} names no fault; {_allowed_text()}")
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *faults)
+    return FaultSet(faults=stacked, names=tuple(names))
+
+
+def lock_set(name: str) -> tuple[str, ...]:
+    """The motor names of a named set (``train``, ``test``, ``all8``, ``all12``, ``none``)."""
+    if name not in NAMED_SETS:
+        raise FaultSpecError(f"unknown lock set {name!r}; allowed: {', '.join(NAMED_SETS)}")
+    return NAMED_SETS[name]

@@ -1,0 +1,386 @@
+"""Figures of the paper (method.md §6): reward curves (Fig. 3), top-view base trajectories
+(Fig. 2), rendered snapshots (Fig. 4) and an optional video. PNG output, matplotlib Agg.
+
+Headless rendering uses ``mujoco.Renderer`` with an off-screen OpenGL backend. The backend is
+chosen by :func:`gl_backend`: ``MUJOCO_GL`` if set, else EGL then OSMesa. Each candidate is
+probed in a subprocess first (PyOpenGL fixes its platform on first import, so a failed backend
+cannot be swapped for another in the same process). On Debian EGL needs ``libegl1`` and
+``libegl-mesa0`` (plus ``libgl1-mesa-dri`` for the software driver without a GPU); OSMesa
+needs ``libosmesa6``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+import sys
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+GL_BACKENDS: tuple[str, ...] = ("egl", "osmesa")
+GL_INSTALL_HINT = (
+    "EGL: `apt-get install -y libegl1 libegl-mesa0 libgl1-mesa-dri`; "
+    "OSMesa: `apt-get install -y libosmesa6` (then MUJOCO_GL=osmesa)"
+)
+
+_PROBE = """
+import mujoco
+m = mujoco.MjModel.from_xml_string(
+    '<mujoco><worldbody><geom type="sphere" size=".1"/></worldbody></mujoco>')
+d = mujoco.MjData(m)
+mujoco.mj_forward(m, d)
+r = mujoco.Renderer(m, 16, 16)
+r.update_scene(d)
+px = r.render()
+r.close()
+assert px.shape == (16, 16, 3)
+"""
+
+
+def _savefig(fig: Any, path: str | os.PathLike[str]) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(p, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return p
+
+
+def _common_grid(
+    seeds: Sequence[tuple[Any, Any]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Put every seed's curve on one step grid: ``(steps (K,), returns (S, K))``.
+
+    Identical step grids are used as they are; otherwise the curves are linearly interpolated
+    onto the first seed's steps within the range all seeds cover.
+    """
+    curves = [(np.asarray(s, float).ravel(), np.asarray(r, float).ravel()) for s, r in seeds]
+    for s, r in curves:
+        if s.shape != r.shape or s.size == 0:
+            raise ValueError(f"steps and returns must be non-empty and alike: {s.shape}, {r.shape}")
+    steps0 = curves[0][0]
+    if all(s.shape == steps0.shape and np.array_equal(s, steps0) for s, _ in curves):
+        return steps0, np.stack([r for _, r in curves])
+    lo = max(s.min() for s, _ in curves)
+    hi = min(s.max() for s, _ in curves)
+    grid = steps0[(steps0 >= lo) & (steps0 <= hi)]
+    if grid.size == 0:
+        grid = np.array([lo]) if lo <= hi else steps0[:1]
+    ys = []
+    for s, r in curves:
+        order = np.argsort(s)
+        ys.append(np.interp(grid, s[order], r[order]))
+    return grid, np.stack(ys)
+
+
+def plot_reward_curves(
+    runs: Mapping[str, Sequence[tuple[Any, Any]]],
+    path: str | os.PathLike[str],
+    band: str = "minmax",
+    xlabel: str = "environment steps",
+    ylabel: str = "average return",
+    title: str | None = None,
+) -> Path:
+    """Fig. 3: one mean line per method over its seeds, with a band (``"minmax"`` or ``"std"``).
+
+    ``runs``: ``{method: [(steps (K,), returns (K,)) per seed]}``.
+    """
+    if band not in ("minmax", "std"):
+        raise ValueError(f"band must be 'minmax' or 'std', got {band!r}")
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for method, seeds in runs.items():
+        if len(seeds) == 0:
+            continue
+        steps, ys = _common_grid(seeds)
+        mean = ys.mean(axis=0)
+        if band == "minmax":
+            lo, hi = ys.min(axis=0), ys.max(axis=0)
+        else:
+            sd = ys.std(axis=0)
+            lo, hi = mean - sd, mean + sd
+        (line,) = ax.plot(steps, mean, label=f"{method} (n={len(seeds)})")
+        ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or f"Reward curves (mean, {'min–max' if band == 'minmax' else '±1 std'})")
+    ax.grid(alpha=0.3)
+    if runs:
+        ax.legend(fontsize=8)
+    return _savefig(fig, path)
+
+
+def plot_trajectories(
+    trajs: Mapping[str, Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    locks: Sequence[str] | None = None,
+    v_d: float = 0.5,
+    duration: float = 5.0,
+    ncols: int = 4,
+) -> Path:
+    """Fig. 2: top-view base trajectories, one panel per lock, one line per method.
+
+    ``trajs``: ``{method: {lock: (N, T, 2) xy}}`` m. Each episode is drawn relative to its own
+    start (faint), the method's mean over episodes as a solid line; the ideal straight walk
+    from (0, 0) to (v_d * duration, 0) is dashed.
+    """
+    if locks is None:
+        seen: dict[str, None] = {}
+        for by_lock in trajs.values():
+            for lock in by_lock:
+                seen[lock] = None
+        locks = list(seen)
+    n = max(len(locks), 1)
+    ncols = max(1, min(ncols, n))
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.0 * nrows), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    ideal = v_d * duration
+    x_lo, x_hi, y_half = -0.1, ideal + 0.1, 0.5  # same limits on every panel, 1:1 scale
+    for k, ax in enumerate(axes.flat):
+        if k >= len(locks):
+            ax.set_visible(False)
+            continue
+        lock = locks[k]
+        ax.plot([0.0, ideal], [0.0, 0.0], "k--", lw=1.0, label="ideal" if k == 0 else None)
+        for m, (method, by_lock) in enumerate(trajs.items()):
+            if lock not in by_lock:
+                continue
+            xy = np.asarray(by_lock[lock], float)
+            if xy.ndim == 2:
+                xy = xy[None]
+            if xy.ndim != 3 or xy.shape[-1] != 2:
+                raise ValueError(f"{method}/{lock}: expected (N, T, 2) xy, got {xy.shape}")
+            rel = xy - xy[:, :1, :]
+            x_lo = min(x_lo, float(rel[..., 0].min()) - 0.1)
+            x_hi = max(x_hi, float(rel[..., 0].max()) + 0.1)
+            y_half = max(y_half, float(np.abs(rel[..., 1]).max()) + 0.1)
+            c = colors[m % len(colors)]
+            for ep in rel:
+                ax.plot(ep[:, 0], ep[:, 1], color=c, lw=0.6, alpha=0.3)
+            mean = rel.mean(axis=0)
+            ax.plot(mean[:, 0], mean[:, 1], color=c, lw=1.8, label=method if k == 0 else None)
+        ax.set_title(lock, fontsize=10)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat:
+        ax.set_xlim(x_lo, x_hi)
+        ax.set_ylim(-y_half, y_half)
+        ax.set_aspect("equal", adjustable="box")
+    for ax in axes[-1]:
+        ax.set_xlabel("x (m)")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.legend(
+        loc="lower center",
+        bbox_to_anchor=(0.5, 1.0),
+        ncol=len(trajs) + 1,
+        fontsize=8,
+        frameon=False,
+    )  # above the panels; savefig's tight bbox keeps it
+    return _savefig(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering
+
+
+@functools.cache
+def _probe_backend(backend: str) -> str | None:
+    """Render a tiny scene in a subprocess with ``MUJOCO_GL=backend``; None if it works, else
+    the error's last line."""
+    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=backend)
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, timeout=120
+        )
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"{type(e).__name__}: {e}"
+    if proc.returncode == 0:
+        return None
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else f"exit code {proc.returncode}"
+
+
+def gl_backend() -> str:
+    """The off-screen OpenGL backend to render with (``"egl"`` or ``"osmesa"``, or the one in
+    ``MUJOCO_GL``); sets ``MUJOCO_GL`` to it. Raises RuntimeError naming the backends tried
+    and the packages that provide them when none works.
+    """
+    committed = os.environ.get("PYOPENGL_PLATFORM", "").lower()
+    if "OpenGL" in sys.modules and committed:
+        # PyOpenGL already loaded a platform in this process: only that one can work here.
+        candidates: tuple[str, ...] = (committed,)
+    else:
+        requested = os.environ.get("MUJOCO_GL", "").lower().strip()
+        candidates = (requested,) if requested else GL_BACKENDS
+    errors = []
+    for backend in candidates:
+        err = _probe_backend(backend)
+        if err is None:
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+        errors.append(f"{backend}: {err}")
+    raise RuntimeError(
+        "no headless OpenGL backend works for MuJoCo rendering; tried "
+        + "; ".join(errors)
+        + f". Install one: {GL_INSTALL_HINT}."
+    )
+
+
+def _context_class(backend: str) -> Any:
+    if backend == "egl":
+        from mujoco.egl import GLContext
+    elif backend == "osmesa":
+        from mujoco.osmesa import GLContext
+    elif backend == "glfw":
+        from mujoco.glfw import GLContext
+    else:
+        raise RuntimeError(f"unsupported MUJOCO_GL backend {backend!r}")
+    return GLContext
+
+
+@contextmanager
+def _renderer(mj_model: Any, height: int, width: int) -> Iterator[Any]:
+    """A ``mujoco.Renderer`` on the chosen backend, closed on exit.
+
+    ``import mujoco`` fixes its GL context class from ``MUJOCO_GL`` at import time, which has
+    usually happened before this module chose a backend; the class is swapped in for the
+    construction of the renderer.
+    """
+    import mujoco
+    from mujoco.rendering.classic import gl_context
+
+    backend = gl_backend()
+    cls = _context_class(backend)
+    saved = getattr(gl_context, "GLContext", None)
+    gl_context.GLContext = cls
+    try:
+        renderer = mujoco.Renderer(mj_model, height=height, width=width)
+    finally:
+        gl_context.GLContext = saved
+    try:
+        yield renderer
+    finally:
+        renderer.close()
+
+
+def _camera(
+    mujoco: Any, lookat: np.ndarray, distance: float, azimuth: float, elevation: float
+) -> Any:
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = lookat
+    cam.distance = distance
+    cam.azimuth = azimuth
+    cam.elevation = elevation
+    return cam
+
+
+def render_frames(
+    mj_model: Any,
+    qpos_sequence: Any,
+    width: int = 320,
+    height: int = 240,
+    distance: float = 1.5,
+    azimuth: float = 135.0,
+    elevation: float = -20.0,
+    track: bool = True,
+) -> np.ndarray:
+    """Render each qpos ``(T, nq)`` to an RGB frame: ``(T, height, width, 3)`` uint8.
+
+    Free camera at ``distance`` m, ``azimuth``/``elevation`` deg; with ``track`` it looks at
+    the base position ``qpos[0:3]`` of each frame (a floating base), else at the first one.
+    """
+    import mujoco
+
+    qpos = np.asarray(qpos_sequence, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
+        raise ValueError(f"qpos_sequence must be (T, nq={mj_model.nq}), got {qpos.shape}")
+    data = mujoco.MjData(mj_model)
+    frames = np.empty((len(qpos), height, width, 3), np.uint8)
+    with _renderer(mj_model, height, width) as renderer:
+        for t, q in enumerate(qpos):
+            data.qpos[:] = q
+            mujoco.mj_forward(mj_model, data)
+            look = q[:3] if track or t == 0 else qpos[0, :3]
+            cam = _camera(mujoco, np.asarray(look), distance, azimuth, elevation)
+            renderer.update_scene(data, camera=cam)
+            frames[t] = renderer.render()
+    return frames
+
+
+def render_snapshots(
+    mj_model: Any,
+    qpos_sequence: Any,
+    path: str | os.PathLike[str],
+    n: int = 6,
+    width: int = 320,
+    height: int = 240,
+    distance: float = 1.5,
+    azimuth: float = 135.0,
+    elevation: float = -20.0,
+    track: bool = True,
+    gap: int = 4,
+) -> Path:
+    """Fig. 4: ``n`` frames evenly spaced over ``qpos_sequence`` (T, nq), side by side in one PNG.
+
+    Camera as in :func:`render_frames`. Raises RuntimeError when no headless GL backend works
+    (the message says which were tried and what to install).
+    """
+    qpos = np.asarray(qpos_sequence, dtype=np.float64)
+    if qpos.ndim != 2 or len(qpos) == 0:
+        raise ValueError(f"qpos_sequence must be a non-empty (T, nq) array, got {qpos.shape}")
+    idx = np.unique(np.linspace(0, len(qpos) - 1, max(1, n)).round().astype(int))
+    frames = render_frames(mj_model, qpos[idx], width, height, distance, azimuth, elevation, track)
+    k = len(frames)
+    strip = np.full((height, k * width + (k - 1) * gap, 3), 255, np.uint8)
+    for i, f in enumerate(frames):
+        x0 = i * (width + gap)
+        strip[:, x0 : x0 + width] = f
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    plt.imsave(p, strip)
+    return p
+
+
+def render_video(
+    mj_model: Any,
+    qpos_sequence: Any,
+    path: str | os.PathLike[str],
+    fps: float = 50.0,
+    **camera: Any,
+) -> Path | None:
+    """Render ``qpos_sequence`` (T, nq) to a video (mp4 needs ``imageio`` + ``imageio-ffmpeg``).
+
+    Returns the path, or None with a warning when imageio (or its ffmpeg plugin) is missing.
+    """
+    try:
+        import imageio.v2 as imageio
+    except ImportError:
+        warnings.warn(
+            "render_video skipped: imageio is not installed (pip install imageio imageio-ffmpeg)",
+            stacklevel=2,
+        )
+        return None
+    frames = render_frames(mj_model, qpos_sequence, **camera)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        imageio.mimwrite(p, list(frames), fps=fps)
+    except Exception as e:  # noqa: BLE001 - imageio raises various errors without ffmpeg
+        warnings.warn(
+            f"render_video skipped: imageio could not write {p.name} ({e}); "
+            "pip install imageio-ffmpeg for mp4",
+            stacklevel=2,
+        )
+        return None
+    return p

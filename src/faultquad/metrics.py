@@ -1,0 +1,340 @@
+"""Table III metrics (paper §III-C; method.md §6) and result tables.
+
+Per-episode metrics are pure functions of batched trajectories. They accept numpy or JAX
+arrays, return the same kind, and are jittable (inside ``jax.jit`` the inputs are tracers,
+which are JAX arrays, so the JAX code path runs). Shapes: base xy positions ``(..., T, 2)`` m,
+yaw ``(..., T)`` rad, fall flags ``(..., T)`` (per step) — ``...`` is any batch (lock, seed,
+episode, ...). Trajectories are expected to cover one episode each, without auto-reset: an
+episode that ends early (a fall) should be padded with its last state.
+
+Definitions (the paper leaves these open; fixed here):
+
+* ``x_distance``: ``x_end - x_start`` (m), higher is better.
+* ``cos_theta`` (``heading_cosine``): cosine of the angle between the start->end displacement
+  and the commanded direction (1, 0). A displacement shorter than ``eps`` (default 1e-6 m) has
+  no direction: its cosine is defined as **0** (neither towards nor away from the target).
+* ``yaw`` (``mean_abs_yaw``): mean over the episode of ``|wrap(yaw_t - target_yaw)|`` (rad)
+  with the commanded heading ``target_yaw = 0`` (episodes start facing +x), wrapped to
+  (-pi, pi]. Relative to the command, not to the episode's first yaw, so an initial
+  heading error counts. Lower is better.
+* ``fall_rate``: per episode 1.0 if the robot fell at any step, else 0.0; averaged over
+  episodes it is the fraction of episodes that fell.
+* ``distance_ratio``: ``x_distance / (v_d * duration)``, 1.0 = the ideal straight walk at the
+  commanded speed (v_d = 0.5 m/s, duration 5 s by default: 2.5 m).
+
+Aggregation (:func:`summarize`): for every lock and criterion, the episodes of one seed are
+averaged first; the table reports the mean and the standard deviation of those per-seed
+values over seeds, with ``ddof=0`` (population std, what ``np.std`` gives) unless told
+otherwise. So the "±" measures the spread between training seeds, not between episodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+V_D = 0.5  # m/s, commanded forward speed
+EPISODE_DURATION = 5.0  # s, evaluation episode length (method.md §6)
+
+# The paper's lock order in Table III.
+PAPER_LOCKS: tuple[str, ...] = (
+    "FL_hip",
+    "FL_knee",
+    "FR_hip",
+    "FR_knee",
+    "HL_hip",
+    "HL_knee",
+    "HR_hip",
+    "HR_knee",
+)
+# Criteria of Table III (the paper's three), then ours.
+TABLE3_CRITERIA: tuple[str, ...] = ("x_distance", "cos_theta", "yaw")
+CRITERIA: tuple[str, ...] = TABLE3_CRITERIA + ("fall_rate", "distance_ratio")
+CRITERION_LABELS: dict[str, str] = {
+    "x_distance": "x-distance (m) ↑",
+    "cos_theta": "cos θ ↑",
+    "yaw": "yaw (rad) ↓",
+    "fall_rate": "fall rate ↓",
+    "distance_ratio": "distance ratio ↑",
+}
+
+Array = Any  # np.ndarray or jax.Array
+
+
+def _xp(*arrays: Array) -> Any:
+    """``jnp`` if any input is a JAX array (tracers included), else ``np``."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def _float(xp: Any, a: Array) -> Array:
+    a = xp.asarray(a)
+    return a if xp.issubdtype(a.dtype, xp.floating) else a.astype(xp.float32)
+
+
+def x_distance(xy: Array) -> Array:
+    """Forward distance ``x_end - x_start`` (m) of base xy positions ``(..., T, 2)``."""
+    xp = _xp(xy)
+    xy = _float(xp, xy)
+    return xy[..., -1, 0] - xy[..., 0, 0]
+
+
+def heading_cosine(xy: Array, eps: float = 1e-6) -> Array:
+    """cos of the angle between the start->end vector and (1, 0); 0 if it is shorter than eps."""
+    xp = _xp(xy)
+    xy = _float(xp, xy)
+    d = xy[..., -1, :] - xy[..., 0, :]
+    sq = xp.sum(d * d, axis=-1)
+    moved = sq > eps * eps
+    norm = xp.sqrt(xp.where(moved, sq, xp.ones_like(sq)))  # no 0/0 nor sqrt'(0), also in grad
+    return xp.where(moved, d[..., 0] / norm, xp.zeros_like(sq))
+
+
+def wrap_angle(angle: Array) -> Array:
+    """Wrap angles (rad) to (-pi, pi]."""
+    xp = _xp(angle)
+    angle = _float(xp, angle)
+    return xp.arctan2(xp.sin(angle), xp.cos(angle))
+
+
+def mean_abs_yaw(yaw: Array, target_yaw: float = 0.0) -> Array:
+    """Mean over time of ``|wrap(yaw - target_yaw)|`` (rad) for yaw ``(..., T)``."""
+    xp = _xp(yaw)
+    return xp.mean(xp.abs(wrap_angle(_float(xp, yaw) - target_yaw)), axis=-1)
+
+
+def fell(fallen: Array) -> Array:
+    """Per-episode fall indicator (1.0 / 0.0) from per-step flags ``(..., T)``."""
+    xp = _xp(fallen)
+    return xp.any(xp.asarray(fallen) > 0, axis=-1).astype(xp.float32)
+
+
+def fall_rate(fallen: Array, axis: int | tuple[int, ...] | None = None) -> Array:
+    """Fraction of episodes that fell, from per-step flags ``(..., T)``.
+
+    The fall indicator of each episode is averaged over ``axis`` of the batch (default: all
+    episodes, a scalar); ``axis=()`` keeps the per-episode indicators.
+    """
+    xp = _xp(fallen)
+    ind = fell(fallen)
+    if axis == ():
+        return ind
+    return xp.mean(ind, axis=axis)
+
+
+def distance_ratio(xy: Array, v_d: float = V_D, duration: float = EPISODE_DURATION) -> Array:
+    """``x_distance / (v_d * duration)``: 1.0 for the ideal straight walk at speed v_d."""
+    return x_distance(xy) / (v_d * duration)
+
+
+def episode_metrics(
+    xy: Array,
+    yaw: Array,
+    fallen: Array,
+    v_d: float = V_D,
+    duration: float = EPISODE_DURATION,
+    target_yaw: float = 0.0,
+) -> dict[str, Array]:
+    """All criteria per episode: ``{criterion: (...)}`` for xy (..., T, 2), yaw/fallen (..., T).
+
+    ``fall_rate`` here is the per-episode indicator, so averaging it gives the rate.
+    """
+    return {
+        "x_distance": x_distance(xy),
+        "cos_theta": heading_cosine(xy),
+        "yaw": mean_abs_yaw(yaw, target_yaw),
+        "fall_rate": fall_rate(fallen, axis=()),
+        "distance_ratio": distance_ratio(xy, v_d, duration),
+    }
+
+
+class Stat(NamedTuple):
+    """One table cell: mean and std over seeds, and the number of seeds."""
+
+    mean: float
+    std: float
+    n_seeds: int
+
+
+def summarize_values(values: Array, ddof: int = 0) -> Stat:
+    """Mean ± std over seeds of ``(S, E)`` per-episode values (episodes averaged per seed).
+
+    A 1-D input is taken as one value per seed, ``(S,)``.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim == 2:
+        v = v.mean(axis=1)
+    elif v.ndim != 1:
+        raise ValueError(f"expected (seeds, episodes) or (seeds,) values, got shape {v.shape}")
+    if v.size == 0:
+        raise ValueError("no seeds to summarize")
+    std = float(v.std(ddof=ddof)) if v.size > ddof else float("nan")
+    return Stat(float(v.mean()), std, int(v.size))
+
+
+def summarize(
+    per_episode: Mapping[str, Mapping[str, Array]], ddof: int = 0
+) -> dict[str, dict[str, Stat]]:
+    """``{lock: {criterion: (S, E) values}}`` -> ``{lock: {criterion: Stat(mean, std, n)}}``.
+
+    Episodes are averaged within each seed first; mean and std (``ddof``) are then taken over
+    the seeds.
+    """
+    return {
+        lock: {crit: summarize_values(v, ddof) for crit, v in crits.items()}
+        for lock, crits in per_episode.items()
+    }
+
+
+def _cell(value: Any, decimals: int) -> str:
+    if value is None:
+        return "—"
+    mean, std = float(value[0]), float(value[1])
+    if not math.isfinite(mean):
+        return "—"
+    if not math.isfinite(std):
+        return f"{mean:.{decimals}f}"
+    return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
+
+
+def _collect(results: Mapping[str, Mapping[str, Mapping[str, Any]]], level: int) -> list[str]:
+    seen: dict[str, None] = {}
+    for locks in results.values():
+        for lock, crits in locks.items():
+            if level == 0:
+                seen[lock] = None
+            else:
+                for crit in crits:
+                    seen[crit] = None
+    return list(seen)
+
+
+def _ordered(found: list[str], preferred: Sequence[str]) -> list[str]:
+    return [c for c in preferred if c in found] + [c for c in found if c not in preferred]
+
+
+def table3_markdown(
+    results: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    locks: Sequence[str] | None = None,
+    criteria: Sequence[str] | None = None,
+    decimals: int = 4,
+) -> str:
+    """Markdown table in the paper's Table III layout.
+
+    ``results``: ``{method: {lock: {criterion: (mean, std[, n_seeds])}}}``. Columns are the
+    locks (default: the paper's order, then any others found); rows are grouped by criterion
+    (default: the paper's three, then any others found), one row per method; cells
+    ``mean ± std``, ``—`` where missing.
+    """
+    if locks is None:
+        locks = _ordered(_collect(results, 0), PAPER_LOCKS)
+    if criteria is None:
+        criteria = _ordered(_collect(results, 1), CRITERIA)
+    header = "| Criterion | Method | " + " | ".join(locks) + " |"
+    sep = "| --- | --- | " + " | ".join("---" for _ in locks) + " |"
+    lines = [header, sep]
+    for crit in criteria:
+        label = CRITERION_LABELS.get(crit, crit)
+        for i, (method, by_lock) in enumerate(results.items()):
+            cells = [_cell(by_lock.get(lock, {}).get(crit), decimals) for lock in locks]
+            lines.append(f"| {label if i == 0 else ''} | {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def write_results(
+    results: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    out_dir: str | os.PathLike[str],
+    locks: Sequence[str] | None = None,
+    criteria: Sequence[str] | None = None,
+) -> dict[str, Path]:
+    """Write ``table.md``, ``results.csv`` (long format) and ``results.json`` into out_dir.
+
+    CSV columns: method, lock, criterion, mean, std, n_seeds (empty where unknown). JSON:
+    ``{method: {lock: {criterion: {"mean", "std", "n_seeds"}}}}``, non-finite numbers as null.
+    Returns the paths written.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"table": out / "table.md", "csv": out / "results.csv", "json": out / "results.json"}
+    paths["table"].write_text(table3_markdown(results, locks, criteria), encoding="utf-8")
+    tree: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
+    with paths["csv"].open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "lock", "criterion", "mean", "std", "n_seeds"])
+        for method, by_lock in results.items():
+            for lock, crits in by_lock.items():
+                for crit, value in crits.items():
+                    n = int(value[2]) if len(value) > 2 else None
+                    w.writerow(
+                        [
+                            method,
+                            lock,
+                            crit,
+                            repr(float(value[0])),
+                            repr(float(value[1])),
+                            "" if n is None else n,
+                        ]
+                    )
+                    tree.setdefault(method, {}).setdefault(lock, {})[crit] = {
+                        "mean": _num(value[0]),
+                        "std": _num(value[1]),
+                        "n_seeds": n,
+                    }
+    paths["json"].write_text(json.dumps(tree, indent=2) + "\n", encoding="utf-8")
+    return paths
+
+
+def load_paper_table3(
+    path: str | os.PathLike[str],
+) -> dict[str, dict[str, dict[str, tuple[float, float]]]]:
+    """Parse the paper's Table III CSV (``criterion,method,<locks...>`` with ``*_mean``/``*_std``
+    criterion rows) into ``{method: {lock: {criterion: (mean, std)}}}``.
+    """
+    raw: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    with Path(path).open(newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None or reader.fieldnames[:2] != ["criterion", "method"]:
+            raise ValueError(f"{path}: expected a header starting with 'criterion,method'")
+        locks = reader.fieldnames[2:]
+        for row in reader:
+            crit, _, stat = row["criterion"].rpartition("_")
+            if stat not in ("mean", "std") or not crit:
+                raise ValueError(f"{path}: bad criterion {row['criterion']!r}")
+            for lock in locks:
+                raw.setdefault(row["method"], {}).setdefault(lock, {}).setdefault(crit, {})[
+                    stat
+                ] = float(row[lock])
+    out: dict[str, dict[str, dict[str, tuple[float, float]]]] = {}
+    for method, by_lock in raw.items():
+        for lock, crits in by_lock.items():
+            for crit, s in crits.items():
+                out.setdefault(method, {}).setdefault(lock, {})[crit] = (
+                    s.get("mean", float("nan")),
+                    s.get("std", float("nan")),
+                )
+    return out
+
+
+def merge_results(
+    ours: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    paper: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    suffix: str = " (paper)",
+) -> dict[str, Mapping[str, Mapping[str, Any]]]:
+    """Both result sets in one mapping for a side-by-side table; paper methods get ``suffix``."""
+    merged: dict[str, Mapping[str, Mapping[str, Any]]] = dict(ours)
+    for method, by_lock in paper.items():
+        merged[f"{method}{suffix}"] = by_lock
+    return merged

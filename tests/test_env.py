@@ -1,0 +1,354 @@
+"""MJX env: physics vs plain MuJoCo, mechanical locks, one compilation, NaN resets, API.
+
+One env and one compiled batched step serve the whole module (compiles are the slow part on a
+2-core CPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from faultquad import actions, faults, robot
+from faultquad import env as E
+
+# Joint-angle actions: the test drives the PD targets directly.
+CFG = E.EnvConfig(action=actions.ActionConfig(mode="joint"))
+
+
+@pytest.fixture(scope="module")
+def env() -> E.FaultQuadEnv:
+    return E.FaultQuadEnv(CFG)
+
+
+@pytest.fixture(scope="module")
+def vstep(env):
+    return jax.jit(jax.vmap(env.step))
+
+
+@pytest.fixture(scope="module")
+def vreset(env):
+    return jax.jit(jax.vmap(env.reset))
+
+
+def _faults(specs: list[str]) -> faults.Fault:
+    """Stack single faults (repeats allowed, unlike a FaultSet)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *[faults.parse_fault(s)[1] for s in specs])
+
+
+def _reset(vreset, specs: list[str], seed: int = 0) -> E.State:
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(specs))
+    return vreset(keys, _faults(specs), jnp.arange(len(specs), dtype=jnp.int32))
+
+
+def test_model_matches_published_figures():
+    m = robot.load_model()
+    assert m.nq == 19 and m.nv == 18 and m.nu == 12 and m.neq == 12 and m.npair == 4
+    assert m.body_subtreemass[m.body("torso").id] == pytest.approx(robot.TOTAL_MASS, abs=1e-6)
+    assert abs(robot.TOTAL_MASS - 11.94) < 0.01
+    for j, name in enumerate(robot.JOINT_NAMES):
+        np.testing.assert_allclose(m.jnt_range[m.joint(name).id], robot.JOINT_RANGE[j])
+    # Only the feet collide: every geom is off for contype/conaffinity; feet go by explicit pairs.
+    assert not np.any(m.geom_contype) and not np.any(m.geom_conaffinity)
+    # The packaged MJCF forward kinematics equals the numpy reference (independent formula).
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.uniform(robot.JOINT_RANGE[:, 0], robot.JOINT_RANGE[:, 1])
+        d.qpos[:] = 0
+        d.qpos[3] = 1
+        d.qpos[7:] = q
+        mujoco.mj_kinematics(m, d)
+        for leg, name in enumerate(robot.LEG_NAMES):
+            foot = d.site_xpos[m.site(f"{name}_foot_site").id] - d.xpos[m.body("torso").id]
+            np.testing.assert_allclose(
+                foot, robot.leg_foot_position(leg, q[3 * leg : 3 * leg + 3]), atol=1e-9
+            )
+
+
+def _c_rollout(env, qpos0, targets, lock_mask, lock_angle):
+    """The same PD law, locks and physics in plain MuJoCo (C), float64."""
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos0
+    d.eq_active[:] = lock_mask
+    m.eq_data[:, 0] = lock_angle
+    kp, kd = np.tile(CFG.pd_kp, 4), np.tile(CFG.pd_kd, 4)
+    out = []
+    for q_target in targets:
+        for _ in range(env.n_substeps):
+            q, qd = d.qpos[7:], d.qvel[6:]
+            tau = np.clip(kp * (q_target - q) - kd * qd, -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT)
+            over = (np.abs(qd) > robot.SPEED_LIMIT) & (tau * qd > 0)
+            tau[lock_mask | over] = 0.0
+            d.ctrl[:] = tau
+            mujoco.mj_step(m, d)
+        out.append((d.qpos.copy(), d.qvel.copy()))
+    return out
+
+
+def test_mjx_matches_plain_mujoco(env, vreset, vstep):
+    """A short rollout under the same controls agrees with MuJoCo C (float32 vs float64)."""
+    specs = ["none", "FR_knee"]
+    state = _reset(vreset, specs, seed=1)
+    rng = np.random.default_rng(1)
+    targets = robot.J_INIT + rng.uniform(-0.2, 0.2, (10, 12))
+    mjx_traj = []
+    for q_target in targets:
+        state = vstep(state, jnp.asarray(np.stack([q_target] * 2), jnp.float32))
+        mjx_traj.append((np.asarray(state.data.qpos), np.asarray(state.data.qvel)))
+    fault = _faults(specs)
+    for i in range(len(specs)):
+        c_traj = _c_rollout(
+            env,
+            np.asarray(_reset(vreset, specs, seed=1).data.qpos[i], np.float64),
+            np.clip(targets, robot.JOINT_RANGE[:, 0], robot.JOINT_RANGE[:, 1]),
+            np.asarray(fault.lock_mask[i]),
+            np.asarray(fault.lock_angle[i], np.float64),
+        )
+        for t, ((qpos_j, qvel_j), (qpos_c, qvel_c)) in enumerate(
+            zip(mjx_traj, c_traj, strict=True)
+        ):
+            # 0.2 s of contact-rich motion: positions within 2 mm / 2 mrad, velocities 0.05.
+            np.testing.assert_allclose(
+                qpos_j[i], qpos_c, atol=2e-3, err_msg=f"qpos env {i} step {t}"
+            )
+            np.testing.assert_allclose(
+                qvel_j[i], qvel_c, atol=5e-2, err_msg=f"qvel env {i} step {t}"
+            )
+
+
+def test_locks_hold_under_random_commands(vreset, vstep):
+    """Each of the 12 motors locked in turn holds within 0.01 rad for 2 s of random commands."""
+    specs = list(faults.ALL12_LOCKS)
+    state = _reset(vreset, specs, seed=2)
+    fault = _faults(specs)
+    locked_idx = np.array([robot.JOINT_NAMES.index(s) for s in specs])
+    rng = np.random.default_rng(2)
+    worst = np.zeros(len(specs))
+    spread = np.zeros((len(specs), 12))
+    for _ in range(100):  # 2 s
+        cmd = robot.J_INIT + rng.uniform(-1, 1, (len(specs), 12)) * np.tile([0.5, 1.2, 1.0], 4)
+        state = vstep(state, jnp.asarray(cmd, jnp.float32))
+        assert not np.any(np.asarray(state.info["nan_reset"]))
+        q = np.asarray(state.data.qpos[:, 7:])
+        dev = np.abs(
+            q[np.arange(len(specs)), locked_idx]
+            - np.asarray(fault.lock_angle)[np.arange(len(specs)), locked_idx]
+        )
+        worst = np.maximum(worst, dev)
+        spread = np.maximum(spread, np.abs(q - robot.J_INIT))
+    assert worst.max() < 0.01, dict(zip(specs, worst.round(4), strict=True))
+    # The commands really moved the other joints (the test is not vacuous).
+    others = np.ones((len(specs), 12), bool)
+    others[np.arange(len(specs)), locked_idx] = False
+    assert np.median(spread[others]) > 0.3
+
+
+def test_unlocked_joints_track_pd_targets(vreset, vstep):
+    """Held targets are reached up to the static sag under the robot's weight (~load / kp)."""
+    state = _reset(vreset, ["none", "HL_hip"], seed=3)
+    rng = np.random.default_rng(3)
+    target = robot.J_INIT + rng.uniform(-0.25, 0.25, 12)
+    cmd = jnp.asarray(np.stack([target] * 2), jnp.float32)
+    for _ in range(50):
+        state = vstep(state, cmd)
+    q = np.asarray(state.data.qpos[:, 7:])
+    err = np.abs(q - np.clip(target, robot.JOINT_RANGE[:, 0], robot.JOINT_RANGE[:, 1]))
+    assert err[0].max() < 0.12, err[0].round(3)
+    hl_hip = robot.JOINT_NAMES.index("HL_hip")
+    assert np.delete(err[1], hl_hip).max() < 0.15
+    assert abs(q[1, hl_hip] - faults.DEFAULT_LOCK_ANGLE_BY_KIND["hip"]) < 0.01
+
+
+def test_stands_still_for_10s(vreset, vstep):
+    state = _reset(vreset, ["none"], seed=4)
+    stand = jnp.asarray(robot.J_INIT[None], jnp.float32)
+    positions = []
+    for _ in range(500):  # 10 s
+        state = vstep(state, stand)
+        positions.append(np.asarray(state.info["base_pos"][0]))
+    positions = np.array(positions)
+    assert not np.any(np.asarray(state.done)) or float(state.info["truncated"][0]) == 1.0
+    drift = np.abs(positions[-1] - positions[50])  # after the first second of settling
+    assert drift.max() < 0.01, drift
+    assert positions[-1, 2] > 0.24
+    np.testing.assert_array_equal(np.asarray(state.info["foot_contact"][0]), np.ones(4))
+    # The feet carry the robot's weight.
+    assert float(state.info["foot_force_z"][0].sum()) == pytest.approx(
+        robot.TOTAL_MASS * 9.81, rel=0.05
+    )
+
+
+def test_one_compilation_serves_all_faults(env):
+    traces = []
+
+    def step(s, a):
+        traces.append(1)
+        return env.step(s, a)
+
+    vstep = jax.jit(jax.vmap(step))
+    vreset = jax.jit(jax.vmap(env.reset))
+    for specs in (["none", "FL_hip", "HR_knee@1.2"], ["FR_abd", "HL_knee:0.5", "FL_hip+HR_knee"]):
+        state = _reset(vreset, specs)
+        state = vstep(state, jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32))
+        jax.block_until_ready(state.obs)
+    assert len(traces) == 1
+    assert vstep._cache_size() == 1
+
+
+def test_lock_onset_mid_episode(vreset, vstep):
+    """A lock with onset 0.4 s lets the joint move before and holds it after the onset."""
+    state = _reset(vreset, ["FR_knee@1.5:0.4"], seed=5)
+    j = robot.JOINT_NAMES.index("FR_knee")
+    cmd = robot.J_INIT.copy()
+    cmd[j] = 2.2
+    qs = []
+    for _ in range(60):
+        state = vstep(state, jnp.asarray(cmd[None], jnp.float32))
+        qs.append(float(state.data.qpos[0, 7 + j]))
+    qs = np.array(qs)
+    assert qs[15] > 2.0  # before onset (0.32 s) the knee followed its command
+    assert np.abs(qs[30:] - 1.5).max() < 0.01  # from 0.2 s after the onset on, held at 1.5 rad
+
+
+def test_nan_resets_only_that_env(vreset, vstep):
+    state = _reset(vreset, ["none", "none", "FL_knee"], seed=6)
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32)
+    clean = vstep(state, cmd)
+    qvel = state.data.qvel.at[1, 8].set(jnp.nan)
+    poisoned = vstep(state.replace(data=state.data.replace(qvel=qvel)), cmd)
+    flags = np.asarray(poisoned.info["nan_reset"])
+    np.testing.assert_array_equal(flags, [0.0, 1.0, 0.0])
+    for leaf in jax.tree.leaves(poisoned):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    assert float(poisoned.done[1]) == 1.0 and float(poisoned.reward[1]) == 0.0
+    # The reset env is back in the standing pose at t = 0; the others are untouched.
+    assert float(poisoned.info["time"][1]) == 0.0
+    assert float(poisoned.data.qpos[1, 2]) == pytest.approx(
+        float(robot.standing_height()), abs=0.01
+    )
+    for i in (0, 2):
+        np.testing.assert_array_equal(np.asarray(poisoned.obs[i]), np.asarray(clean.obs[i]))
+
+
+def test_termination_truncation_and_observation(env, vreset, vstep):
+    state = _reset(vreset, ["none", "none"], seed=7)
+    assert (
+        state.obs.shape == (2, E.OBS_SIZE) and env.observation_size == 37 and env.action_size == 12
+    )
+    # Drop env 1 near the floor: a fall terminates (not truncates).
+    qpos = state.data.qpos.at[1, 2].set(0.1)
+    state = state.replace(data=state.data.replace(qpos=qpos))
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (2, 1)), jnp.float32)
+    state = vstep(state, cmd)
+    np.testing.assert_array_equal(np.asarray(state.info["terminated"]), [0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(state.info["truncated"]), [0.0, 0.0])
+    # Observation layout: joint angles and contacts where docs/architecture.md says.
+    obs = np.asarray(state.obs[0])
+    np.testing.assert_allclose(
+        obs[E.OBS_SLICES["joint_pos"]], np.asarray(state.data.qpos[0, 7:]), atol=1e-6
+    )
+    np.testing.assert_array_equal(
+        obs[E.OBS_SLICES["foot_contact"]], np.asarray(state.info["foot_contact"][0])
+    )
+    assert set(state.metrics) == {f"reward/{k}" for k in E.REWARD_TERMS}
+    total = sum(np.asarray(v[0]) for v in state.metrics.values())
+    assert total == pytest.approx(float(state.reward[0]), abs=1e-5)
+    # Truncation at the episode length.
+    short = E.FaultQuadEnv(dataclasses.replace(CFG, episode_length_s=0.04))
+    s = short.reset(jax.random.PRNGKey(0), faults.healthy())
+    step = jax.jit(short.step)
+    s = step(
+        step(s, jnp.asarray(robot.J_INIT, jnp.float32)), jnp.asarray(robot.J_INIT, jnp.float32)
+    )
+    assert (
+        float(s.info["truncated"]) == 1.0
+        and float(s.info["terminated"]) == 0.0
+        and float(s.done) == 1.0
+    )
+
+
+def test_vec_env_auto_reset_draws_faults_and_keeps_transition(env):
+    fault_set = faults.parse_fault_set("train")
+    vec = E.VecEnv(env, fault_set, num_envs=8)
+    state = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+    ids = np.asarray(state.info["task_id"])
+    assert ids.min() >= 0 and ids.max() < fault_set.size
+    np.testing.assert_array_equal(
+        np.asarray(state.info["fault"].lock_mask), np.asarray(fault_set.faults.lock_mask)[ids]
+    )
+    step = jax.jit(vec.step)
+    # Push half the envs into a fall: they terminate and come back reset with a fresh fault.
+    qpos = state.data.qpos.at[:4, 2].set(0.1)
+    state = state.replace(data=state.data.replace(qpos=qpos))
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (8, 1)), jnp.float32)
+    new = step(state, cmd)
+    done = np.asarray(new.done)
+    np.testing.assert_array_equal(done, [1, 1, 1, 1, 0, 0, 0, 0])
+    assert np.all(np.asarray(new.info["time"])[:4] == 0.0)
+    assert np.all(np.asarray(new.info["time"])[4:] > 0.0)
+    # next_obs keeps the fallen state's observation; obs is the fresh episode's.
+    assert np.any(np.asarray(new.info["next_obs"])[:4] != np.asarray(new.obs)[:4], axis=1).all()
+    np.testing.assert_array_equal(np.asarray(new.info["next_obs"])[4:], np.asarray(new.obs)[4:])
+
+
+def test_random_actions_stay_finite(env):
+    """Thousands of env steps of random policy actions: no explosion, no NaN reset."""
+    cfg = dataclasses.replace(CFG, action=actions.ActionConfig(mode="absolute"))
+    vec = E.VecEnv(E.FaultQuadEnv(cfg), faults.parse_fault_set("all12,none"), num_envs=16)
+
+    @jax.jit
+    def run(rng):
+        def body(s, key):
+            s = vec.step(s, jax.random.uniform(key, (16, 12), minval=-1, maxval=1))
+            return s, (s.info["nan_reset"], s.done, jnp.abs(s.data.qvel).max())
+
+        s0 = vec.reset(rng)
+        return jax.lax.scan(body, s0, jax.random.split(rng, 200))[1]
+
+    nan_reset, done, max_qvel = run(jax.random.PRNGKey(8))
+    assert float(nan_reset.sum()) == 0.0  # 3200 env steps
+    assert np.all(np.isfinite(np.asarray(max_qvel)))
+    assert float(done.sum()) > 0  # random actions do make it fall and auto-reset
+
+
+def test_bad_fault_specs_are_refused_with_clear_errors():
+    with pytest.raises(faults.FaultSpecError, match="unknown motor 'HR_kne'.*allowed"):
+        faults.parse_fault("HR_kne")
+    with pytest.raises(faults.FaultSpecError, match="outside the joint's range"):
+        faults.parse_fault("HR_knee@3.5")
+    with pytest.raises(faults.FaultSpecError, match="malformed"):
+        faults.parse_fault("HR_knee@@1")
+    with pytest.raises(faults.FaultSpecError, match="twice"):
+        faults.parse_fault("HR_knee+HR_knee@1.0")
+    with pytest.raises(faults.FaultSpecError, match="named set"):
+        faults.parse_fault_set("train+HR_knee")
+    with pytest.raises(faults.FaultSpecError, match="listed twice"):
+        faults.parse_fault_set("train,FL_hip")
+    with pytest.raises(faults.FaultSpecError, match="empty"):
+        faults.parse_fault_set("FL_hip,")
+
+
+def test_fault_specs_parse():
+    name, f = faults.parse_fault("HR_knee@1.2:2.5+FL_hip")
+    assert name == "HR_knee@1.2:2.5+FL_hip"
+    j, k = robot.JOINT_NAMES.index("HR_knee"), robot.JOINT_NAMES.index("FL_hip")
+    assert np.asarray(f.lock_mask).sum() == 2 and bool(f.lock_mask[j]) and bool(f.lock_mask[k])
+    assert float(f.lock_angle[j]) == pytest.approx(1.2) and float(f.onset_s[j]) == pytest.approx(
+        2.5
+    )
+    assert float(f.lock_angle[k]) == pytest.approx(-0.9) and float(f.onset_s[k]) == 0.0
+    assert not bool(f.active(2.0)[j]) and bool(f.active(2.5)[j])
+    sets = {name: faults.parse_fault_set(name) for name in faults.NAMED_SETS}
+    assert [sets[n].size for n in ("none", "train", "test", "all8", "all12")] == [1, 4, 4, 8, 12]
+    assert sets["test"].names == ("HL_hip", "HL_knee", "HR_hip", "HR_knee")
+    assert not np.any(np.asarray(sets["none"].faults.lock_mask))
+    abd = faults.parse_fault("FL_abd")[1]
+    assert float(abd.lock_angle[0]) == 0.0

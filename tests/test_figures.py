@@ -1,0 +1,111 @@
+"""Figures: PNGs are written and valid; headless rendering where a GL backend exists."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import mujoco
+import numpy as np
+import pytest
+
+from faultquad import figures, robot
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _assert_png(path: Path, min_bytes: int = 2000) -> np.ndarray:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, f"{path} is not a PNG"
+    assert len(data) > min_bytes
+    img = mpimg.imread(path)
+    assert img[..., :3].std() > 0.01, "blank image"
+    return img
+
+
+def test_reward_curves(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    steps = np.arange(0, 100_000, 5_000)
+    runs = {
+        "Ref+MetaRL": [(steps, np.log1p(steps) + rng.normal(0, 0.3, steps.size)) for _ in range(3)],
+        # Seeds logged on different step grids (interpolated onto a common one).
+        "NoRef+SAC": [
+            (steps, 0.5 * np.log1p(steps)),
+            (steps[::2] + 1000, 0.4 * np.log1p(steps[::2])),
+        ],
+    }
+    for band in ("minmax", "std"):
+        out = figures.plot_reward_curves(runs, tmp_path / f"sub/curves_{band}.png", band=band)
+        _assert_png(out)
+    with pytest.raises(ValueError, match="band"):
+        figures.plot_reward_curves(runs, tmp_path / "x.png", band="iqr")
+
+
+def test_common_grid() -> None:
+    s, ys = figures._common_grid([([0, 1, 2, 3], [0, 1, 2, 3]), ([1, 3], [10, 30])])
+    np.testing.assert_array_equal(s, [1, 2, 3])
+    np.testing.assert_allclose(ys, [[1, 2, 3], [10, 20, 30]])
+
+
+def test_trajectories(tmp_path: Path) -> None:
+    t = np.linspace(0, 1, 60)
+    straight = np.stack([2.3 * t, 0.02 * np.sin(8 * t)], -1)
+    curved = np.stack([0.8 * t, 0.5 * t**2], -1)
+    trajs = {
+        "Ref+MetaRL": {
+            lock: np.stack([straight + 0.01 * k for k in range(3)])
+            for lock in ("FL_hip", "FR_knee", "HL_hip")
+        },
+        "GrBAL": {"FL_hip": curved[None], "HL_hip": curved},  # (T, 2) accepted as N = 1
+    }
+    img = _assert_png(figures.plot_trajectories(trajs, tmp_path / "traj.png"))
+    assert img.shape[1] > img.shape[0]  # panels side by side
+    with pytest.raises(ValueError, match=r"\(N, T, 2\)"):
+        figures.plot_trajectories({"M": {"FL_hip": np.zeros((2, 5, 3))}}, tmp_path / "bad.png")
+
+
+def test_gl_backend_error_names_packages(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(figures, "_probe_backend", lambda b: f"{b} broken")
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
+    monkeypatch.delitem(sys.modules, "OpenGL", raising=False)
+    with pytest.raises(RuntimeError) as e:
+        figures.gl_backend()
+    msg = str(e.value)
+    assert "egl: egl broken" in msg and "osmesa: osmesa broken" in msg
+    assert "libegl1" in msg and "libosmesa6" in msg
+
+
+def _backend_or_skip() -> str:
+    try:
+        return figures.gl_backend()
+    except RuntimeError as e:
+        pytest.skip(f"no headless GL backend: {e}")
+
+
+def test_render_snapshots(tmp_path: Path) -> None:
+    _backend_or_skip()
+    model = robot.load_model()
+    data = mujoco.MjData(model)
+    if model.nkey:
+        mujoco.mj_resetDataKeyframe(model, data, 0)
+    qpos = np.tile(data.qpos, (10, 1))
+    qpos[:, 0] = np.linspace(0.0, 0.5, 10)
+    w, h, n, gap = 96, 72, 3, 4
+    out = figures.render_snapshots(
+        model, qpos, tmp_path / "snap.png", n=n, width=w, height=h, gap=gap
+    )
+    img = _assert_png(out, min_bytes=500)
+    assert img.shape[:2] == (h, n * w + (n - 1) * gap)
+    with pytest.raises(ValueError, match="nq"):
+        figures.render_frames(model, np.zeros((2, model.nq + 1)))
+
+
+def test_render_video_without_imageio(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "imageio", None)  # makes `import imageio...` fail
+    monkeypatch.setitem(sys.modules, "imageio.v2", None)
+    model = robot.load_model()
+    with pytest.warns(UserWarning, match="imageio is not installed"):
+        out = figures.render_video(model, np.zeros((2, model.nq)), tmp_path / "v.mp4")
+    assert out is None and not (tmp_path / "v.mp4").exists()

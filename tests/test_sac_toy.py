@@ -1,0 +1,132 @@
+"""Plain SAC (latent_size 0) on a 1-D reach with a known optimum, using the package's replay
+and sgd_step inside one jitted lax.scan (the same structure train.py uses)."""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from faultquad.agents.pearl import (
+    AgentConfig,
+    init_training_state,
+    make_networks_from_config,
+    sgd_step,
+)
+from faultquad.agents.pearl import networks as nets
+from faultquad.replay import Transition, replay_init, replay_insert, replay_sample
+
+HORIZON, NUM_ENVS, STEP = 20, 16, 0.1
+ITERS, RANDOM_ITERS = 2500, 200
+HIDDEN = (32, 32)
+CONFIG = AgentConfig(
+    latent_size=0,
+    actor_hidden=HIDDEN,
+    critic_hidden=HIDDEN,
+    value_hidden=HIDDEN,
+    batch_size=128,
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+    value_lr=1e-3,
+)
+NETWORKS = make_networks_from_config(1, 1, CONFIG)
+
+
+def env_step(x, a):
+    """x' = x + 0.1 a, r = -|x' - goal|, goal = 0."""
+    x2 = x + STEP * a[..., 0]
+    return x2, -jnp.abs(x2)
+
+
+def episode_return(policy, x0):
+    def body(x, _):
+        x2, r = env_step(x, policy(x[..., None]))
+        return x2, r
+
+    _, rewards = jax.lax.scan(body, x0, None, length=HORIZON)
+    return rewards.sum(0).mean()
+
+
+def random_return(rng, x0):
+    def body(carry, _):
+        x, k = carry
+        k, ka = jax.random.split(k)
+        x2, r = env_step(x, jax.random.uniform(ka, x.shape + (1,), minval=-1, maxval=1))
+        return (x2, k), r
+
+    _, rewards = jax.lax.scan(body, (x0, rng), None, length=HORIZON)
+    return rewards.sum(0).mean()
+
+
+@jax.jit
+def train(rng):
+    rng, k_init, k_x = jax.random.split(rng, 3)
+    state = init_training_state(NETWORKS, CONFIG, k_init)
+    buffer = replay_init(1, 20_000, 1, 1)
+    x = jax.random.uniform(k_x, (NUM_ENVS,), minval=-1, maxval=1)
+    task = jnp.zeros(NUM_ENVS, jnp.int32)
+
+    def iteration(carry, i):
+        state, buffer, x, t, rng = carry
+        rng, k_act, k_reset, k_sgd, k_batch = jax.random.split(rng, 5)
+        a_pi, _ = nets.policy_sample(NETWORKS, state.params.actor, x[:, None], None, k_act)
+        a_rand = jax.random.uniform(k_act, (NUM_ENVS, 1), minval=-1, maxval=1)
+        a = jnp.where(i < RANDOM_ITERS, a_rand, a_pi)
+        x2, r = env_step(x, a)
+        # time-limit ends are truncations: terminated = 0, bootstrap through them
+        tr = Transition(x[:, None], a, r, x2[:, None], jnp.zeros(NUM_ENVS))
+        buffer = replay_insert(buffer, task, tr, jnp.ones(NUM_ENVS, bool))
+        t = t + 1
+        done = t >= HORIZON
+        x = jnp.where(done, jax.random.uniform(k_reset, (NUM_ENVS,), minval=-1, maxval=1), x2)
+        t = jnp.where(done, 0, t)
+        batch = replay_sample(buffer, k_batch, jnp.zeros(1, jnp.int32), CONFIG.batch_size)
+        state, metrics = sgd_step(NETWORKS, CONFIG, state, batch, None, k_sgd)
+        return (state, buffer, x, t, rng), metrics
+
+    carry = (state, buffer, x, jnp.zeros((), jnp.int32), rng)
+    carry, metrics = jax.lax.scan(iteration, carry, jnp.arange(ITERS))
+    return carry[0], metrics
+
+
+@pytest.mark.slow
+def test_sac_solves_1d_reach():
+    state, metrics = train(jax.random.PRNGKey(0))
+    x0 = jnp.linspace(-1.0, 1.0, 41)
+    learned = float(
+        episode_return(
+            lambda o: nets.policy_deterministic(NETWORKS, state.params.actor, o, None), x0
+        )
+    )
+    optimum = float(episode_return(lambda o: jnp.clip(-o / STEP, -1.0, 1.0), x0))  # greedy
+    rand = float(random_return(jax.random.PRNGKey(1), x0))
+    assert optimum == pytest.approx(-1.5, abs=1e-3)
+    assert rand < optimum - 5.0  # the task is not trivial
+    score = (learned - rand) / (optimum - rand)
+    assert score > 0.85, (learned, optimum, rand)
+    assert learned > optimum - 1.0, (learned, optimum)
+    # sane training signals
+    assert bool(jnp.all(jnp.isfinite(metrics["loss/critic"])))
+    assert float(metrics["loss/critic"][-100:].mean()) < float(metrics["loss/critic"][:100].mean())
+    assert int(state.step) == ITERS
+    assert float(metrics["kl"][-1]) == 0.0
+
+
+def test_agent_config_validation_names_the_field():
+    assert AgentConfig().latent_size == 5 and AgentConfig().kl_beta == 1.0
+    assert AgentConfig(actor_hidden=[8, 8]).actor_hidden == (8, 8)  # lists accepted, hashable
+    hash(AgentConfig())
+    bad = [
+        ({"latent_size": -1}, "latent_size"),
+        ({"gamma": 1.0}, "gamma"),
+        ({"tau": 0.0}, "tau"),
+        ({"actor_lr": 0.0}, "actor_lr"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"critic_hidden": ()}, "critic_hidden"),
+        ({"reward_scale": -5.0}, "reward_scale"),
+        ({"kl_warmup_steps": -1}, "kl_warmup_steps"),
+        ({"use_next_obs_in_context": 1}, "use_next_obs_in_context"),
+    ]
+    for kwargs, field in bad:
+        with pytest.raises(ValueError, match=f"AgentConfig.{field}=.*allowed"):
+            AgentConfig(**kwargs)
+    with pytest.raises(ValueError, match="latent_size"):
+        init_training_state(make_networks_from_config(3, 2, AgentConfig()), CONFIG, None)
