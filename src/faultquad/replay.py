@@ -101,7 +101,7 @@ def replay_insert(
     safe_task = jnp.clip(task_id, 0, num_tasks - 1)
     # exclusive cumulative count of valid envs of the same task before env e
     rank = jnp.take_along_axis(jnp.cumsum(onehot_i, axis=0), safe_task[:, None], axis=1)[:, 0] - 1
-    keep = valid
+    keep = valid & (rank >= counts[safe_task] - capacity)
     slot = (buffer.insert_pos[safe_task] + rank) % capacity
     row = jnp.where(keep, safe_task, num_tasks)  # out of range -> dropped by the scatter
 

@@ -8,7 +8,10 @@ Per gradient step, for T tasks (meta-batch):
   y = reward_scale * r + gamma * (1 - terminated) * V-bar(s', z-bar) (target value net).
   The encoder gets its gradient only from this loss (z is *not* stopped here) plus the KL.
 * encoder (eq. 12): L_critic + kl_beta * KL(q(z | c) || N(0, I)); KL summed over latent dims,
-  averaged over tasks.
+  averaged over tasks. Optional linear warm-up of beta (``kl_warmup_steps``, default 0 = off).
+  Balance note: the KL does not scale with rewards but the critic loss scales with
+  reward_scale^2 * |r|^2; with small per-step rewards beta = 1 can collapse q(z|c) to the prior
+  (watch ``kl`` and ``z/mu_task_std``).
 * value: 0.5 * (V(s, z-bar) - stop_grad(min_i Q_i(s, a~pi, z-bar) - alpha log pi))^2.
 * actor (eq. 14): alpha log pi(a | s, z-bar) - min_i Q_i(s, a, z-bar), a ~ pi reparameterised;
   plus PEARL's small regulariser on the pre-tanh mean and log_std.

@@ -1,0 +1,102 @@
+"""Env throughput: bare ``mjx.step`` scan vs the full faultquad step, in the same run (issue 2).
+
+For each ``num_envs``:
+  (a) bare: ``jax.vmap`` of a ``lax.scan`` over control steps of ``n_substeps`` ``mjx.step`` calls
+      on the same model, constant controls;
+  (b) full: ``VecEnv.step`` (per-env lock model, trot generator, residual actions, PD at every
+      physics step, observation, six reward terms, NaN check, auto-reset with a fresh fault drawn
+      from ``all8``), random policy actions.
+Both run ``--steps`` control steps inside one jitted call; the first call (compile) is not timed;
+the best of ``--repeats`` timed calls is reported as control steps per second, with the ratio b/a.
+
+    python experiments/bench_env.py --num-envs 256,1024 --steps 50 --out benchmarks_cpu.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from faultquad import env as fq_env
+from faultquad import faults
+
+
+def _bare_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
+    model = env.mjx_model
+    data0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), env._home_data)
+    ctrl = jnp.zeros((num_envs, env.action_size))
+
+    def one(d, u):
+        def substep(d, _):
+            return mjx.step(model, d.replace(ctrl=u)), None
+
+        def control(d, _):
+            return jax.lax.scan(substep, d, None, length=env.n_substeps)[0], None
+
+        return jax.lax.scan(control, d, None, length=steps)[0]
+
+    fn = jax.jit(jax.vmap(one))
+    return lambda: fn(data0, ctrl).qpos
+
+
+def _full_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
+    vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
+    state0 = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+
+    @jax.jit
+    def run(state, rng):
+        def body(s, key):
+            a = jax.random.uniform(key, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            return vec.step(s, a), None
+
+        return jax.lax.scan(body, state, jax.random.split(rng, steps))[0]
+
+    return lambda: run(state0, jax.random.PRNGKey(1)).obs
+
+
+def _time(fn, repeats: int) -> float:
+    jax.block_until_ready(fn())  # compile + warm up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--num-envs", default="256,1024", help="comma-separated batch sizes")
+    parser.add_argument("--steps", type=int, default=50, help="control steps per timed call")
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
+    parser.add_argument("--out", default=None, help="append the Markdown table to this file")
+    args = parser.parse_args(argv)
+    sizes = [int(s) for s in args.num_envs.split(",")]
+    env = fq_env.FaultQuadEnv()
+    device = jax.devices()[0]
+    name = getattr(device, "device_kind", device.platform)
+    rows = [
+        f"device: {name} ({device.platform}), jax {jax.__version__}, {env.n_substeps} physics steps "
+        f"per control step, {args.steps} control steps per call",
+        "",
+        "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) | ratio b/a |",
+        "| ---: | ---: | ---: | ---: |",
+    ]
+    print("\n".join(rows), flush=True)
+    for n in sizes:
+        bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
+        full = n * args.steps / _time(_full_fn(env, n, args.steps), args.repeats)
+        row = f"| {n} | {bare:,.0f} | {full:,.0f} | {full / bare:.3f} |"
+        rows.append(row)
+        print(row, flush=True)
+    if args.out:
+        with open(args.out, "a") as f:
+            f.write("\n".join(rows) + "\n\n")
+
+
+if __name__ == "__main__":
+    main()

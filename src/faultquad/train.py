@@ -1,0 +1,542 @@
+"""``python -m faultquad.train``: residual meta-RL (PEARL-style context-encoder SAC) and ablations.
+
+One training iteration — collect ``env_steps_per_iteration`` steps in every parallel env, insert
+them into the per-task replay, then take ``grad_steps_per_iteration`` gradient steps (eq. 12-14)
+— is a single jitted function built from ``lax.scan`` (PureJaxRL style). Several seeds run in one
+program: the whole training state carries a leading seed axis and the iteration is vmapped.
+
+Methods (presets of :class:`TrainConfig`, method.md §6):
+
+==============  =============  ============  =========================================
+method          action mode    latent size   training locks
+==============  =============  ============  =========================================
+ref_metarl      residual       5             train (FL/FR hip, knee) -> tested on test
+ref_sac         residual       0 (SAC)       all8 (random locks from all 8)
+noref_sac       absolute       0 (SAC)       all8
+noref_metarl    absolute       5             train
+==============  =============  ============  =========================================
+
+Collection (PEARL): each parallel env carries a task (its fault's index in the training set);
+at every iteration each env draws, with probability ``collect_prior_fraction``, a z from the prior
+N(0, I), otherwise the z of its task's posterior given that task's recent context (sampler S_c).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from faultquad import __version__, actions, faults, runs
+from faultquad import env as fq_env
+from faultquad.agents.pearl import losses
+from faultquad.agents.pearl import networks as nets
+from faultquad.replay import (
+    ReplayBuffer,
+    Transition,
+    replay_init,
+    replay_insert,
+    replay_sample,
+    sample_recent_context,
+)
+
+Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
+METHODS: tuple[str, ...] = ("ref_metarl", "ref_sac", "noref_sac", "noref_metarl")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a training run (the CLI accepts exactly these fields)."""
+
+    method: Method = field(
+        default="ref_metarl", metadata={"help": "method preset: " + ", ".join(METHODS)}
+    )
+    seed: int = field(default=0, metadata={"help": "the one seed that determines the run"})
+    num_seeds: int = field(
+        default=1, metadata={"help": "seeds trained side by side in one program (vmapped)"}
+    )
+    num_envs: int = field(default=128, metadata={"help": "parallel environments per seed"})
+    train_locks: str = field(
+        default="train", metadata={"help": "fault spec of the training tasks (faults.py syntax)"}
+    )
+    iterations: int = field(default=30, metadata={"help": "training iterations"})
+    env_steps_per_iteration: int = field(
+        default=25, metadata={"help": "control steps per env collected per iteration"}
+    )
+    grad_steps_per_iteration: int = field(
+        default=25, metadata={"help": "gradient steps per iteration (sets update-to-data ratio)"}
+    )
+    warmup_iterations: int = field(
+        default=2,
+        metadata={"help": "first iterations collect with uniform random actions, no updates"},
+    )
+    replay_capacity: int = field(default=50_000, metadata={"help": "transitions kept per task"})
+    context_window: int = field(
+        default=0,
+        metadata={
+            "help": "S_c draws contexts from each task's newest N transitions (0: one iteration's worth)"
+        },
+    )
+    collect_prior_fraction: float = field(
+        default=0.5, metadata={"help": "fraction of envs collecting with z from the prior"}
+    )
+    meta_batch: int = field(
+        default=0, metadata={"help": "tasks per gradient step (0: all training tasks)"}
+    )
+    checkpoint_every: int = field(default=10, metadata={"help": "iterations between checkpoints"})
+    keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept on disk"})
+    run_root: str = field(default="runs", metadata={"help": "directory holding run directories"})
+    name: str = field(default="", metadata={"help": "run name (default: <method>-s<seed>-<time>)"})
+    tensorboard: bool = field(default=True, metadata={"help": "also write TensorBoard events"})
+    env: fq_env.EnvConfig = field(default_factory=fq_env.EnvConfig)
+    agent: losses.AgentConfig = field(default_factory=losses.AgentConfig)
+
+    def __post_init__(self) -> None:
+        positive = (
+            "num_seeds", "num_envs", "iterations", "env_steps_per_iteration", "checkpoint_every",
+            "keep_checkpoints", "replay_capacity",
+        )  # fmt: skip
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in (
+            "grad_steps_per_iteration",
+            "warmup_iterations",
+            "context_window",
+            "meta_batch",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.collect_prior_fraction <= 1.0:
+            raise ValueError(
+                f"TrainConfig.collect_prior_fraction must lie in [0, 1], got {self.collect_prior_fraction}"
+            )
+        fault_set = faults.parse_fault_set(self.train_locks)  # raises FaultSpecError with help
+        if self.meta_batch > fault_set.size:
+            raise ValueError(
+                f"TrainConfig.meta_batch={self.meta_batch} exceeds the {fault_set.size} training tasks"
+            )
+
+    @property
+    def fault_set(self) -> faults.FaultSet:
+        return faults.parse_fault_set(self.train_locks)
+
+
+def _preset(mode: str, latent: int, locks: str, method: str) -> dict[str, Any]:
+    return {
+        "method": method,
+        "train_locks": locks,
+        "env": {"action": {"mode": mode}},
+        "agent": {"latent_size": latent},
+    }
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "ref_metarl": _preset("residual", 5, "train", "ref_metarl"),
+    "ref_sac": _preset("residual", 0, "all8", "ref_sac"),
+    "noref_sac": _preset("absolute", 0, "all8", "noref_sac"),
+    "noref_metarl": _preset("absolute", 5, "train", "noref_metarl"),
+}
+
+
+# --------------------------------------------------------------------------- observations
+
+# Fixed affine normalisation of the 37-d observation for the networks: (obs - offset) * scale.
+OBS_OFFSET = np.concatenate([np.zeros(9), actions.robot.J_INIT, np.zeros(16)]).astype(np.float32)
+OBS_SCALE = np.concatenate(
+    [np.full(3, 2.0), np.ones(3), np.full(3, 0.5), np.ones(12), np.full(12, 0.1), np.ones(4)]
+).astype(np.float32)
+
+
+def normalize_obs(obs: jax.Array) -> jax.Array:
+    """Network input: (obs - OBS_OFFSET) * OBS_SCALE (unit-order magnitudes)."""
+    return (obs - OBS_OFFSET) * OBS_SCALE
+
+
+# --------------------------------------------------------------------------- training state
+
+
+@struct.dataclass
+class TrainState:
+    """The whole training state of one seed (a leading seed axis when several run)."""
+
+    env_state: fq_env.State
+    replay: ReplayBuffer
+    agent: losses.TrainingState
+    rng: jax.Array
+    episode_return: jax.Array  # (num_envs,) running return of the current episodes
+    iteration: jax.Array  # int32
+    env_steps: jax.Array  # int32, summed over envs
+
+
+@dataclass(frozen=True)
+class Trainer:
+    """Static pieces of a run (env, networks, config) and its pure functions."""
+
+    config: TrainConfig
+    env: fq_env.FaultQuadEnv
+    vec: fq_env.VecEnv
+    networks: nets.PearlNetworks
+
+    @classmethod
+    def build(cls, config: TrainConfig) -> Trainer:
+        env = fq_env.FaultQuadEnv(config.env)
+        vec = fq_env.VecEnv(env, config.fault_set, config.num_envs)
+        networks = losses.make_networks_from_config(
+            env.observation_size, env.action_size, config.agent
+        )
+        return cls(config=config, env=env, vec=vec, networks=networks)
+
+    @property
+    def num_tasks(self) -> int:
+        return self.vec.fault_set.size
+
+    @property
+    def context_window(self) -> int:
+        cfg = self.config
+        auto = max(1, cfg.num_envs * cfg.env_steps_per_iteration // self.num_tasks)
+        return cfg.context_window or auto
+
+    # -- init ----------------------------------------------------------------------------
+    def init_one(self, rng: jax.Array) -> TrainState:
+        k_env, k_agent, k_run = jax.random.split(rng, 3)
+        cfg = self.config
+        replay = replay_init(
+            self.num_tasks, cfg.replay_capacity, self.env.observation_size, self.env.action_size
+        )
+        return TrainState(
+            env_state=self.vec.reset(k_env),
+            replay=replay,
+            agent=losses.init_training_state(self.networks, cfg.agent, k_agent),
+            rng=k_run,
+            episode_return=jnp.zeros(cfg.num_envs),
+            iteration=jnp.int32(0),
+            env_steps=jnp.int32(0),
+        )
+
+    def init(self) -> TrainState:
+        """Fresh state for all seeds, determined by ``config.seed`` alone."""
+        keys = jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.num_seeds)
+        return jax.jit(jax.vmap(self.init_one))(keys)
+
+    # -- one iteration -------------------------------------------------------------------
+    def task_posteriors(self, ts: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(mu, var) per task from S_c (prior where a task has no data yet)."""
+        cfg = self.config
+        ctx = sample_recent_context(
+            ts.replay, rng, jnp.arange(self.num_tasks), cfg.agent.context_size,
+            self.context_window, cfg.agent.use_next_obs_in_context,
+        )  # fmt: skip
+        mask = jnp.broadcast_to((ts.replay.size > 0)[:, None], ctx.shape[:2])
+        return nets.infer_posterior(self.networks, ts.agent.params.encoder, ctx, mask)
+
+    def collect(
+        self, ts: TrainState, random_actions: bool
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``env_steps_per_iteration`` steps of every env into the replay."""
+        cfg = self.config
+        latent = self.networks.latent_size
+        rng, k_ctx, k_task_z, k_prior_z, k_use, k_steps = jax.random.split(ts.rng, 6)
+        if latent > 0:
+            mu, var = self.task_posteriors(ts, k_ctx)
+            task_z = nets.sample_z(k_task_z, mu, var)  # (T, L)
+            prior_z = jax.random.normal(k_prior_z, (cfg.num_envs, latent))
+            use_prior = jax.random.uniform(k_use, (cfg.num_envs,)) < cfg.collect_prior_fraction
+        params = ts.agent.params
+
+        def step(carry, key):
+            env_state, replay, ep_return = carry
+            obs = normalize_obs(env_state.obs)
+            task_id = env_state.info["task_id"]
+            z = None
+            if latent > 0:
+                z = jnp.where(use_prior[:, None], prior_z, task_z[task_id])
+            if random_actions:
+                action = jax.random.uniform(
+                    key, (cfg.num_envs, self.env.action_size), minval=-1, maxval=1
+                )
+            else:
+                action, _ = nets.policy_sample(self.networks, params.actor, obs, z, key)
+            nxt = self.vec.step(env_state, action)
+            valid = nxt.info["nan_reset"] == 0
+            transition = Transition(
+                obs=obs,
+                action=action,
+                reward=nxt.reward,
+                next_obs=normalize_obs(nxt.info["next_obs"]),
+                terminated=nxt.info["terminated"],
+            )
+            replay = replay_insert(replay, task_id, transition, valid)
+            ep_return = ep_return + nxt.reward
+            done = nxt.done > 0
+            stats = {
+                "episodes": jnp.sum(done),
+                "return_sum": jnp.sum(jnp.where(done, ep_return, 0.0)),
+                "falls": jnp.sum(nxt.info["terminated"]),
+                "nan_resets": jnp.sum(nxt.info["nan_reset"]),
+                "reward": jnp.mean(nxt.reward),
+                **{k: jnp.mean(v) for k, v in nxt.metrics.items()},
+            }
+            return (nxt, replay, jnp.where(done, 0.0, ep_return)), stats
+
+        keys = jax.random.split(k_steps, cfg.env_steps_per_iteration)
+        (env_state, replay, ep_return), stats = jax.lax.scan(
+            step, (ts.env_state, ts.replay, ts.episode_return), keys
+        )
+        episodes = jnp.sum(stats["episodes"])
+        metrics = {
+            "episode_return": jnp.where(
+                episodes > 0, jnp.sum(stats["return_sum"]) / jnp.maximum(episodes, 1), jnp.nan
+            ),
+            "episodes": episodes,
+            "fall_rate": jnp.sum(stats["falls"]) / jnp.maximum(episodes, 1),
+            "nan_resets": jnp.sum(stats["nan_resets"]),
+            "step_reward": jnp.mean(stats["reward"]),
+            **{k: jnp.mean(stats[k]) for k in stats if k.startswith("reward/")},
+        }
+        new = ts.replace(
+            env_state=env_state,
+            replay=replay,
+            episode_return=ep_return,
+            rng=rng,
+            env_steps=ts.env_steps + cfg.num_envs * cfg.env_steps_per_iteration,
+        )
+        return new, metrics
+
+    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``grad_steps_per_iteration`` gradient steps on batches from the replay."""
+        cfg = self.config
+        rng, k_steps = jax.random.split(ts.rng)
+        meta_batch = cfg.meta_batch or self.num_tasks
+        replay = ts.replay
+
+        def grad_step(agent, key):
+            k_tasks, k_batch, k_ctx, k_sgd = jax.random.split(key, 4)
+            if meta_batch == self.num_tasks:
+                tasks = jnp.arange(self.num_tasks)
+            else:
+                tasks = jax.random.choice(k_tasks, self.num_tasks, (meta_batch,), replace=False)
+            batch = replay_sample(replay, k_batch, tasks, cfg.agent.batch_size)
+            context = None
+            if self.networks.latent_size > 0:
+                context = sample_recent_context(
+                    replay, k_ctx, tasks, cfg.agent.context_size, self.context_window,
+                    cfg.agent.use_next_obs_in_context,
+                )  # fmt: skip
+            return losses.sgd_step(self.networks, cfg.agent, agent, batch, context, k_sgd)
+
+        agent, metrics = jax.lax.scan(
+            grad_step, ts.agent, jax.random.split(k_steps, cfg.grad_steps_per_iteration)
+        )
+        return ts.replace(agent=agent, rng=rng), jax.tree.map(jnp.mean, metrics)
+
+    def iteration_fn(self, warmup: bool):
+        """The jitted (over seeds vmapped) training iteration; ``warmup`` collects randomly."""
+
+        def one(ts: TrainState):
+            ts, metrics = self.collect(ts, random_actions=warmup)
+            if not warmup and self.config.grad_steps_per_iteration > 0:
+                ts, update_metrics = self.update(ts)
+                metrics.update(update_metrics)
+            return ts.replace(iteration=ts.iteration + 1), metrics
+
+        return jax.jit(jax.vmap(one))
+
+
+# --------------------------------------------------------------------------- run loop
+
+
+def _abstract_state(trainer: Trainer) -> TrainState:
+    return jax.eval_shape(trainer.init)
+
+
+def manifest_for(config: TrainConfig) -> dict[str, Any]:
+    """What an export must know to run the policy (see faultquad.export)."""
+    action_cfg = config.env.action
+    return {
+        "method": config.method,
+        "action": {"mode": action_cfg.mode, "bound": [float(b) for b in action_cfg.bound()]},
+        "observation_normalization": {
+            "offset": OBS_OFFSET.tolist(),
+            "scale": OBS_SCALE.tolist(),
+            "formula": "(obs - offset) * scale",
+        },
+        "generator": runs.config_to_dict(config.env.gait),
+        "env": runs.config_to_dict(config.env),
+        "train_locks": config.train_locks,
+    }
+
+
+def load_run(run_dir: str | Path) -> tuple[TrainConfig, Trainer, TrainState, int]:
+    """Config, trainer and the newest verified checkpoint of a run directory."""
+    path = Path(run_dir)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
+    config = runs.config_from_dict(TrainConfig, json.loads((path / "config.json").read_text()))
+    trainer = Trainer.build(config)
+    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    restored = store.restore_latest(_abstract_state(trainer))
+    if restored is None:
+        raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
+    step, state, _ = restored
+    return config, trainer, state, step
+
+
+def load_run_policy(run_dir: str | Path, seed_index: int = 0) -> tuple[Any, Any, dict[str, Any]]:
+    """(actor params, encoder params or None, manifest) of one seed of a trained run."""
+    config, trainer, state, step = load_run(run_dir)
+    if not 0 <= seed_index < config.num_seeds:
+        raise ValueError(f"seed_index {seed_index} outside [0, {config.num_seeds})")
+    params = jax.tree.map(lambda x: np.asarray(x[seed_index]), state.agent.params)
+    manifest = manifest_for(config)
+    manifest.update(checkpoint_iteration=step, seed_index=seed_index, run_dir=str(run_dir))
+    encoder = params.encoder if trainer.networks.latent_size > 0 else None
+    return params.actor, encoder, manifest
+
+
+def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
+    """Per-iteration metrics: mean over seeds, plus per-seed episode returns."""
+    out: dict[str, float] = {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
+        if k == "episode_return" and v.size > 1:
+            for i, x in enumerate(v):
+                out[f"episode_return/seed{i}"] = float(x)
+    return out
+
+
+def train(
+    config: TrainConfig | None,
+    resume: str | None = None,
+    quiet: bool = False,
+    iterations: int | None = None,
+) -> Path:
+    """Run a new training (``config``) or continue one (``resume`` = its run directory).
+
+    A resumed run takes its stored config; ``iterations`` may extend it.
+    """
+    if resume:
+        path = Path(resume)
+        if not (path / "config.json").is_file():
+            raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
+        run_dir = runs.RunDir(path.parent, path.name, resume=True)
+        config = run_dir.load_config(TrainConfig)
+        if iterations is not None:
+            config = dataclasses.replace(config, iterations=iterations)
+    else:
+        if config is None:
+            raise ValueError("train() needs a config for a new run")
+        name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = runs.RunDir(config.run_root, name)
+    if resume:  # the stored config, possibly with more iterations
+        runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
+    else:
+        run_dir.write_config(config)
+    trainer = Trainer.build(config)
+    store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
+    start = 0
+    state = None
+    if resume:
+        restored = store.restore_latest(_abstract_state(trainer))
+        if restored is not None:
+            start, state, _ = restored
+    if state is None:
+        state = trainer.init()
+    logger = run_dir.metrics(
+        tensorboard=config.tensorboard, truncate_after=start if resume else None
+    )
+    run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+    warm_fn = trainer.iteration_fn(warmup=True)
+    learn_fn = trainer.iteration_fn(warmup=False)
+    progress = runs.ProgressTracker(config.iterations, start_step=start)
+    steps_per_it = config.num_seeds * config.num_envs * config.env_steps_per_iteration
+    t_start = time.time()
+    for it in range(start, config.iterations):
+        t0 = time.time()
+        fn = warm_fn if it < config.warmup_iterations else learn_fn
+        state, metrics = fn(state)
+        jax.block_until_ready(state.iteration)
+        dt = time.time() - t0
+        host = _host_metrics(metrics)
+        grad_steps = 0 if it < config.warmup_iterations else config.grad_steps_per_iteration
+        host.update(
+            iteration=it + 1,
+            env_steps=int(np.asarray(state.env_steps).sum()),
+            env_steps_per_s=steps_per_it / dt,
+            grad_steps_per_s=config.num_seeds * grad_steps / dt,
+            iteration_s=dt,
+            wall_s=time.time() - t_start,
+        )
+        logger.log(it + 1, host)
+        if not quiet:
+            shown = {
+                k: host[k]
+                for k in ("episode_return", "fall_rate", "loss/critic", "kl")
+                if k in host
+            }
+            print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+            store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
+    logger.close()
+    return run_dir.path
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="python -m faultquad.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
+    )
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    # --method selects the matching preset unless --preset is given explicitly.
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--method", default="ref_metarl")
+    pre.add_argument("--preset", default=None)
+    known, _ = pre.parse_known_args(argv)
+    if known.preset is None and known.method in PRESETS:
+        argv = argv + ["--preset", known.method]
+    try:
+        config, ns = runs.parse_args_and_config(TrainConfig, argv, PRESETS, parser=parser)
+    except (ValueError, faults.FaultSpecError) as e:
+        parser.error(str(e))
+    if ns.resume:
+        config_flags = [
+            a
+            for a in argv
+            if a.startswith("--")
+            and a.split("=")[0]
+            not in ("--resume", "--quiet", "--iterations", "--preset", "--method")
+        ]
+        if config_flags or known.method != "ref_metarl" and "--method" in argv:
+            parser.error(
+                f"--resume continues the stored config; only --iterations may be given (got "
+                f"{' '.join(config_flags) or '--method'})"
+            )
+    iterations = config.iterations if ns.resume and "--iterations" in argv else None
+    try:
+        path = train(
+            None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
+        )
+    except (ValueError, FileNotFoundError, FileExistsError, runs.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"run directory: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
