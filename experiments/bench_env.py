@@ -69,7 +69,9 @@ def _time(fn, repeats: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--num-envs", default="256,1024", help="comma-separated batch sizes")
     parser.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
@@ -80,10 +82,11 @@ def main(argv: list[str] | None = None) -> None:
     device = jax.devices()[0]
     name = getattr(device, "device_kind", device.platform)
     rows = [
-        f"device: {name} ({device.platform}), jax {jax.__version__}, {env.n_substeps} physics steps "
-        f"per control step, {args.steps} control steps per call",
+        f"device: {name} ({device.platform}), jax {jax.__version__}, {env.n_substeps} physics "
+        f"steps per control step, {args.steps} control steps per call",
         "",
-        "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) | ratio b/a |",
+        "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) "
+        "| ratio b/a |",
         "| ---: | ---: | ---: | ---: |",
     ]
     print("\n".join(rows), flush=True)

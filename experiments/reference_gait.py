@@ -116,18 +116,14 @@ def main(argv=None) -> str:
         fault_list.append(fault)
     n_cond, n_ep = len(names), args.episodes
     # (n_cond * n_ep,) batch: condition-major.
-    batch_faults = jax.tree.map(
-        lambda *xs: jnp.repeat(jnp.stack(xs), n_ep, axis=0), *fault_list
-    )
+    batch_faults = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), n_ep, axis=0), *fault_list)
     rngs = jax.random.split(jax.random.PRNGKey(args.seed), n_cond * n_ep)
 
     run = jax.jit(jax.vmap(make_rollout(env, n_steps)))
     xy, yaw, fallen = (np.asarray(a) for a in jax.block_until_ready(run(rngs, batch_faults)))
     t_run = time.time() - t0
 
-    per_ep = metrics.episode_metrics(
-        xy, yaw, fallen, v_d=cfg.target_velocity, duration=duration
-    )
+    per_ep = metrics.episode_metrics(xy, yaw, fallen, v_d=cfg.target_velocity, duration=duration)
     stats = {}
     for c, name in enumerate(names):
         sl = slice(c * n_ep, (c + 1) * n_ep)

@@ -365,10 +365,8 @@ def test_cem_improves_on_random_shooting_at_equal_budget():
     r = goal_reward(goal)
     rs = MPCConfig(num_candidates=1000, horizon=5)
     cem = MPCConfig(num_candidates=250, horizon=5, cem_iterations=3, num_elites=25)
-    run = lambda c: jax.jit(
-        jax.vmap(  # noqa: E731
-            lambda k: plan(k, jnp.zeros(A), point_predict, r, c, A)[1]["best_return"]
-        )
+    run = lambda c: jax.jit(  # noqa: E731
+        jax.vmap(lambda k: plan(k, jnp.zeros(A), point_predict, r, c, A)[1]["best_return"])
     )
     keys = jax.random.split(jax.random.key(0), 8)
     ret_rs, ret_cem = run(rs)(keys), run(cem)(keys)

@@ -838,7 +838,8 @@ class MetricsLogger:
             except ValueError:
                 if i == len(lines) - 1:  # torn write from a killed process
                     warnings.warn(
-                        f"{self.jsonl_path}: dropping incomplete last line", RuntimeWarning,
+                        f"{self.jsonl_path}: dropping incomplete last line",
+                        RuntimeWarning,
                         stacklevel=3,
                     )
                     changed = True
@@ -945,8 +946,10 @@ def format_progress(
     metrics: Mapping[str, Any] | None = None,
 ) -> str:
     """One terminal line: `step 12,000/1,000,000 (1.2%) | 3.4k sps | ret 12.3 | ... | eta`."""
-    parts = [f"step {step:,}" + (f"/{total_steps:,} ({100 * step / total_steps:.1f}%)"
-                                 if total_steps else "")]
+    parts = [
+        f"step {step:,}"
+        + (f"/{total_steps:,} ({100 * step / total_steps:.1f}%)" if total_steps else "")
+    ]
     parts.append(f"{_fmt_num(sps)} sps")
     for k, v in (metrics or {}).items():
         parts.append(f"{k} {_fmt_num(_scalar(k, v))}")
@@ -975,8 +978,10 @@ class ProgressTracker:
         avg = (step - self._s0) / elapsed if elapsed > 0 else 0.0
         text = format_progress(step, self.total_steps, sps=sps, elapsed_s=elapsed, metrics=metrics)
         if self.total_steps and avg > 0:  # ETA from the average rate, steadier than the last dt
-            text = text.rsplit(" | eta ", 1)[0] + " | eta " + _fmt_duration(
-                (self.total_steps - step) / avg
+            text = (
+                text.rsplit(" | eta ", 1)[0]
+                + " | eta "
+                + _fmt_duration((self.total_steps - step) / avg)
             )
         return text
 
@@ -1105,11 +1110,17 @@ class CheckpointStore:
                     "leaves must be numeric arrays or numbers (put strings in extra_json)"
                 )
             shape, dtype = _leaf_spec(x)
-            entries.append({
-                "path": path, "shape": list(shape), "dtype": dtype,
-                "key_impl": str(jax.random.key_impl(x)) if _is_key(x) else None,
-                "data_shape": list(a.shape), "data_dtype": str(a.dtype), "sha256": _sha256(a),
-            })
+            entries.append(
+                {
+                    "path": path,
+                    "shape": list(shape),
+                    "dtype": dtype,
+                    "key_impl": str(jax.random.key_impl(x)) if _is_key(x) else None,
+                    "data_shape": list(a.shape),
+                    "data_dtype": str(a.dtype),
+                    "sha256": _sha256(a),
+                }
+            )
             if a.size:
                 stored[_leaf_name(i)] = a
         manifest: dict[str, Any] = {
@@ -1159,7 +1170,8 @@ class CheckpointStore:
                 self._mgr.reload()
                 warnings.warn(
                     f"moved invalid checkpoint step {s} to '{dest}' before saving step {step}: {e}",
-                    CheckpointWarning, stacklevel=3,
+                    CheckpointWarning,
+                    stacklevel=3,
                 )
                 continue
             raise CheckpointError(
@@ -1222,7 +1234,8 @@ class CheckpointStore:
             more = f" (+{len(problems) - 10} more)" if len(problems) > 10 else ""
             raise CheckpointMismatchError(
                 f"checkpoint step {step} in '{self.path}' does not match the target pytree: "
-                + "; ".join(problems[:10]) + more
+                + "; ".join(problems[:10])
+                + more
             )
 
     def _load(self, step: int, target: Any = None) -> tuple[list[np.ndarray], dict, dict]:
@@ -1257,15 +1270,18 @@ class CheckpointStore:
         arrays = []
         for i, e in enumerate(manifest["leaves"]):
             dtype = jnp.dtype(e["data_dtype"])
-            a = np.asarray(state[_leaf_name(i)]) if math.prod(e["data_shape"]) else np.zeros(
-                e["data_shape"], dtype
+            a = (
+                np.asarray(state[_leaf_name(i)])
+                if math.prod(e["data_shape"])
+                else np.zeros(e["data_shape"], dtype)
             )
             if list(a.shape) != e["data_shape"] or a.dtype != dtype or _sha256(a) != e["sha256"]:
                 raise CheckpointCorruptError(f"step {step}: leaf {e['path']} fails its checksum")
             arrays.append(a)
-        if not isinstance(extra, dict) or hashlib.sha256(_canonical(extra)).hexdigest() != manifest[
-            "extra_sha256"
-        ]:
+        if (
+            not isinstance(extra, dict)
+            or hashlib.sha256(_canonical(extra)).hexdigest() != manifest["extra_sha256"]
+        ):
             raise CheckpointCorruptError(f"step {step}: extra_json fails its checksum")
         return arrays, extra, manifest
 

@@ -84,7 +84,8 @@ class TrainConfig:
     context_window: int = field(
         default=0,
         metadata={
-            "help": "S_c draws contexts from each task's newest N transitions (0: one iteration's worth)"
+            "help": "S_c draws contexts from each task's newest N transitions "
+            "(0: one iteration's worth)"
         },
     )
     collect_prior_fraction: float = field(
@@ -119,12 +120,14 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.collect_prior_fraction <= 1.0:
             raise ValueError(
-                f"TrainConfig.collect_prior_fraction must lie in [0, 1], got {self.collect_prior_fraction}"
+                "TrainConfig.collect_prior_fraction must lie in [0, 1], got "
+                f"{self.collect_prior_fraction}"
             )
         fault_set = faults.parse_fault_set(self.train_locks)  # raises FaultSpecError with help
         if self.meta_batch > fault_set.size:
             raise ValueError(
-                f"TrainConfig.meta_batch={self.meta_batch} exceeds the {fault_set.size} training tasks"
+                f"TrainConfig.meta_batch={self.meta_batch} exceeds the {fault_set.size} "
+                "training tasks"
             )
 
     @property

@@ -60,8 +60,14 @@ class Controller(NamedTuple):
     act: Callable[[Any, Array, Array], Array]
 
 
-def _push_all(hist: Transitions, obs: Array, action: Array, next_obs: Array, done: Array,
-              valid: Array | None = None) -> Transitions:
+def _push_all(
+    hist: Transitions,
+    obs: Array,
+    action: Array,
+    next_obs: Array,
+    done: Array,
+    valid: Array | None = None,
+) -> Transitions:
     v = jnp.ones(obs.shape[:-1]) if valid is None else jnp.asarray(valid, jnp.float32)
     hist = jax.vmap(history_push)(hist, obs, action, next_obs, v)
     return history_clear(hist, done)
@@ -69,8 +75,14 @@ def _push_all(hist: Transitions, obs: Array, action: Array, next_obs: Array, don
 
 # ------------------------------------------------------------------------------------ GrBAL
 def grbal_act(
-    params: dict, norm: Normalizer, history: Transitions, obs: Array, rng: Array,
-    cfg: GrBALConfig, mpc_cfg: MPCConfig, reward_fn: RewardFn = default_reward_from_obs,
+    params: dict,
+    norm: Normalizer,
+    history: Transitions,
+    obs: Array,
+    rng: Array,
+    cfg: GrBALConfig,
+    mpc_cfg: MPCConfig,
+    reward_fn: RewardFn = default_reward_from_obs,
 ) -> Array:
     """Per env: adapt the prior on its history ``(N, M, ...)`` (one SGD step), then MPC.
 
@@ -80,15 +92,19 @@ def grbal_act(
 
     def one(hist: Transitions, s: Array, key: Array) -> Array:
         adapted = adapt_online(params, norm, hist, cfg)
-        a, _ = plan(key, s, lambda x, u: predict_next(adapted, norm, x, u), reward_fn,
-                    mpc_cfg, act_dim)
+        a, _ = plan(
+            key, s, lambda x, u: predict_next(adapted, norm, x, u), reward_fn, mpc_cfg, act_dim
+        )
         return a
 
     return jax.vmap(one)(history, obs, jax.random.split(rng, obs.shape[0]))
 
 
 def make_grbal_controller(
-    params: dict, norm: Normalizer, cfg: GrBALConfig, mpc_cfg: MPCConfig | None = None,
+    params: dict,
+    norm: Normalizer,
+    cfg: GrBALConfig,
+    mpc_cfg: MPCConfig | None = None,
     reward_fn: RewardFn = default_reward_from_obs,
 ) -> Controller:
     """GrBAL controller; memory = FIFO of the last ``cfg.past_m`` transitions per env."""
@@ -107,8 +123,14 @@ def make_grbal_controller(
 
 # ------------------------------------------------------------------------------------ ReBAL
 def rebal_act(
-    params: dict, norm: Normalizer, memory: Any, obs: Array, rng: Array,
-    cfg: ReBALConfig, mpc_cfg: MPCConfig, reward_fn: RewardFn = default_reward_from_obs,
+    params: dict,
+    norm: Normalizer,
+    memory: Any,
+    obs: Array,
+    rng: Array,
+    cfg: ReBALConfig,
+    mpc_cfg: MPCConfig,
+    reward_fn: RewardFn = default_reward_from_obs,
 ) -> Array:
     """Per env: hidden state from memory (window: re-read history; stream: carry), then MPC."""
     act_dim = norm.act_mean.shape[-1]
@@ -116,18 +138,34 @@ def rebal_act(
     def one(mem: Any, s: Array, key: Array) -> Array:
         carry = rebal_read_history(params, norm, mem) if cfg.online_mode == "window" else mem
         if cfg.propagate_hidden:
-            a, _ = plan(key, s, lambda c, x, u: rebal_step(params, norm, c, x, u), reward_fn,
-                        mpc_cfg, act_dim, model_carry=carry)
+            a, _ = plan(
+                key,
+                s,
+                lambda c, x, u: rebal_step(params, norm, c, x, u),
+                reward_fn,
+                mpc_cfg,
+                act_dim,
+                model_carry=carry,
+            )
         else:
-            a, _ = plan(key, s, lambda x, u: rebal_predict(params, norm, carry, x, u),
-                        reward_fn, mpc_cfg, act_dim)
+            a, _ = plan(
+                key,
+                s,
+                lambda x, u: rebal_predict(params, norm, carry, x, u),
+                reward_fn,
+                mpc_cfg,
+                act_dim,
+            )
         return a
 
     return jax.vmap(one)(memory, obs, jax.random.split(rng, obs.shape[0]))
 
 
 def make_rebal_controller(
-    params: dict, norm: Normalizer, cfg: ReBALConfig, mpc_cfg: MPCConfig | None = None,
+    params: dict,
+    norm: Normalizer,
+    cfg: ReBALConfig,
+    mpc_cfg: MPCConfig | None = None,
     reward_fn: RewardFn = default_reward_from_obs,
 ) -> Controller:
     """ReBAL controller; memory = last ``context_len`` transitions (window) or LSTM carry."""
@@ -136,16 +174,24 @@ def make_rebal_controller(
     act_dim = norm.act_mean.shape[-1]
 
     if cfg.online_mode == "window":
+
         def init(num_envs: int) -> Any:
             return history_init(cfg.context_len, obs_dim, act_dim, (num_envs,))
 
         update = _push_all
     else:
+
         def init(num_envs: int) -> Any:
             return rebal_reset_state(params, (num_envs,))
 
-        def update(carry: Any, obs: Array, action: Array, next_obs: Array, done: Array,
-                   valid: Array | None = None) -> Any:
+        def update(
+            carry: Any,
+            obs: Array,
+            action: Array,
+            next_obs: Array,
+            done: Array,
+            valid: Array | None = None,
+        ) -> Any:
             tr = Transitions.make(obs, action, next_obs, valid)
             return rebal_reset_where(rebal_update_state(params, norm, carry, tr), done)
 

@@ -52,8 +52,7 @@ class GrBALConfig:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         if any(h <= 0 for h in self.hidden):
             raise ValueError(f"hidden sizes must be positive, got {self.hidden}")
-        for name in ("inner_steps", "past_m", "future_k", "meta_batch_size",
-                     "steps_per_iteration"):
+        for name in ("inner_steps", "past_m", "future_k", "meta_batch_size", "steps_per_iteration"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -124,9 +123,7 @@ def split_segment(seg: Transitions, past_m: int) -> tuple[Transitions, Transitio
     """Split ``(..., M + K, ...)`` segments along the time axis (the last batch axis)."""
     t_axis = seg.valid.ndim - 1
     past = jax.tree.map(lambda x: jax.lax.slice_in_dim(x, 0, past_m, axis=t_axis), seg)
-    fut = jax.tree.map(
-        lambda x: jax.lax.slice_in_dim(x, past_m, x.shape[t_axis], axis=t_axis), seg
-    )
+    fut = jax.tree.map(lambda x: jax.lax.slice_in_dim(x, past_m, x.shape[t_axis], axis=t_axis), seg)
     return past, fut
 
 
@@ -214,11 +211,14 @@ def history_push(
 
     Use ``jax.vmap`` for ``(N, M, ...)`` histories.
     """
+
     def push(buf: Array, x: Array) -> Array:
         return jnp.concatenate([buf[1:], jnp.asarray(x, buf.dtype)[None]], axis=0)
 
     return Transitions(
-        push(hist.obs, s), push(hist.act, a), push(hist.next_obs, s_next),
+        push(hist.obs, s),
+        push(hist.act, a),
+        push(hist.next_obs, s_next),
         push(hist.valid, jnp.asarray(valid, jnp.float32)),
     )
 
@@ -229,9 +229,7 @@ def history_clear(hist: Transitions, done: Array) -> Transitions:
     return hist.replace(valid=hist.valid * keep[..., None])
 
 
-def adapt_online(
-    prior: dict, norm: Normalizer, history: Transitions, cfg: GrBALConfig
-) -> dict:
+def adapt_online(prior: dict, norm: Normalizer, history: Transitions, cfg: GrBALConfig) -> dict:
     """Test-time adaptation: one inner step from the *prior* on the history ``(M, ...)``.
 
     Called at every control step; adaptations are never chained. vmap over environments.

@@ -121,6 +121,7 @@ def plan(
     best_seq, best_ret = best_of(rets, acts)
 
     if cfg.cem_iterations > 0:
+
         def elite_stats(rets: Array, acts: Array) -> tuple[Array, Array]:
             _, idx = jax.lax.top_k(rets, cfg.num_elites)
             el = acts[idx]
@@ -139,8 +140,7 @@ def plan(
             best_ret = jnp.where(better, ret, best_ret)
             m_new, s_new = elite_stats(rets, acts)
             a = cfg.cem_alpha
-            return (a * mean + (1 - a) * m_new, a * std + (1 - a) * s_new, best_seq,
-                    best_ret), None
+            return (a * mean + (1 - a) * m_new, a * std + (1 - a) * s_new, best_seq, best_ret), None
 
         (mean, std, best_seq, best_ret), _ = jax.lax.scan(
             body, (mean, std, best_seq, best_ret), keys[1:]

@@ -59,8 +59,7 @@ class ReBALConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "head_hidden", tuple(int(h) for h in self.head_hidden))
-        for name in ("lstm_size", "seq_len", "context_len", "batch_size",
-                     "steps_per_iteration"):
+        for name in ("lstm_size", "seq_len", "context_len", "batch_size", "steps_per_iteration"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -117,8 +116,9 @@ def init_rebal(rng: Array, obs_dim: int, act_dim: int, cfg: ReBALConfig) -> dict
     """Initialise ReBAL params."""
     model = ReBALModel(cfg.lstm_size, cfg.head_hidden, obs_dim)
     z = jnp.zeros((1, cfg.lstm_size))
-    return model.init(rng, (z, z), jnp.zeros((1, 2 * obs_dim + act_dim)),
-                      jnp.zeros((1, obs_dim + act_dim)))
+    return model.init(
+        rng, (z, z), jnp.zeros((1, 2 * obs_dim + act_dim)), jnp.zeros((1, obs_dim + act_dim))
+    )
 
 
 def rebal_reset_state(params: dict, batch_shape: tuple = ()) -> Carry:
@@ -221,8 +221,7 @@ def init_rebal_state(
     """Fresh ReBAL model and optimiser state."""
     k1, k2 = jax.random.split(rng)
     params = init_rebal(k1, obs_dim, act_dim, cfg)
-    return ReBALState(params, make_optimizer(cfg).init(params), norm, k2,
-                      jnp.zeros((), jnp.int32))
+    return ReBALState(params, make_optimizer(cfg).init(params), norm, k2, jnp.zeros((), jnp.int32))
 
 
 def rebal_loss(params: dict, norm: Normalizer, batch: Transitions) -> tuple[Array, dict]:
