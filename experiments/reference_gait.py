@@ -5,11 +5,13 @@ Runs the pure trot reference pi_G (``residual`` action mode, zero action) in the
 (``faults.ALL8_LOCKS``) — and prints a Markdown table of the Table III criteria per condition
 (mean ± std over episodes): x-distance (m), cos θ, mean |yaw| (rad), fall rate.
 
-All conditions and episodes form one batch: ``jax.vmap`` over (episode rng, fault) of a
+All conditions and episodes form one batch, rolled out by :func:`faultquad.evaluate.
+evaluate_source` with the ``reference`` source: ``jax.vmap`` over (fault, episode rng) of a
 ``lax.scan`` over control steps calling ``FaultQuadEnv.step`` directly (no VecEnv, so no
 auto-reset). Each episode is frozen at its first ``done`` (the state and the recorded base
 position / yaw stay at that step's values), so a fall never lets a fresh episode pollute the
-metrics. The trajectory includes the reset pose as its first point.
+metrics. The trajectory includes the reset pose as its first point. Episode e uses the key
+``fold_in(fold_in(PRNGKey(seed), 0), e)`` (evaluate's key scheme).
 
     python experiments/reference_gait.py --episodes 8 --seed 0 --out results/reference_gait.md
 
@@ -20,15 +22,12 @@ cos θ >= 0.95, no fall.
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from faultquad import env as fq_env
-from faultquad import faults, metrics
+from faultquad import evaluate, faults, metrics
 
 CONDITIONS: tuple[str, ...] = ("none",) + faults.ALL8_LOCKS
 
@@ -46,36 +45,6 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="comma-separated fault specs ('none' = healthy)",
     )
     return p.parse_args(argv)
-
-
-def make_rollout(env: fq_env.FaultQuadEnv, n_steps: int):
-    """(rng, fault) -> (xy (T+1, 2), yaw (T+1,), fallen (T+1,)) for one frozen-at-done episode."""
-
-    def rollout(rng, fault):
-        s0 = env.reset(rng, fault)
-        zero_action = jnp.zeros(env.action_size, jnp.float32)
-
-        def body(carry, _):
-            state, done = carry
-            stepped = env.step(state, zero_action)
-            # Freeze an episode once it is done: keep the state of its last step.
-            state = jax.tree.map(lambda old, new: jnp.where(done, old, new), state, stepped)
-            fallen = jnp.where(
-                done,
-                0.0,
-                jnp.maximum(stepped.info["terminated"], stepped.info["nan_reset"]),
-            )
-            done = done | (stepped.done > 0)
-            rec = (state.info["base_pos"][:2], state.info["yaw"], fallen)
-            return (state, done), rec
-
-        _, (xy, yaw, fallen) = jax.lax.scan(body, (s0, jnp.bool_(False)), None, length=n_steps)
-        xy = jnp.concatenate([s0.info["base_pos"][None, :2], xy])
-        yaw = jnp.concatenate([s0.info["yaw"][None], yaw])
-        fallen = jnp.concatenate([jnp.zeros((1,), fallen.dtype), fallen])
-        return xy, yaw, fallen
-
-    return rollout
 
 
 def markdown_table(names, stats, episodes: int) -> str:
@@ -103,37 +72,22 @@ def markdown_table(names, stats, episodes: int) -> str:
 
 def main(argv=None) -> str:
     args = parse_args(argv)
-    t0 = time.time()
     cfg = fq_env.EnvConfig(episode_length_s=args.episode_length)
-    env = fq_env.FaultQuadEnv(cfg)
-    n_steps = env.episode_steps
-    duration = n_steps * cfg.ctrl_dt
-
-    names, fault_list = [], []
-    for spec in args.conditions.split(","):
-        name, fault = faults.parse_fault(spec)
-        names.append(name)
-        fault_list.append(fault)
-    n_cond, n_ep = len(names), args.episodes
-    # (n_cond * n_ep,) batch: condition-major.
-    batch_faults = jax.tree.map(lambda *xs: jnp.repeat(jnp.stack(xs), n_ep, axis=0), *fault_list)
-    rngs = jax.random.split(jax.random.PRNGKey(args.seed), n_cond * n_ep)
-
-    run = jax.jit(jax.vmap(make_rollout(env, n_steps)))
-    xy, yaw, fallen = (np.asarray(a) for a in jax.block_until_ready(run(rngs, batch_faults)))
-    t_run = time.time() - t0
-
-    per_ep = metrics.episode_metrics(xy, yaw, fallen, v_d=cfg.target_velocity, duration=duration)
-    stats = {}
-    for c, name in enumerate(names):
-        sl = slice(c * n_ep, (c + 1) * n_ep)
-        # 1-D input: one value per episode -> mean ± std over episodes.
-        stats[name] = {k: metrics.summarize_values(v[sl]) for k, v in per_ep.items()}
-
-    table = markdown_table(names, stats, n_ep)
+    fault_set = faults.parse_fault_set(args.conditions)
+    # One rollout implementation: faultquad.evaluate's batched, frozen-at-done sweep. Its one
+    # "seed" slot holds all episodes, so the stats below are over episodes.
+    res = evaluate.evaluate_source(
+        evaluate.reference_source(cfg), fault_set, seeds=1, episodes=args.episodes, seed=args.seed
+    )
+    names = list(res.locks)
+    stats = {
+        name: {k: metrics.summarize_values(v[0]) for k, v in res.per_episode[name].items()}
+        for name in names
+    }
+    table = markdown_table(names, stats, args.episodes)
     header = (
-        f"Reference generator alone (zero residual), {duration:g} s episodes, "
-        f"v_d = {cfg.target_velocity} m/s, seed {args.seed}; wall time {t_run:.0f} s "
+        f"Reference generator alone (zero residual), {res.duration:g} s episodes, "
+        f"v_d = {res.v_d} m/s, seed {args.seed}; wall time {res.wall_s:.0f} s "
         f"(incl. compile) on {jax.devices()[0].platform}.\n\n"
     )
     text = header + table

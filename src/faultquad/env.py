@@ -378,7 +378,17 @@ class FaultQuadEnv:
         return State(data=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One control step (``ctrl_dt`` s) with policy ``action`` (12,) in [-1, 1]."""
+        """One control step (``ctrl_dt`` s) with policy ``action`` (12,) in [-1, 1].
+
+        An environment whose physics turned non-finite or exploded comes back reset (same
+        fault), with ``done = 1``, ``reward = 0`` and ``info["nan_reset"] = 1``.
+        """
+        stepped, exploded = self.step_unchecked(state, action)
+        return _replace_where(exploded, self._exploded_state(state, state.info["fault"]), stepped)
+
+    def step_unchecked(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
+        """``step`` without the explosion reset: (next state, exploded flag). The state may
+        hold NaN where the flag is set; callers must replace it (``VecEnv`` does)."""
         cfg = self.config
         info = state.info
         fault: Fault = info["fault"]
@@ -449,7 +459,7 @@ class FaultQuadEnv:
             metrics={f"reward/{k}": v for k, v in terms.items()},
             info=new_info,
         )
-        return _replace_where(exploded, self._exploded_state(state, fault), stepped)
+        return stepped, exploded
 
     def _exploded_state(self, state: State, fault: Fault) -> State:
         """What ``step`` returns for an env whose physics blew up: a fresh reset, flagged."""
@@ -493,16 +503,27 @@ class VecEnv:
         """Step every environment; those that are done are reset with a newly drawn fault."""
 
         def one(s: State, a: jax.Array) -> State:
-            stepped = self.env.step(s, a)
+            stepped, exploded = self.env.step_unchecked(s, a)
             rng, reset_rng = jax.random.split(stepped.info["rng"])
-            fresh = self._reset_one(reset_rng)
-            # Keep the transition's own record (reward, done, flags, next_obs) and swap in the
-            # fresh episode's simulator state, observation and per-episode data.
-            keep = {"terminated", "truncated", "nan_reset", "next_obs"}
-            info = {k: (stepped.info[k] if k in keep else fresh.info[k]) for k in stepped.info}
-            info["rng"] = rng
-            reset_state = stepped.replace(data=fresh.data, obs=fresh.obs, info=info)
-            stepped = stepped.replace(info={**stepped.info, "rng": rng})
+            fresh = self._reset_one(reset_rng)  # one reset serves both done and exploded envs
+            zero = jnp.float32(0.0)
+            # The transition's own record; an exploded one is flagged, zeroed and not learnt.
+            record = {
+                "terminated": jnp.where(exploded, zero, stepped.info["terminated"]),
+                "truncated": jnp.where(exploded, 1.0, stepped.info["truncated"]),
+                "nan_reset": exploded.astype(jnp.float32),
+                "next_obs": jnp.where(exploded, fresh.obs, stepped.info["next_obs"]),
+                "rng": rng,
+            }
+            stepped = stepped.replace(
+                reward=jnp.where(exploded, zero, stepped.reward),
+                done=jnp.where(exploded, 1.0, stepped.done),
+                metrics={k: jnp.where(exploded, zero, v) for k, v in stepped.metrics.items()},
+                info={**stepped.info, **record},
+            )
+            reset_state = stepped.replace(
+                data=fresh.data, obs=fresh.obs, info={**fresh.info, **record}
+            )
             return _replace_where(stepped.done > 0, reset_state, stepped)
 
         return jax.vmap(one)(state, action)

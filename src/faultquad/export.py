@@ -7,9 +7,12 @@ the joint order, the action mode and its per-joint bounds (plus J_init and the j
 the targets are clipped to), the reference generator's parameters, the latent size, the
 package version, and each network's ordered layer list with activations.
 
-CLI (``python -m faultquad.export RUN_DIR OUT [--overwrite]``): loads the run's policy with
-``faultquad.train.load_run_policy(run_dir) -> (actor_params, encoder_params | None,
-manifest)``, which raises FileNotFoundError when the run has no checkpoint.
+CLI (``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite]``): loads seed K
+of the run with ``faultquad.train.load_run_policy(run_dir, seed_index) -> (actor_params,
+encoder_params | None, manifest)`` (FileNotFoundError when the run has no checkpoint; the
+manifest carries ``observation_normalization``), adds the run's encoder / actor settings from
+its ``config.json`` (``min_var``, ``context_size``, ``use_next_obs_in_context``, log-std
+bounds) under ``networks`` and writes the export.
 """
 
 from __future__ import annotations
@@ -125,7 +128,9 @@ def build_manifest(
 
     ``manifest`` must give ``action.mode`` and (for residual/absolute) ``action.bound`` (3 per
     kind or 12 values, rad); it may give ``generator`` (dict or dataclass), ``latent_size``,
-    ``observation``, ``networks.encoder.min_var`` and any extra keys, which are kept.
+    ``observation``, ``observation_normalization`` (``offset``/``scale``, one value per
+    observation entry, checked), ``networks.encoder.min_var`` and any extra keys, which are
+    kept.
     """
     m: dict[str, Any] = _jsonable(dict(manifest))
     action = dict(m.get("action") or {})
@@ -151,6 +156,14 @@ def build_manifest(
     obs.setdefault("layout", [dict(x) for x in OBSERVATION_LAYOUT])
     obs.setdefault("dtype", "float32")
     m["observation"] = obs
+    norm = m.get("observation_normalization")
+    if norm is not None:
+        for key in ("offset", "scale"):
+            if np.asarray(norm.get(key, []), np.float64).shape != (int(obs["size"]),):
+                raise ValueError(
+                    f"manifest observation_normalization.{key} must have {obs['size']} values"
+                )
+        norm.setdefault("formula", "(obs - offset) * scale")
 
     nets_in = dict(m.get("networks") or {})
     actor = _layer_spec(actor_flat, "actor", "relu")
@@ -248,34 +261,78 @@ def export_policy(
     return out
 
 
+def _training_extras(run_dir: Path) -> dict[str, Any]:
+    """Network settings of a run (its ``config.json`` ``agent``) that inference and evaluation
+    need beyond the arrays: encoder min_var, context size and layout, actor log-std bounds."""
+    path = run_dir / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        agent = json.loads(path.read_text(encoding="utf-8")).get("agent") or {}
+    except (ValueError, AttributeError):
+        return {}
+    enc = {
+        k: agent[k] for k in ("min_var", "context_size", "use_next_obs_in_context") if k in agent
+    }
+    actor = {k: agent[k] for k in ("log_std_min", "log_std_max") if k in agent}
+    return {"networks": {"encoder": enc, "actor": actor}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m faultquad.export RUN_DIR OUT [--overwrite]``."""
+    """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite]``; exit 2 on a
+    run without a checkpoint, a bad seed index or an unusable OUT."""
     parser = argparse.ArgumentParser(
         prog="python -m faultquad.export",
         description="Export a training run's policy for numpy-only inference.",
     )
     parser.add_argument("run_dir", type=Path, help="training run directory (with a checkpoint)")
     parser.add_argument("out", type=Path, help="export directory to create")
+    parser.add_argument(
+        "--seed-index", type=int, default=0, help="which trained seed of a multi-seed run"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing export")
     args = parser.parse_args(argv)
     if not args.run_dir.is_dir():
         parser.error(f"RUN_DIR {args.run_dir} is not a directory")
+    run, out = args.run_dir.resolve(), args.out.resolve()
+    if out == run or run in out.parents:
+        print(f"error: OUT {args.out} must lie outside the run directory", file=sys.stderr)
+        return 2
+    if out.exists() and not out.is_dir():
+        print(f"error: OUT {args.out} exists and is not a directory", file=sys.stderr)
+        return 2
     try:
         from faultquad.train import load_run_policy
     except ImportError as e:
         print(f"error: faultquad.train.load_run_policy is not available ({e})", file=sys.stderr)
         return 2
     try:
-        actor_params, encoder_params, manifest = load_run_policy(args.run_dir)
+        actor_params, encoder_params, manifest = load_run_policy(args.run_dir, args.seed_index)
     except FileNotFoundError as e:
         print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
         return 2
+    except (ValueError, RuntimeError) as e:  # bad --seed-index, unreadable checkpoint
+        print(f"error: cannot load {args.run_dir}: {e}", file=sys.stderr)
+        return 2
+    manifest = dict(manifest)
+    if "observation_normalization" not in manifest:
+        print(
+            "warning: the run's manifest has no observation_normalization; the export will feed "
+            "raw observations to the networks",
+            file=sys.stderr,
+        )
+    extras = _training_extras(args.run_dir)
+    if extras:
+        nets_in = dict(manifest.get("networks") or {})
+        for k, v in extras["networks"].items():
+            nets_in[k] = {**v, **dict(nets_in.get(k) or {})}
+        manifest["networks"] = nets_in
     try:
         out = export_policy(args.out, actor_params, encoder_params, manifest, args.overwrite)
-    except (FileExistsError, ValueError) as e:
+    except (FileExistsError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"exported {args.run_dir} -> {out}")
+    print(f"exported {args.run_dir} (seed {args.seed_index}) -> {out}")
     return 0
 
 

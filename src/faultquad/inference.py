@@ -13,12 +13,16 @@ output splits into (mean, log_std) of a tanh-Gaussian and the deterministic acti
 ``tanh(mean)``. The context encoder maps each transition ``c_n`` to ``(mu_n, var_n)`` with
 ``var_n = softplus(raw) + min_var``; the posterior is the product of Gaussians (eq. 11),
 ``var = 1 / sum(1 / var_n)``, ``mu = var * sum(mu_n / var_n)``, and its mean is used as z.
+Observations are normalised before the networks with the manifest's
+``observation_normalization`` (``(obs - offset) * scale``, as in training): :meth:`Policy.act`
+takes raw observations, :meth:`Policy.context` builds encoder input from raw transitions.
 
 Usage::
 
     policy = Policy.load("export_dir")
-    z = policy.infer_latent(context)         # (N, context_dim) -> (latent_size,)
-    a = policy.act(obs, z)                   # (37,) or (B, 37) -> in [-1, 1]
+    ctx = policy.context(obs, act, rew, next_obs)  # raw (N, ...) transitions -> (N, context_dim)
+    z = policy.infer_latent(ctx)             # (N, context_dim) -> (latent_size,)
+    a = policy.act(obs, z)                   # raw (37,) or (B, 37) -> in [-1, 1]
     q_des = policy.joint_targets(a, q_ref)   # rad, per the manifest's action mode
 """
 
@@ -116,6 +120,28 @@ def _build_mlp(spec: Mapping[str, Any], arrays: Mapping[str, np.ndarray], what: 
     return _MLP(weights, acts)
 
 
+def _normalization(manifest: Mapping[str, Any], obs_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(offset, scale) of ``observation_normalization`` (identity when the manifest has none)."""
+    norm = manifest.get("observation_normalization")
+    if norm is None:
+        return np.zeros(obs_size), np.ones(obs_size)
+    try:
+        # float32 first: the networks were trained on float32 (obs - offset) * scale
+        offset = np.asarray(np.asarray(norm["offset"], np.float32), np.float64)
+        scale = np.asarray(np.asarray(norm["scale"], np.float32), np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ExportFormatError(f"manifest: malformed observation_normalization ({e})") from e
+    if offset.shape != (obs_size,) or scale.shape != (obs_size,):
+        raise ExportFormatError(
+            f"manifest: observation_normalization offset/scale must have {obs_size} values, got "
+            f"{offset.shape} and {scale.shape}"
+        )
+    formula = norm.get("formula", "(obs - offset) * scale")
+    if formula.replace(" ", "") != "(obs-offset)*scale":
+        raise ExportFormatError(f"manifest: unsupported observation_normalization {formula!r}")
+    return offset, scale
+
+
 class Policy:
     """An exported actor (and context encoder) evaluated with numpy."""
 
@@ -152,6 +178,7 @@ class Policy:
             raise ExportFormatError(
                 f"actor output {self.actor.out_size} != 2 * action size {self.action_size}"
             )
+        self.obs_offset, self.obs_scale = _normalization(manifest, self.obs_size)
         self.encoder: _MLP | None = None
         self.min_var = 0.0
         self.context_dim = 0
@@ -185,6 +212,38 @@ class Policy:
         with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
             arrays = {k: npz[k] for k in npz.files}
         return cls(manifest, arrays)
+
+    # -- observations -----------------------------------------------------------------------------
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        """Network input from a raw observation: ``(obs - offset) * scale`` (the manifest's
+        ``observation_normalization``; identity for exports without one)."""
+        o = np.asarray(obs, np.float64)
+        if o.shape[-1:] != (self.obs_size,):
+            raise ValueError(f"obs must be (..., {self.obs_size}), got {o.shape}")
+        return (o - self.obs_offset) * self.obs_scale
+
+    @property
+    def uses_next_obs(self) -> bool:
+        """Whether a context transition holds s' (context_dim = 2 obs + action + 1)."""
+        return self.context_dim == 2 * self.obs_size + self.action_size + 1
+
+    def context(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Encoder input rows ``concat(norm(s), a, r[, norm(s')])`` from *raw* observations
+        ``(..., obs)``, actions ``(..., action)`` and rewards ``(...)``."""
+        parts = [self.normalize(obs), np.asarray(action, np.float64)]
+        parts.append(np.asarray(reward, np.float64)[..., None])
+        if self.uses_next_obs:
+            if next_obs is None:
+                raise ValueError("this policy's context includes next_obs; pass it")
+            parts.append(self.normalize(next_obs))
+        return np.concatenate(parts, axis=-1)
 
     # -- latent ---------------------------------------------------------------------------------
 
@@ -230,11 +289,16 @@ class Policy:
 
     # -- action ---------------------------------------------------------------------------------
 
-    def mean_log_std(self, obs: np.ndarray, z: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """(mean, log_std) of the actor's pre-tanh Gaussian for obs ``(..., obs_size)``."""
+    def mean_log_std(
+        self, obs: np.ndarray, z: np.ndarray | None = None, normalized: bool = False
+    ) -> tuple[np.ndarray, ...]:
+        """(mean, log_std) of the actor's pre-tanh Gaussian for raw obs ``(..., obs_size)``
+        (``normalized=True``: obs is already the network input)."""
         o = np.asarray(obs, np.float64)
         if o.shape[-1:] != (self.obs_size,):
             raise ValueError(f"obs must be (..., {self.obs_size}), got {o.shape}")
+        if not normalized:
+            o = self.normalize(o)
         if self.latent_size > 0:
             zz = np.zeros(self.latent_size) if z is None else np.asarray(z, np.float64)
             if zz.shape[-1:] != (self.latent_size,):
@@ -252,12 +316,16 @@ class Policy:
         out = self.actor(x)
         return out[..., : self.action_size], out[..., self.action_size :]
 
-    def act(self, obs: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+    def act(
+        self, obs: np.ndarray, z: np.ndarray | None = None, normalized: bool = False
+    ) -> np.ndarray:
         """Deterministic action ``tanh(mean)`` in [-1, 1], ``(..., action_size)`` float32.
 
-        ``z`` defaults to the prior mean (zeros); it broadcasts against obs' batch dims.
+        ``obs`` is the raw observation (normalised here per the manifest) unless
+        ``normalized``. ``z`` defaults to the prior mean (zeros); it broadcasts against obs'
+        batch dims.
         """
-        mean, _ = self.mean_log_std(obs, z)
+        mean, _ = self.mean_log_std(obs, z, normalized)
         return np.tanh(mean).astype(np.float32)
 
     def joint_targets(self, action: np.ndarray, q_ref: np.ndarray | None = None) -> np.ndarray:

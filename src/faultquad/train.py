@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -193,6 +194,12 @@ class Trainer:
 
     @classmethod
     def build(cls, config: TrainConfig) -> Trainer:
+        """The trainer for ``config``; runs that differ only in bookkeeping (iterations, names,
+        checkpointing, logging) share one trainer and so one set of compiled functions."""
+        return _build_trainer(_compute_key(config))
+
+    @classmethod
+    def _build(cls, config: TrainConfig) -> Trainer:
         env = fq_env.FaultQuadEnv(config.env)
         vec = fq_env.VecEnv(env, config.fault_set, config.num_envs)
         networks = losses.make_networks_from_config(
@@ -230,7 +237,11 @@ class Trainer:
     def init(self) -> TrainState:
         """Fresh state for all seeds, determined by ``config.seed`` alone."""
         keys = jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.num_seeds)
-        return jax.jit(jax.vmap(self.init_one))(keys)
+        return self._init_fn()(keys)
+
+    @functools.cache  # noqa: B019
+    def _init_fn(self):
+        return jax.jit(jax.vmap(self.init_one))
 
     # -- one iteration -------------------------------------------------------------------
     def task_posteriors(self, ts: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -343,6 +354,7 @@ class Trainer:
         )
         return ts.replace(agent=agent, rng=rng), jax.tree.map(jnp.mean, metrics)
 
+    @functools.cache  # noqa: B019 - trainers live as long as the process by design
     def iteration_fn(self, warmup: bool):
         """The jitted (over seeds vmapped) training iteration; ``warmup`` collects randomly."""
 
@@ -354,6 +366,19 @@ class Trainer:
             return ts.replace(iteration=ts.iteration + 1), metrics
 
         return jax.jit(jax.vmap(one))
+
+
+def _compute_key(config: TrainConfig) -> TrainConfig:
+    """``config`` without the fields that do not change the compiled computation."""
+    return dataclasses.replace(
+        config, iterations=1, name="", run_root="", checkpoint_every=1, keep_checkpoints=1,
+        tensorboard=False,
+    )  # fmt: skip
+
+
+@functools.lru_cache(maxsize=4)
+def _build_trainer(key: TrainConfig) -> Trainer:
+    return Trainer._build(key)
 
 
 # --------------------------------------------------------------------------- run loop

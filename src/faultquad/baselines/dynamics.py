@@ -8,6 +8,11 @@ Conventions (all pure JAX, jittable, batched by broadcasting over leading axes):
 * Data live in :class:`Trajectories`: arrays of shape ``(num_traj, T, ...)`` plus a ``valid``
   mask ``(num_traj, T)``. Every row is assumed to come from a *single task* (one fault);
   ``valid = 0`` marks transitions to ignore (e.g. across an auto-reset, or padding).
+* Optionally a row may hold several episodes (tasks) back to back: ``episode (num_traj, T)``
+  int32 numbers them within the row (e.g. the number of auto-resets before each step).
+  :func:`sample_segments` then keeps, in each segment, only the transitions of the episode of
+  its first transition (so every segment is still one task) and draws rows only among those
+  holding a valid transition (unfilled rows of a fixed-size ring data set are skipped).
 """
 
 from __future__ import annotations
@@ -28,20 +33,33 @@ MIN_STD = 1e-3
 
 @struct.dataclass
 class Transitions:
-    """A batch of transitions ``(..., S)``, ``(..., A)``, ``(..., S)`` and a ``(...)`` mask."""
+    """A batch of transitions ``(..., S)``, ``(..., A)``, ``(..., S)`` and a ``(...)`` mask.
+
+    ``episode`` (optional, ``(...)`` int32): episode number within a trajectory row (see the
+    module docstring); ``None`` means each row is one episode.
+    """
 
     obs: Array
     act: Array
     next_obs: Array
     valid: Array
+    episode: Array | None = None
 
     @staticmethod
-    def make(obs: Array, act: Array, next_obs: Array, valid: Array | None = None) -> Transitions:
-        """Build from arrays; ``valid`` defaults to all ones."""
+    def make(
+        obs: Array,
+        act: Array,
+        next_obs: Array,
+        valid: Array | None = None,
+        episode: Array | None = None,
+    ) -> Transitions:
+        """Build from arrays; ``valid`` defaults to all ones, ``episode`` to None."""
         obs, act, next_obs = jnp.asarray(obs), jnp.asarray(act), jnp.asarray(next_obs)
         if valid is None:
             valid = jnp.ones(obs.shape[:-1], jnp.float32)
-        return Transitions(obs, act, next_obs, jnp.asarray(valid, jnp.float32))
+        if episode is not None:
+            episode = jnp.asarray(episode, jnp.int32)
+        return Transitions(obs, act, next_obs, jnp.asarray(valid, jnp.float32), episode)
 
 
 #: Trajectory data set: ``Transitions`` with leading axes ``(num_traj, T)``.
@@ -173,12 +191,25 @@ def sample_segments(rng: Array, data: Transitions, batch_size: int, length: int)
 
     Trajectory index and start ``∈ [0, T - length]`` are uniform; segments never cross rows,
     so each segment belongs to one task. ``length`` must be ``<= T`` (checked statically).
+
+    With ``data.episode`` set, rows are drawn uniformly among those holding at least one valid
+    transition, and transitions of a segment whose episode differs from the segment's first
+    transition's are marked invalid (a segment never mixes tasks across an auto-reset).
     """
     num_traj, T = data.valid.shape[:2]
     if length > T:
         raise ValueError(f"segment length {length} exceeds trajectory length T={T}")
     k1, k2 = jax.random.split(rng)
-    idx = jax.random.randint(k1, (batch_size,), 0, num_traj)
+    if data.episode is None:
+        idx = jax.random.randint(k1, (batch_size,), 0, num_traj)
+    else:
+        filled = jnp.sum(data.valid, axis=1) > 0
+        logits = jnp.where(filled | ~jnp.any(filled), 0.0, -jnp.inf)
+        idx = jax.random.categorical(k1, logits, shape=(batch_size,))
     start = jax.random.randint(k2, (batch_size,), 0, T - length + 1)
     offs = start[:, None] + jnp.arange(length)[None, :]
-    return jax.tree.map(lambda x: x[idx[:, None], offs], data)
+    seg = jax.tree.map(lambda x: x[idx[:, None], offs], data)
+    if seg.episode is not None:
+        same = (seg.episode == seg.episode[:, :1]).astype(seg.valid.dtype)
+        seg = seg.replace(valid=seg.valid * same)
+    return seg

@@ -1,0 +1,672 @@
+"""``python -m faultquad.baselines.train_mb``: GrBAL / ReBAL training (Nagabandi et al. 2019).
+
+Model-based loop (method.md §6), one iteration =
+
+1. **collect** ``steps_per_iteration`` control steps in each of ``num_envs`` auto-resetting envs
+   (:class:`faultquad.env.VecEnv`, faults drawn from ``train_locks``) with the current MPC
+   controller (uniform random actions in the first ``random_iterations`` iterations), adapting
+   online at every step exactly as at test time;
+2. write the iteration's trajectories ``(num_envs, T, ...)`` into a fixed-size ring data set of
+   the last ``dataset_iterations`` iterations (``num_envs * dataset_iterations`` rows of ``T``
+   transitions; shapes stay static, one compiled program for the whole run);
+3. **refit** the model (:func:`faultquad.baselines.fit_iteration`: MAML outer steps for
+   GrBAL, truncated BPTT for ReBAL) on the whole ring.
+
+Data set rows and tasks. A row is one env over one iteration. An auto-reset inside a row draws a
+new fault, so rows carry ``episode`` numbers (auto-resets before each step) and the segment
+sampler keeps only transitions of a segment's first episode (every training segment is one
+task, nothing is thrown away). ``valid = 0`` marks transitions that must not be learnt from:
+``info["nan_reset"]`` (the physics blew up; the stored next obs is a reset obs) and unfilled
+ring rows. ``next_obs`` is always the pre-reset observation ``info["next_obs"]``.
+
+Action space. The paper's baselines act in joint space like NoRef, so the default env action
+mode is ``absolute`` (joint targets ``J_init + bound * a``, ``a`` in ``[-1, 1]^12``, method.md
+§6); MPC samples ``a`` uniformly in ``[mpc.action_low, mpc.action_high]``. ``--env.action.mode``
+may change it (the run's manifest records the mode; evaluation must use the same).
+
+MPC reward: :func:`env_reward_fn` wraps :func:`faultquad.env.reward_from_obs` (terms 1, 2 and
+6 of the env reward, with the env's weights; the others need simulator state) into the
+``(s, a, s_next) -> r`` signature of :mod:`faultquad.baselines.mpc`, broadcast over any leading
+axes (candidates).
+
+Evaluation hook (for ``faultquad.evaluate``)::
+
+    controller, params, manifest = load_mb_controller(run_dir)
+    mem = controller.init(num_envs)                         # empty per-env memory
+    # inside a lax.scan over control steps (all functions pure, batched over envs):
+    action, mem = controller.act(params, mem, obs, rng)     # adapt + plan; obs (N, 37)
+    state = env.step(state, action)                         # env built from manifest["env"]
+    mem = controller.update(params, mem, obs, action, next_obs, done, valid)
+
+``next_obs`` is the pre-reset next observation (``info["next_obs"]`` of ``VecEnv``, or
+``state.obs`` of an env without auto-reset), ``done`` (N,) clears the memory of envs whose
+episode ended, ``valid`` (N,) = 0 skips a transition (e.g. ``info["nan_reset"]``). GrBAL
+re-adapts from the meta-trained prior on the last ``grbal.past_m`` transitions at every
+``act`` (never chaining adaptations); ReBAL re-reads its last ``rebal.context_len`` transitions
+from a zero LSTM carry (``online_mode="window"``, default) or carries its hidden state
+(``"stream"``). ``params`` is an :class:`MBParams` pytree (pass it as a jit argument);
+``controller`` is static (close over it). ``mb_act`` / ``mb_update`` are the same functions.
+
+Checkpoints hold the whole :class:`MBState` (model params, optimiser state, normaliser, ring
+data set, env state, controller memory, rng, counters); ``--resume RUN_DIR`` continues a run
+bit-identically (same seed, same device).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from faultquad import __version__, actions, faults, runs
+from faultquad import env as fq_env
+from faultquad.baselines.agent import _push_all, fit_iteration, grbal_act, rebal_act
+from faultquad.baselines.dynamics import Normalizer, Transitions, compute_normalizer
+from faultquad.baselines.grbal import GrBALConfig, GrBALState, history_init, init_grbal_state
+from faultquad.baselines.mpc import MPCConfig, RewardFn
+from faultquad.baselines.rebal import (
+    ReBALConfig,
+    ReBALState,
+    init_rebal_state,
+    rebal_reset_where,
+    rebal_update_state,
+)
+
+Array = jax.Array
+Method = Literal["grbal", "rebal"]
+METHODS: tuple[str, ...] = ("grbal", "rebal")
+OBS_DIM = fq_env.OBS_SIZE
+ACT_DIM = fq_env.ACTION_SIZE
+
+
+def _default_env() -> fq_env.EnvConfig:
+    return fq_env.EnvConfig(action=actions.ActionConfig(mode="absolute"))
+
+
+@dataclass(frozen=True)
+class MBTrainConfig:
+    """Everything that determines a GrBAL / ReBAL run (the CLI accepts exactly these fields)."""
+
+    method: Method = field(default="grbal", metadata={"help": "grbal or rebal"})
+    seed: int = field(default=0, metadata={"help": "the one seed that determines the run"})
+    num_envs: int = field(default=64, metadata={"help": "parallel environments"})
+    train_locks: str = field(
+        default="train", metadata={"help": "fault spec of the training tasks (faults.py syntax)"}
+    )
+    iterations: int = field(default=30, metadata={"help": "collect + refit iterations"})
+    steps_per_iteration: int = field(
+        default=100,
+        metadata={"help": "control steps per env collected per iteration (= trajectory length T)"},
+    )
+    random_iterations: int = field(
+        default=1, metadata={"help": "first iterations collect with uniform random actions"}
+    )
+    dataset_iterations: int = field(
+        default=10,
+        metadata={"help": "ring data set capacity in iterations (num_envs trajectories of T each)"},
+    )
+    checkpoint_every: int = field(default=5, metadata={"help": "iterations between checkpoints"})
+    keep_checkpoints: int = field(default=2, metadata={"help": "checkpoints kept on disk"})
+    run_root: str = field(default="runs", metadata={"help": "directory holding run directories"})
+    name: str = field(default="", metadata={"help": "run name (default: <method>-s<seed>-<time>)"})
+    tensorboard: bool = field(default=True, metadata={"help": "also write TensorBoard events"})
+    env: fq_env.EnvConfig = field(default_factory=_default_env)
+    grbal: GrBALConfig = field(default_factory=GrBALConfig)
+    rebal: ReBALConfig = field(default_factory=ReBALConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"MBTrainConfig.method must be one of {METHODS}, got {self.method!r}")
+        positive = (
+            "num_envs", "iterations", "steps_per_iteration", "dataset_iterations",
+            "checkpoint_every", "keep_checkpoints",
+        )  # fmt: skip
+        for name in positive:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"MBTrainConfig.{name} must be an int >= 1, got {v!r}")
+        if self.random_iterations < 0:
+            raise ValueError(
+                f"MBTrainConfig.random_iterations must be >= 0, got {self.random_iterations}"
+            )
+        if self.method == "grbal" and self.grbal.segment_length > self.steps_per_iteration:
+            raise ValueError(
+                f"MBTrainConfig.steps_per_iteration={self.steps_per_iteration} must be >= "
+                f"grbal.past_m + grbal.future_k = {self.grbal.segment_length} (training segments "
+                "never cross trajectory rows)"
+            )
+        if self.method == "rebal" and self.rebal.seq_len > self.steps_per_iteration:
+            raise ValueError(
+                f"MBTrainConfig.steps_per_iteration={self.steps_per_iteration} must be >= "
+                f"rebal.seq_len = {self.rebal.seq_len} (training segments never cross rows)"
+            )
+        faults.parse_fault_set(self.train_locks)  # raises FaultSpecError naming the spec
+
+    @property
+    def fault_set(self) -> faults.FaultSet:
+        return faults.parse_fault_set(self.train_locks)
+
+    @property
+    def model_config(self) -> GrBALConfig | ReBALConfig:
+        return self.grbal if self.method == "grbal" else self.rebal
+
+    @property
+    def capacity(self) -> int:
+        """Rows of the ring data set."""
+        return self.num_envs * self.dataset_iterations
+
+
+# --------------------------------------------------------------------------- reward, policy
+
+
+def env_reward_fn(env_cfg: fq_env.EnvConfig) -> RewardFn:
+    """``reward_fn(s, a, s_next) -> r`` for MPC: :func:`faultquad.env.reward_from_obs`.
+
+    Any leading axes broadcast (``(C, S), (C, A), (C, S) -> (C,)``); ``a`` is unused.
+    """
+
+    def reward_fn(s: Array, a: Array, s_next: Array) -> Array:
+        del a
+        s, s_next = jnp.broadcast_arrays(s, s_next)
+        lead = s_next.shape[:-1]
+        flat = jax.vmap(lambda x, y: fq_env.reward_from_obs(x, y, env_cfg))(
+            s.reshape(-1, s.shape[-1]), s_next.reshape(-1, s_next.shape[-1])
+        )
+        return flat.reshape(lead)
+
+    return reward_fn
+
+
+@struct.dataclass
+class MBParams:
+    """What a controller needs from a trained run: model params and the normaliser."""
+
+    model: dict
+    norm: Normalizer
+
+
+class MBController(NamedTuple):
+    """Static, pure, batched controller functions (see the module docstring).
+
+    * ``init(num_envs) -> mem``
+    * ``act(params, mem, obs (N, S), rng) -> (action (N, A), mem)``
+    * ``update(params, mem, obs, action, next_obs, done (N,), valid (N,) | None) -> mem``
+    """
+
+    method: str
+    init: Callable[[int], Any]
+    act: Callable[..., tuple[Array, Any]]
+    update: Callable[..., Any]
+    stream: bool  # memory depends on params (ReBAL stream mode): re-init after a refit
+
+
+def make_mb_controller(
+    method: str,
+    grbal: GrBALConfig,
+    rebal: ReBALConfig,
+    mpc: MPCConfig,
+    env_cfg: fq_env.EnvConfig,
+    obs_dim: int = OBS_DIM,
+    act_dim: int = ACT_DIM,
+    reward_fn: RewardFn | None = None,
+) -> MBController:
+    """The controller of ``method`` with params as arguments (one compiled program per run)."""
+    reward_fn = env_reward_fn(env_cfg) if reward_fn is None else reward_fn
+
+    def push(params, mem, obs, action, next_obs, done, valid=None):
+        del params
+        return _push_all(mem, obs, action, next_obs, done, valid)
+
+    if method == "grbal":
+
+        def init(num_envs: int) -> Transitions:
+            return history_init(grbal.past_m, obs_dim, act_dim, (num_envs,))
+
+        def act(params: MBParams, mem: Any, obs: Array, rng: Array) -> tuple[Array, Any]:
+            a = grbal_act(params.model, params.norm, mem, obs, rng, grbal, mpc, reward_fn)
+            return a, mem
+
+        return MBController("grbal", init, act, push, False)
+
+    if method != "rebal":
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    stream = rebal.online_mode == "stream"
+
+    if stream:
+
+        def init(num_envs: int) -> Any:
+            z = jnp.zeros((num_envs, rebal.lstm_size), jnp.float32)
+            return (z, z)
+
+        def update(params, mem, obs, action, next_obs, done, valid=None):
+            tr = Transitions.make(obs, action, next_obs, valid)
+            return rebal_reset_where(rebal_update_state(params.model, params.norm, mem, tr), done)
+
+    else:
+
+        def init(num_envs: int) -> Any:
+            return history_init(rebal.context_len, obs_dim, act_dim, (num_envs,))
+
+        update = push
+
+    def act(params: MBParams, mem: Any, obs: Array, rng: Array) -> tuple[Array, Any]:
+        a = rebal_act(params.model, params.norm, mem, obs, rng, rebal, mpc, reward_fn)
+        return a, mem
+
+    return MBController("rebal", init, act, update, stream)
+
+
+def controller_for(config: MBTrainConfig) -> MBController:
+    return make_mb_controller(config.method, config.grbal, config.rebal, config.mpc, config.env)
+
+
+# --------------------------------------------------------------------------- training state
+
+
+@struct.dataclass
+class MBState:
+    """The whole training state (checkpointed as one pytree)."""
+
+    env_state: fq_env.State
+    model: GrBALState | ReBALState
+    dataset: Transitions  # (capacity, T, ...) with episode numbers
+    memory: Any  # controller memory (N, ...)
+    rng: Array
+    episode_return: Array  # (N,) running env return of the current episodes
+    iteration: Array  # int32, completed iterations
+    env_steps: Array  # int32, summed over envs
+
+
+def episode_numbers(done: Array) -> Array:
+    """``(T, N)`` done flags -> episode number of each step within its column (resets before)."""
+    done = jnp.asarray(done, jnp.int32)
+    return jnp.cumsum(done, axis=0) - done
+
+
+def _core(config: MBTrainConfig) -> MBTrainConfig:
+    """The fields that change compiled programs (run bookkeeping blanked out)."""
+    return dataclasses.replace(
+        config, iterations=1, checkpoint_every=1, keep_checkpoints=1, run_root="", name="",
+        tensorboard=False,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class MBTrainer:
+    """Static pieces of a run and its jitted functions (cached per compiled configuration)."""
+
+    config: MBTrainConfig
+    env: fq_env.FaultQuadEnv
+    vec: fq_env.VecEnv
+    controller: MBController
+
+    @staticmethod
+    def build(config: MBTrainConfig) -> MBTrainer:
+        return _build_trainer(_core(config))
+
+    # -- init ------------------------------------------------------------------------------
+    def init_state(self, rng: Array) -> MBState:
+        cfg = self.config
+        k_env, k_model, k_run = jax.random.split(rng, 3)
+        norm = Normalizer.identity(OBS_DIM, ACT_DIM)  # replaced by the first data's statistics
+        if cfg.method == "grbal":
+            model = init_grbal_state(k_model, norm, cfg.grbal, OBS_DIM, ACT_DIM)
+        else:
+            model = init_rebal_state(k_model, norm, cfg.rebal, OBS_DIM, ACT_DIM)
+        T = cfg.steps_per_iteration
+        z = functools.partial(jnp.zeros, dtype=jnp.float32)
+        dataset = Transitions(
+            z((cfg.capacity, T, OBS_DIM)),
+            z((cfg.capacity, T, ACT_DIM)),
+            z((cfg.capacity, T, OBS_DIM)),
+            z((cfg.capacity, T)),
+            jnp.zeros((cfg.capacity, T), jnp.int32),
+        )
+        return MBState(
+            env_state=self.vec.reset(k_env),
+            model=model,
+            dataset=dataset,
+            memory=self.controller.init(cfg.num_envs),
+            rng=k_run,
+            episode_return=jnp.zeros(cfg.num_envs),
+            iteration=jnp.int32(0),
+            env_steps=jnp.int32(0),
+        )
+
+    def init(self, seed: int) -> MBState:
+        return self._init_jit(runs.seed_everything(seed))
+
+    @functools.cached_property
+    def _init_jit(self):
+        return jax.jit(self.init_state)
+
+    def abstract_state(self) -> MBState:
+        return jax.eval_shape(self.init_state, jax.random.key(0))
+
+    # -- collect ---------------------------------------------------------------------------
+    def collect_fn(self, st: MBState, random_actions: Array) -> tuple[MBState, dict]:
+        """``steps_per_iteration`` steps of every env; the trajectories go into the ring."""
+        cfg, ctl = self.config, self.controller
+        N, T = cfg.num_envs, cfg.steps_per_iteration
+        params = MBParams(st.model.params, st.model.norm)
+        rng, k_steps = jax.random.split(st.rng)
+        memory = ctl.init(N) if ctl.stream else st.memory
+        lo, hi = cfg.mpc.action_low, cfg.mpc.action_high
+        mpc_reward = env_reward_fn(cfg.env)
+
+        def step(carry, key):
+            env_state, mem, ep_ret = carry
+            k_act, k_rand = jax.random.split(key)
+            obs = env_state.obs
+            action = jax.lax.cond(
+                random_actions,
+                lambda: jax.random.uniform(k_rand, (N, ACT_DIM), minval=lo, maxval=hi),
+                lambda: ctl.act(params, mem, obs, k_act)[0],
+            )
+            nxt = self.vec.step(env_state, action)
+            next_obs = nxt.info["next_obs"]
+            valid = 1.0 - nxt.info["nan_reset"]
+            done = nxt.done
+            mem = ctl.update(params, mem, obs, action, next_obs, done, valid)
+            ep_ret = ep_ret + nxt.reward
+            ended = done > 0
+            out = {
+                "obs": obs,
+                "act": action,
+                "next_obs": next_obs,
+                "valid": valid,
+                "done": done,
+                "stats": {
+                    "episodes": jnp.sum(ended),
+                    "return_sum": jnp.sum(jnp.where(ended, ep_ret, 0.0)),
+                    "falls": jnp.sum(nxt.info["terminated"]),
+                    "nan_resets": jnp.sum(nxt.info["nan_reset"]),
+                    "reward": jnp.mean(nxt.reward),
+                    "mpc_reward": jnp.mean(valid * mpc_reward(obs, action, next_obs)),
+                    "forward_velocity": jnp.mean(next_obs[:, 0]),
+                },
+            }
+            return (nxt, mem, jnp.where(ended, 0.0, ep_ret)), out
+
+        (env_state, memory, ep_ret), out = jax.lax.scan(
+            step, (st.env_state, memory, st.episode_return), jax.random.split(k_steps, T)
+        )
+        rows = Transitions(
+            *(jnp.swapaxes(out[k], 0, 1) for k in ("obs", "act", "next_obs", "valid")),
+            jnp.swapaxes(episode_numbers(out["done"]), 0, 1),
+        )
+        slot = (st.iteration % cfg.dataset_iterations) * N
+        dataset = jax.tree.map(
+            lambda buf, new: jax.lax.dynamic_update_slice_in_dim(buf, new, slot, axis=0),
+            st.dataset,
+            rows,
+        )
+        s = out["stats"]
+        episodes = jnp.sum(s["episodes"])
+        metrics = {
+            "episode_return": jnp.where(
+                episodes > 0, jnp.sum(s["return_sum"]) / jnp.maximum(episodes, 1), jnp.nan
+            ),
+            "episodes": episodes,
+            "fall_rate": jnp.sum(s["falls"]) / jnp.maximum(episodes, 1),
+            "nan_resets": jnp.sum(s["nan_resets"]),
+            "step_reward": jnp.mean(s["reward"]),
+            "step_mpc_reward": jnp.mean(s["mpc_reward"]),
+            "forward_velocity": jnp.mean(s["forward_velocity"]),
+            "dataset_valid": jnp.sum(dataset.valid),
+        }
+        new = st.replace(
+            env_state=env_state,
+            dataset=dataset,
+            memory=memory,
+            rng=rng,
+            episode_return=ep_ret,
+            env_steps=st.env_steps + N * T,
+        )
+        return new, metrics
+
+    # -- fit -------------------------------------------------------------------------------
+    def fit_fn(self, st: MBState) -> tuple[MBState, dict]:
+        """Refit the model on the ring; the very first fit takes the data's normaliser."""
+        model = st.model
+        first = st.iteration == 0
+        fresh = compute_normalizer(st.dataset)
+        norm = jax.tree.map(lambda a, b: jnp.where(first, a, b), fresh, model.norm)
+        cfg = self.config.model_config
+        model, metrics = fit_iteration(model.replace(norm=norm), st.dataset, cfg)
+        metrics = {f"model/{k}": v for k, v in metrics.items()}
+        return st.replace(model=model, iteration=st.iteration + 1), metrics
+
+    @functools.cached_property
+    def collect(self):
+        return jax.jit(self.collect_fn)
+
+    @functools.cached_property
+    def fit(self):
+        return jax.jit(self.fit_fn)
+
+    @functools.cached_property
+    def act_jit(self):
+        return jax.jit(self.controller.act)
+
+    def time_planning(self, st: MBState, repeats: int = 3) -> float:
+        """Best wall time (ms) of one batched ``act`` (all envs) on the current state."""
+        params = MBParams(st.model.params, st.model.norm)
+        key = jax.random.key(0)  # not from the run's rng: timing does not change the run
+        jax.block_until_ready(self.act_jit(params, st.memory, st.env_state.obs, key))
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(self.act_jit(params, st.memory, st.env_state.obs, key))
+            best = min(best, time.perf_counter() - t0)
+        return 1e3 * best
+
+
+@functools.lru_cache(maxsize=8)
+def _build_trainer(core: MBTrainConfig) -> MBTrainer:
+    env = fq_env.FaultQuadEnv(core.env)
+    vec = fq_env.VecEnv(env, core.fault_set, core.num_envs)
+    return MBTrainer(core, env, vec, controller_for(core))
+
+
+# --------------------------------------------------------------------------- run loop
+
+
+def manifest_for(config: MBTrainConfig) -> dict[str, Any]:
+    """What evaluation must know to rebuild the controller and its env."""
+    action_cfg = config.env.action
+    return {
+        "method": config.method,
+        "kind": "model_based",
+        "action": {"mode": action_cfg.mode, "bound": [float(b) for b in action_cfg.bound()]},
+        "env": runs.config_to_dict(config.env),
+        "train_locks": config.train_locks,
+        "mpc": runs.config_to_dict(config.mpc),
+        config.method: runs.config_to_dict(config.model_config),
+        "controller": "faultquad.baselines.train_mb.load_mb_controller",
+    }
+
+
+def _host(metrics: dict[str, Array]) -> dict[str, float]:
+    return {k: float(np.asarray(v)) for k, v in metrics.items()}
+
+
+def _load_resume(resume: str, iterations: int | None) -> tuple[runs.RunDir, MBTrainConfig]:
+    path = Path(resume)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
+    run_dir = runs.RunDir(path.parent, path.name, resume=True)
+    config = run_dir.load_config(MBTrainConfig)
+    if iterations is not None and iterations != config.iterations:
+        config = dataclasses.replace(config, iterations=iterations)
+        runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
+    return run_dir, config
+
+
+def train(
+    config: MBTrainConfig | None,
+    resume: str | None = None,
+    quiet: bool = False,
+    iterations: int | None = None,
+) -> Path:
+    """Run a new training (``config``) or continue one (``resume`` = its run directory).
+
+    A resumed run takes its stored config; ``iterations`` may extend it.
+    """
+    if resume:
+        run_dir, config = _load_resume(resume, iterations)
+    else:
+        if config is None:
+            raise ValueError("train() needs a config for a new run")
+        name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_dir = runs.RunDir(config.run_root, name)
+        run_dir.write_config(config)
+    trainer = MBTrainer.build(config)
+    store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
+    start, state = 0, None
+    if resume:
+        restored = store.restore_latest(trainer.abstract_state())
+        if restored is not None:
+            start, state, _ = restored
+    if state is None:
+        state = trainer.init(config.seed)
+    logger = run_dir.metrics(
+        tensorboard=config.tensorboard, truncate_after=start if resume else None
+    )
+    run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+    progress = runs.ProgressTracker(config.iterations, start_step=start)
+    steps_per_it = config.num_envs * config.steps_per_iteration
+    t_start = time.time()
+    for it in range(start, config.iterations):
+        random_actions = it < config.random_iterations
+        t0 = time.perf_counter()
+        state, metrics = trainer.collect(state, jnp.asarray(random_actions))
+        jax.block_until_ready(state.env_steps)
+        t1 = time.perf_counter()
+        state, fit_metrics = trainer.fit(state)
+        jax.block_until_ready(state.iteration)
+        t2 = time.perf_counter()
+        host = _host(metrics)
+        host.update(_host(fit_metrics))
+        host.update(
+            iteration=it + 1,
+            env_steps=int(state.env_steps),
+            random_actions=float(random_actions),
+            env_steps_per_s=steps_per_it / (t1 - t0),
+            collect_ms_per_step=1e3 * (t1 - t0) / config.steps_per_iteration,
+            collect_s=t1 - t0,
+            fit_s=t2 - t1,
+            wall_s=time.time() - t_start,
+        )
+        if not random_actions:
+            host["plan_ms_per_step"] = trainer.time_planning(state)
+        logger.log(it + 1, host)
+        if not quiet:
+            loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
+            shown = {k: host[k] for k in ("episode_return", "fall_rate", loss_key) if k in host}
+            print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+            store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
+    logger.close()
+    return run_dir.path
+
+
+# --------------------------------------------------------------------------- evaluation hook
+
+
+def load_run(run_dir: str | Path) -> tuple[MBTrainConfig, MBTrainer, MBState, int]:
+    """Config, trainer and the newest verified checkpoint of a GrBAL/ReBAL run directory."""
+    path = Path(run_dir)
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
+    config = runs.RunDir(path.parent, path.name, resume=True).load_config(MBTrainConfig)
+    trainer = MBTrainer.build(config)
+    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    restored = store.restore_latest(trainer.abstract_state())
+    if restored is None:
+        raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
+    step, state, _ = restored
+    return config, trainer, state, step
+
+
+def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dict[str, Any]]:
+    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run (module docstring)."""
+    config, trainer, state, step = load_run(run_dir)
+    params = MBParams(state.model.params, state.model.norm)
+    manifest = manifest_for(config)
+    manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
+    return trainer.controller, params, manifest
+
+
+def mb_act(
+    controller: MBController, params: MBParams, mem: Any, obs: Array, rng: Array
+) -> tuple[Array, Any]:
+    """``controller.act``: adapt on the memory and plan, ``obs (N, S) -> (action (N, A), mem)``."""
+    return controller.act(params, mem, obs, rng)
+
+
+def mb_update(
+    controller: MBController,
+    params: MBParams,
+    mem: Any,
+    obs: Array,
+    action: Array,
+    next_obs: Array,
+    done: Array,
+    valid: Array | None = None,
+) -> Any:
+    """``controller.update``: record the real transitions, clear memory where ``done``."""
+    return controller.update(params, mem, obs, action, next_obs, done, valid)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="python -m faultquad.baselines.train_mb",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        allow_abbrev=False,
+    )
+    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    try:
+        config, ns = runs.parse_args_and_config(MBTrainConfig, argv, parser=parser)
+    except (ValueError, faults.FaultSpecError) as e:
+        parser.error(str(e))
+    if ns.resume:
+        allowed = ("--resume", "--quiet", "--iterations")
+        extra = [a for a in argv if a.startswith("--") and a.split("=")[0] not in allowed]
+        if extra:
+            parser.error(
+                "--resume continues the stored config; only --iterations may be given (got "
+                f"{' '.join(extra)})"
+            )
+    given = any(a.split("=")[0] == "--iterations" for a in argv)
+    iterations = config.iterations if ns.resume and given else None
+    try:
+        path = train(
+            None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
+        )
+    except (ValueError, FileNotFoundError, FileExistsError, runs.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"run directory: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

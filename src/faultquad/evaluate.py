@@ -1,0 +1,900 @@
+"""``python -m faultquad.evaluate``: batched Table III sweeps of trained policies (method.md §5-6).
+
+    python -m faultquad.evaluate SOURCE [SOURCE ...] --locks test --seeds 3 --episodes 64 --out DIR
+
+Each SOURCE is a training run directory (``config.json`` + checkpoints, :mod:`faultquad.train`),
+a policy export directory (``manifest.json`` + ``params.npz``, :mod:`faultquad.export`) or the
+literal ``reference`` (the zero-residual trot generator pi_G, ``residual`` action mode). Every
+source is one method, one row per criterion in the table (name: the run's ``config.method``, the
+export's ``manifest["method"]``, ``reference``, or ``--names``).
+
+The whole sweep of a source — every lock x seed x episode — is ONE jitted program: a ``vmap``
+over (lock, seed, episode) of a ``lax.scan`` over control steps that calls
+``FaultQuadEnv.step`` directly (no ``VecEnv``, so no auto-reset). An episode is frozen at its
+first ``done``: the state stops changing and the record is padded with the last state. A step
+whose physics exploded (``info["nan_reset"]``) counts as a fall and freezes the episode at the
+state *before* the explosion (``step`` would otherwise hand back a fresh reset). Trajectories
+include the reset pose as their first point (``T + 1`` points for ``T`` control steps).
+
+Seeds: for a run trained with ``num_seeds > 1`` the seed axis is the trained seeds (the first
+``min(--seeds, num_seeds)``); otherwise (single-seed runs, exports, ``reference``) the seeds
+are ``--seeds`` independent evaluation rng streams of the one policy. Episode ``e`` of seed
+slot ``s`` uses the key ``fold_in(fold_in(PRNGKey(--seed), s), e)`` for every lock and every
+source (common random numbers), so a run directory and its export give identical numbers.
+
+Adaptation (context methods, latent size > 0; paper §II-C, method.md §5):
+
+* ``--protocol explore`` (default): an exploration rollout of ``--explore-steps`` control steps
+  (default 50 = 1 s) from its own reset under the same lock, with z = the prior mean (or a draw
+  from the prior, ``--explore-z sample``) and the deterministic (or stochastic,
+  ``--explore-policy stochastic``) policy; then z = the posterior mean ``infer_posterior`` of all
+  valid exploration transitions (those up to the first done; exploded steps left out), each
+  ``transition_to_context(norm(s), a, r, norm(s'))`` (``s'`` only where the agent was trained
+  with ``use_next_obs_in_context``; ``norm`` as ``train.normalize_obs`` / the export's
+  ``observation_normalization``); then the scored episode from a fresh reset with that z and the
+  deterministic policy. Exploration starts at episode time 0, so a lock with a later onset is not
+  yet in force during it — use ``online`` for those.
+* ``--protocol online``: a single scored episode; before every step z is the posterior mean of
+  the episode's own transitions so far, kept in a ring buffer of the newest ``--online-context``
+  transitions (default: the agent's training ``context_size``) with a validity mask (all masked
+  = the prior, the first step). Each transition is encoded once when it enters the buffer; the
+  posterior is the product of the buffered Gaussians (eq. 11, ``product_of_gaussians``), the
+  same numbers ``infer_posterior`` gives on the buffer.
+
+Non-context methods (latent size 0) and ``reference`` run only the scored episode.
+
+Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol), ``results.csv``,
+``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
+protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
+``method/lock/criterion``, arrays (seeds, episodes)), ``fig2_trajectories.png``; with
+``--reward-curves`` ``fig3_rewards.png`` (run directories' ``metrics.jsonl``), with
+``--snapshots`` ``fig4_snapshots.png`` (one rendered episode per method, needs a headless GL
+backend).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from faultquad import env as fq_env
+from faultquad import faults, metrics, runs
+from faultquad.agents.pearl import networks as nets
+from faultquad.replay import transition_to_context
+
+REFERENCE = "reference"
+PROTOCOLS: tuple[str, ...] = ("explore", "online")
+
+
+class EvaluationError(ValueError):
+    """A source or option that cannot be evaluated; the message says why."""
+
+
+# --------------------------------------------------------------------------- protocol
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """How a context method adapts before / while it is scored (module docstring)."""
+
+    kind: str = "explore"
+    explore_steps: int = 50
+    explore_z: str = "mean"  # "mean" (prior mean) or "sample" (z ~ N(0, I))
+    explore_policy: str = "deterministic"  # or "stochastic"
+    online_context: int = 0  # ring-buffer size; 0 = the agent's training context_size
+
+    def __post_init__(self) -> None:
+        if self.kind not in PROTOCOLS:
+            raise EvaluationError(f"protocol must be one of {PROTOCOLS}, got {self.kind!r}")
+        if self.explore_steps < 1:
+            raise EvaluationError(f"explore_steps must be >= 1, got {self.explore_steps}")
+        if self.explore_z not in ("mean", "sample"):
+            raise EvaluationError(f"explore_z must be 'mean' or 'sample', got {self.explore_z!r}")
+        if self.explore_policy not in ("deterministic", "stochastic"):
+            raise EvaluationError(
+                f"explore_policy must be 'deterministic' or 'stochastic', got "
+                f"{self.explore_policy!r}"
+            )
+        if self.online_context < 0:
+            raise EvaluationError(f"online_context must be >= 0, got {self.online_context}")
+
+
+# --------------------------------------------------------------------------- sources
+
+
+@dataclass
+class PolicySource:
+    """One method to evaluate: its env settings and policy parameters (leading seed axis)."""
+
+    name: str
+    kind: str  # "run", "export" or "reference"
+    path: str | None
+    env_config: fq_env.EnvConfig
+    networks: nets.PearlNetworks | None = None
+    actor: Any = None  # params with a leading axis of trained seeds
+    encoder: Any = None  # idem, or None for latent size 0
+    num_trained_seeds: int = 1
+    obs_offset: np.ndarray | None = None
+    obs_scale: np.ndarray | None = None
+    context_size: int = 100
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def latent_size(self) -> int:
+        return 0 if self.networks is None else self.networks.latent_size
+
+
+def reference_source(env_config: fq_env.EnvConfig | None = None) -> PolicySource:
+    """The zero-residual generator policy pi_G (residual action mode)."""
+    cfg = env_config or fq_env.EnvConfig()
+    cfg = dataclasses.replace(cfg, action=dataclasses.replace(cfg.action, mode="residual"))
+    return PolicySource(name=REFERENCE, kind="reference", path=None, env_config=cfg)
+
+
+def load_run_source(run_dir: str | Path) -> PolicySource:
+    """A training run directory (newest checkpoint, all trained seeds)."""
+    from faultquad import train
+
+    config, trainer, state, step = train.load_run(run_dir)
+    params = state.agent.params
+    latent = trainer.networks.latent_size
+    return PolicySource(
+        name=config.method,
+        kind="run",
+        path=str(run_dir),
+        env_config=config.env,
+        networks=trainer.networks,
+        actor=params.actor,
+        encoder=params.encoder if latent > 0 else None,
+        num_trained_seeds=config.num_seeds,
+        obs_offset=np.asarray(train.OBS_OFFSET, np.float32),
+        obs_scale=np.asarray(train.OBS_SCALE, np.float32),
+        context_size=config.agent.context_size,
+        info={"checkpoint_iteration": int(step), "num_seeds_trained": config.num_seeds},
+    )
+
+
+def _unflatten(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for key, value in arrays.items():
+        parts = key.split("/")
+        if parts[0] != prefix:
+            continue
+        node = tree
+        for p in parts[1:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = jnp.asarray(value)
+    return tree
+
+
+def load_export_source(export_dir: str | Path) -> PolicySource:
+    """A policy export: the exported arrays run through the same JAX networks as a run."""
+    from faultquad import inference
+
+    d = inference.resolve_export_dir(export_dir)
+    manifest = json.loads((d / inference.MANIFEST_NAME).read_text(encoding="utf-8"))
+    if manifest.get("format") != inference.FORMAT_NAME:
+        raise EvaluationError(f"{d}: manifest format {manifest.get('format')!r} is not a policy")
+    with np.load(d / inference.PARAMS_NAME, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    spec = manifest["networks"]
+    latent = int(manifest["latent_size"])
+    obs_size = int(manifest["observation"]["size"])
+    action_size = int(manifest["action"]["size"])
+    actor_spec, enc_spec = spec["actor"], spec.get("encoder") or {}
+    actor_hidden = [int(ly["out"]) for ly in actor_spec["layers"][:-1]]
+    enc_hidden = [int(ly["out"]) for ly in enc_spec.get("layers", [])[:-1]] or [1]
+    context_dim = int(enc_spec.get("context_dim", 0))
+    use_next = latent == 0 or context_dim == 2 * obs_size + action_size + 1
+    networks = nets.make_networks(
+        obs_size,
+        action_size,
+        latent_size=latent,
+        encoder_hidden=enc_hidden,
+        actor_hidden=actor_hidden,
+        use_next_obs_in_context=use_next,
+        min_var=float(enc_spec.get("min_var", 1e-6)),
+        log_std_min=float(actor_spec.get("log_std_min", -20.0)),
+        log_std_max=float(actor_spec.get("log_std_max", 2.0)),
+    )
+    if latent > 0 and networks.context_dim != context_dim:
+        raise EvaluationError(
+            f"{d}: encoder context_dim {context_dim} fits neither (s, a, r) nor (s, a, r, s')"
+        )
+    add_seed = lambda tree: jax.tree.map(lambda x: x[None], tree)  # noqa: E731
+    actor = add_seed(_unflatten(arrays, "actor"))
+    encoder = add_seed(_unflatten(arrays, "encoder")) if latent > 0 else None
+    if "env" in manifest:
+        env_config = runs.config_from_dict(fq_env.EnvConfig, manifest["env"], source=str(d))
+    else:
+        env_config = fq_env.EnvConfig()
+    mode = manifest["action"]["mode"]
+    if env_config.action.mode != mode:
+        env_config = dataclasses.replace(
+            env_config, action=dataclasses.replace(env_config.action, mode=mode)
+        )
+    norm = manifest.get("observation_normalization")
+    if norm is None:
+        offset, scale = np.zeros(obs_size, np.float32), np.ones(obs_size, np.float32)
+    else:
+        offset = np.asarray(norm["offset"], np.float32)
+        scale = np.asarray(norm["scale"], np.float32)
+    return PolicySource(
+        name=str(manifest.get("method") or d.name),
+        kind="export",
+        path=str(d),
+        env_config=env_config,
+        networks=networks,
+        actor=actor,
+        encoder=encoder,
+        num_trained_seeds=1,
+        obs_offset=offset,
+        obs_scale=scale,
+        context_size=int(enc_spec.get("context_size", 100)),
+        info={
+            k: manifest[k]
+            for k in ("checkpoint_iteration", "seed_index", "run_dir")
+            if k in manifest
+        },
+    )
+
+
+def load_source(spec: str) -> PolicySource:
+    """``reference``, a run directory or an export directory; EvaluationError otherwise."""
+    if spec == REFERENCE:
+        return reference_source()
+    path = Path(spec)
+    if not path.exists():
+        raise EvaluationError(f"source {spec!r} is neither 'reference' nor an existing directory")
+    if (path / "config.json").is_file():
+        try:
+            return load_run_source(path)
+        except FileNotFoundError as e:
+            raise EvaluationError(f"run directory {path}: {e}") from e
+    if (path / "manifest.json").is_file() and (path / "params.npz").is_file():
+        return load_export_source(path)
+    raise EvaluationError(
+        f"source {spec!r} is neither a run directory (config.json) nor a policy export "
+        "(manifest.json + params.npz)"
+    )
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+def _freeze(keep: jax.Array, old: Any, new: Any) -> Any:
+    return jax.tree.map(lambda a, b: jnp.where(keep, a, b), old, new)
+
+
+def run_episode(
+    env: Any,
+    state0: fq_env.State,
+    n_steps: int,
+    act: Any,
+    observe: Any,
+    carry: Any,
+    key: jax.Array,
+    record_qpos: bool = False,
+) -> tuple[dict[str, Any], Any]:
+    """One episode of ``n_steps`` control steps from ``state0``, frozen at its first done.
+
+    ``act(carry, state, key) -> action``; after each step ``observe(carry, state, action,
+    stepped, valid) -> (carry, out)`` sees the transition (``valid``: the episode was not done
+    before this step and the step did not explode). A done episode keeps its last state; an
+    exploded step (``info["nan_reset"]``) ends the episode as a fall and keeps the state before
+    it. Returns (record, last carry), record = ``{"xy" (T+1, 2), "yaw" (T+1,), "fallen" (T+1,)
+    (1 at the step the episode fell or exploded), "nan_reset" (T+1,), "valid" (T,), "out" (T,
+    ...) [, "qpos" (T+1, nq)]}``, the first point being ``state0``.
+    """
+
+    def body(c, k):
+        state, done, pcarry = c
+        action = act(pcarry, state, k)
+        stepped = env.step(state, action)
+        nan = stepped.info["nan_reset"] > 0
+        valid = ~done & ~nan
+        new_state = _freeze(done | nan, state, stepped)
+        fallen = jnp.where(
+            done, 0.0, jnp.maximum(stepped.info["terminated"], stepped.info["nan_reset"])
+        )
+        pcarry, out = observe(pcarry, state, action, stepped, valid)
+        rec = {
+            "xy": new_state.info["base_pos"][:2],
+            "yaw": new_state.info["yaw"],
+            "fallen": fallen,
+            "nan_reset": jnp.where(done, 0.0, stepped.info["nan_reset"]),
+            "valid": valid,
+            "out": out,
+        }
+        if record_qpos:
+            rec["qpos"] = new_state.data.qpos
+        return (new_state, done | (stepped.done > 0), pcarry), rec
+
+    keys = jax.random.split(key, n_steps)
+    (_, _, carry), rec = jax.lax.scan(body, (state0, jnp.bool_(False), carry), keys)
+    first = {
+        "xy": state0.info["base_pos"][:2],
+        "yaw": state0.info["yaw"],
+        "fallen": jnp.zeros((), rec["fallen"].dtype),
+        "nan_reset": jnp.zeros((), rec["nan_reset"].dtype),
+    }
+    if record_qpos:
+        first["qpos"] = state0.data.qpos
+    out = {k: jnp.concatenate([v[None], rec[k]]) for k, v in first.items()}
+    out["valid"] = rec["valid"]
+    out["out"] = rec["out"]
+    return out, carry
+
+
+def _no_observe(carry, state, action, stepped, valid):
+    return carry, None
+
+
+def zero_action_policy(env: Any):
+    """``act`` of the reference policy pi_G: zero residual."""
+    return lambda carry, state, key: jnp.zeros(env.action_size, jnp.float32)
+
+
+def _spec_key(source: PolicySource) -> tuple[Any, ...]:
+    """What the compiled sweep of a source depends on besides the arrays passed to it."""
+    n = source.networks
+    if n is None:
+        return ("reference",)
+    enc = n.encoder
+    return (
+        n.obs_size, n.action_size, n.latent_size, n.use_next_obs_in_context,
+        tuple(n.actor.hidden_sizes), n.actor.log_std_min, n.actor.log_std_max,
+        None if enc is None else (tuple(enc.hidden_sizes), enc.min_var),
+    )  # fmt: skip
+
+
+_SWEEP_CACHE: dict[tuple[Any, ...], Any] = {}
+
+
+def make_episode_fn(
+    networks: nets.PearlNetworks | None,
+    env: Any,
+    protocol: Protocol,
+    online_context: int,
+    record_qpos: bool = False,
+):
+    """``(actor, encoder, offset, scale, fault, key) -> record`` of one scored episode,
+    including the adaptation the protocol prescribes for a context method."""
+    n_steps = env.episode_steps
+    latent = 0 if networks is None else networks.latent_size
+
+    def episode(actor, encoder, offset, scale, fault, key):
+        k_explore_reset, k_explore_z, k_explore, k_reset, k_scored = jax.random.split(key, 5)
+
+        def norm(o):
+            return (o - offset) * scale
+
+        def policy_action(z, state, k, stochastic=False):
+            obs = norm(state.obs)
+            if stochastic:
+                return nets.policy_sample(networks, actor, obs, z, k)[0]
+            return nets.policy_deterministic(networks, actor, obs, z)
+
+        def context_row(state, action, stepped):
+            nxt = norm(stepped.info["next_obs"]) if networks.use_next_obs_in_context else None
+            return transition_to_context(norm(state.obs), action, stepped.reward, nxt)
+
+        extra: dict[str, Any] = {}
+        if networks is None:
+            act, observe, carry = zero_action_policy(env), _no_observe, None
+        elif latent == 0:
+            act = lambda c, s, k: policy_action(None, s, k)  # noqa: E731
+            observe, carry = _no_observe, None
+        elif protocol.kind == "explore":
+            if protocol.explore_z == "sample":
+                z0 = jax.random.normal(k_explore_z, (latent,))
+            else:
+                z0 = jnp.zeros((latent,))
+            stochastic = protocol.explore_policy == "stochastic"
+
+            def explore_observe(c, state, action, stepped, valid):
+                return c, context_row(state, action, stepped)
+
+            s0 = env.reset(k_explore_reset, fault)
+            explore, _ = run_episode(
+                env, s0, protocol.explore_steps,
+                lambda c, s, k: policy_action(z0, s, k, stochastic), explore_observe, None,
+                k_explore,
+            )  # fmt: skip
+            z, _ = nets.infer_posterior(networks, encoder, explore["out"], explore["valid"])
+            extra = {
+                "z": z,
+                "explore_transitions": jnp.sum(explore["valid"]),
+                "explore_fell": jnp.max(explore["fallen"]),
+            }
+            act = lambda c, s, k: policy_action(z, s, k)  # noqa: E731
+            observe, carry = _no_observe, None
+        else:  # online: posterior of this episode's newest transitions before every step
+            k_buf = online_context
+            carry = (
+                jnp.zeros((k_buf, latent)),
+                jnp.ones((k_buf, latent)),
+                jnp.zeros((k_buf,), bool),
+                jnp.int32(0),
+            )
+
+            def online_act(c, state, k):
+                mu_buf, var_buf, mask, _ = c
+                z, _ = nets.product_of_gaussians(mu_buf, var_buf, mask)
+                return policy_action(z, state, k)
+
+            def online_observe(c, state, action, stepped, valid):
+                mu_buf, var_buf, mask, ptr = c
+                mu_n, var_n = networks.encoder.apply(
+                    encoder, context_row(state, action, stepped)[None]
+                )
+                mu_buf = jnp.where(valid, mu_buf.at[ptr].set(mu_n[0]), mu_buf)
+                var_buf = jnp.where(valid, var_buf.at[ptr].set(var_n[0]), var_buf)
+                mask = jnp.where(valid, mask.at[ptr].set(True), mask)
+                ptr = jnp.where(valid, (ptr + 1) % k_buf, ptr)
+                return (mu_buf, var_buf, mask, ptr), None
+
+            act, observe = online_act, online_observe
+        s0 = env.reset(k_reset, fault)
+        rec, last = run_episode(env, s0, n_steps, act, observe, carry, k_scored, record_qpos)
+        rec.pop("out")
+        rec.pop("valid")
+        if networks is not None and latent > 0 and protocol.kind == "online":
+            extra = {"z": nets.product_of_gaussians(last[0], last[1], last[2])[0]}
+        rec.update(extra)
+        return rec
+
+    return episode
+
+
+def sweep_fn(
+    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+):
+    """The jitted sweep ``(actor, encoder, offset, scale, faults (L, 12), keys (S, E))`` ->
+    records ``(L, S, E, ...)``: a vmap over (lock, seed, episode) of :func:`make_episode_fn`.
+    Cached on what it depends on, so a run and its export share one compiled program."""
+    context = source.latent_size > 0
+    online_k = (protocol.online_context or source.context_size) if context else 0
+    key = (_spec_key(source), env_config, protocol if context else None, online_k, record_qpos)
+    if key not in _SWEEP_CACHE:
+        env = fq_env.FaultQuadEnv(env_config)
+        ep = make_episode_fn(source.networks, env, protocol, online_k, record_qpos)
+        over_e = jax.vmap(ep, in_axes=(None, None, None, None, None, 0))
+        over_s = jax.vmap(over_e, in_axes=(0, 0, None, None, None, 0))
+        over_l = jax.vmap(over_s, in_axes=(None, None, None, None, 0, None))
+        _SWEEP_CACHE[key] = (env, jax.jit(over_l))
+    return _SWEEP_CACHE[key]
+
+
+def episode_keys(seed: int, num_seeds: int, episodes: int) -> jax.Array:
+    """``(S, E)`` keys: ``fold_in(fold_in(PRNGKey(seed), s), e)`` (shared by locks, sources)."""
+    base = jax.random.PRNGKey(seed)
+    return jnp.stack(
+        [
+            jnp.stack([jax.random.fold_in(jax.random.fold_in(base, s), e) for e in range(episodes)])
+            for s in range(num_seeds)
+        ]
+    )
+
+
+@dataclass
+class SweepResult:
+    """Everything one source's sweep produced (numpy arrays, axes (lock, seed, episode, ...))."""
+
+    source: PolicySource
+    locks: tuple[str, ...]
+    records: dict[str, np.ndarray]
+    per_episode: dict[str, dict[str, np.ndarray]]  # {lock: {criterion: (S, E)}}
+    num_seeds: int
+    episodes: int
+    n_steps: int
+    duration: float
+    v_d: float
+    wall_s: float
+    seed_axis: str
+
+
+def evaluate_source(
+    source: PolicySource,
+    fault_set: faults.FaultSet,
+    seeds: int = 3,
+    episodes: int = 64,
+    protocol: Protocol | None = None,
+    episode_length: float | None = None,
+    seed: int = 0,
+    record_qpos: bool = False,
+) -> SweepResult:
+    """Run one source's whole sweep (one jitted call) and compute the Table III criteria."""
+    if seeds < 1 or episodes < 1:
+        raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
+    protocol = protocol or Protocol()
+    env_config = source.env_config
+    if episode_length is not None:
+        env_config = dataclasses.replace(env_config, episode_length_s=float(episode_length))
+    t0 = time.time()
+    env, fn = sweep_fn(source, env_config, protocol, record_qpos)
+    if source.num_trained_seeds > 1:
+        n_seeds = min(seeds, source.num_trained_seeds)
+        seed_axis = f"trained seeds 0..{n_seeds - 1}"
+        take = lambda x: jnp.asarray(x)[:n_seeds]  # noqa: E731
+    else:
+        n_seeds = seeds
+        seed_axis = "evaluation rng seeds (one policy)"
+        take = lambda x: jnp.broadcast_to(jnp.asarray(x)[:1], (n_seeds,) + x.shape[1:])  # noqa: E731
+    if source.networks is None:
+        actor = jnp.zeros((n_seeds,))
+        encoder = jnp.zeros((n_seeds,))
+        offset = scale = jnp.zeros(())
+    else:
+        actor = jax.tree.map(take, source.actor)
+        encoder = (
+            jax.tree.map(take, source.encoder) if source.encoder is not None
+            else jnp.zeros((n_seeds,))
+        )  # fmt: skip
+        offset, scale = jnp.asarray(source.obs_offset), jnp.asarray(source.obs_scale)
+    keys = episode_keys(seed, n_seeds, episodes)
+    out = fn(actor, encoder, offset, scale, fault_set.faults, keys)
+    records = {k: np.asarray(v) for k, v in jax.block_until_ready(out).items()}
+    n_steps = env.episode_steps
+    duration = n_steps * env_config.ctrl_dt
+    v_d = env_config.target_velocity
+    per_ep = metrics.episode_metrics(
+        records["xy"], records["yaw"], records["fallen"], v_d=v_d, duration=duration
+    )
+    per_episode = {
+        lock: {crit: np.asarray(v[i]) for crit, v in per_ep.items()}
+        for i, lock in enumerate(fault_set.names)
+    }
+    return SweepResult(
+        source=source, locks=tuple(fault_set.names), records=records, per_episode=per_episode,
+        num_seeds=n_seeds, episodes=episodes, n_steps=n_steps, duration=duration, v_d=v_d,
+        wall_s=time.time() - t0, seed_axis=seed_axis,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- reporting
+
+
+def protocol_meta(protocol: Protocol, source: PolicySource) -> dict[str, Any]:
+    """What adaptation a source got, for results.json."""
+    if source.latent_size == 0:
+        return {"kind": "none", "why": "no context encoder" if source.networks else "reference"}
+    if protocol.kind == "explore":
+        return {
+            "kind": "explore",
+            "explore_steps": protocol.explore_steps,
+            "explore_z": "prior mean" if protocol.explore_z == "mean" else "prior sample",
+            "explore_policy": protocol.explore_policy,
+            "scored_z": "posterior mean of the exploration transitions",
+            "scored_policy": "deterministic",
+        }
+    return {
+        "kind": "online",
+        "context_buffer": protocol.online_context or source.context_size,
+        "scored_z": "posterior mean of the episode's newest transitions, updated every step",
+        "scored_policy": "deterministic",
+    }
+
+
+def protocol_text(protocol: Protocol, ctrl_dt: float) -> str:
+    if protocol.kind == "explore":
+        return (
+            f"context methods: exploration rollout of {protocol.explore_steps} steps "
+            f"({protocol.explore_steps * ctrl_dt:g} s, z = prior "
+            f"{'mean' if protocol.explore_z == 'mean' else 'sample'}, {protocol.explore_policy} "
+            "policy), then the scored episode from a fresh reset with the posterior-mean z "
+            "(deterministic policy)"
+        )
+    return (
+        f"context methods: online adaptation, z = posterior mean of the episode's newest "
+        f"{protocol.online_context or 'context_size'} transitions, updated every step "
+        "(deterministic policy)"
+    )
+
+
+def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per-seed (env steps, episode return) curves from a run's ``metrics.jsonl``."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        raise EvaluationError(f"{path} not found (no training metrics)")
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    seed_keys = sorted(
+        {k for r in recs for k in r if k.startswith("episode_return/seed")},
+        key=lambda k: int(k.rsplit("seed", 1)[1]),
+    )
+    keys = seed_keys or ["episode_return"]
+    steps = np.array([float(r.get("env_steps", r["step"])) for r in recs])
+    out = []
+    for k in keys:
+        y = np.array([float(r[k]) if r.get(k) is not None else math.nan for r in recs])
+        out.append((steps, y))
+    return out
+
+
+def _unique_names(sources: list[PolicySource], names: list[str] | None) -> list[str]:
+    if names is not None:
+        if len(names) != len(sources):
+            raise EvaluationError(f"--names gives {len(names)} names for {len(sources)} sources")
+        result = names
+    else:
+        result = [s.name for s in sources]
+    dup = sorted({n for n in result if result.count(n) > 1})
+    if dup:
+        raise EvaluationError(
+            f"method name(s) {', '.join(dup)} appear more than once; give --names"
+        )
+    bad = [n for n in result if not n or n.startswith("_")]
+    if bad:
+        raise EvaluationError(f"method names must be non-empty and not start with '_': {bad}")
+    return result
+
+
+def render_snapshot_strip(
+    results: dict[str, SweepResult], lock: str, path: Path, frames: int = 6
+) -> Path:
+    """fig4: one rendered strip per method (episode 0 of seed 0 under ``lock``), stacked."""
+    import matplotlib.pyplot as plt
+
+    from faultquad import figures, robot
+
+    model = robot.load_model("scene.xml")
+    strips = []
+    for i, (name, res) in enumerate(results.items()):
+        li = res.locks.index(lock)
+        qpos = res.records["qpos"][li, 0, 0]
+        one = path.with_name(f"{path.stem}_{i}.png")
+        figures.render_snapshots(model, qpos, one, n=frames)
+        strips.append((name, plt.imread(one)))
+        one.unlink()
+    fig, axes = plt.subplots(len(strips), 1, figsize=(12, 2.2 * len(strips)), squeeze=False)
+    for ax, (name, img) in zip(axes[:, 0], strips, strict=True):
+        ax.imshow(img)
+        ax.set_axis_off()
+        ax.set_title(f"{name} — {lock}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def write_outputs(
+    results: dict[str, SweepResult],
+    out_dir: Path,
+    protocol: Protocol,
+    meta: dict[str, Any],
+) -> dict[str, Path]:
+    """table.md, results.csv, results.json (+ _meta), episodes.npz, fig2_trajectories.png."""
+    from faultquad import figures
+
+    first = next(iter(results.values()))
+    locks = list(first.locks)
+    table = {name: metrics.summarize(res.per_episode) for name, res in results.items()}
+    paths = metrics.write_results(table, out_dir, locks=locks)
+    ctrl_dt = first.duration / first.n_steps
+    header = (
+        f"# Table III — {first.duration:g} s episodes ({first.n_steps} control steps), "
+        f"v_d = {first.v_d} m/s (ideal {first.v_d * first.duration:g} m)\n\n"
+        f"mean ± std over seeds (episodes averaged per seed, population std); "
+        + "; ".join(
+            f"{n}: {r.num_seeds} × {r.episodes} episodes ({r.seed_axis})"
+            for n, r in results.items()
+        )
+        + f".\nAdaptation: {protocol_text(protocol, ctrl_dt)}; non-context methods and "
+        "reference: none.\n\n"
+    )
+    paths["table"].write_text(
+        header + metrics.table3_markdown(table, locks=locks), encoding="utf-8"
+    )
+    tree = json.loads(paths["json"].read_text(encoding="utf-8"))
+    tree["_meta"] = meta
+    paths["json"].write_text(json.dumps(tree, indent=2) + "\n", encoding="utf-8")
+    arrays = {
+        f"{name}/{lock}/{crit}": v
+        for name, res in results.items()
+        for lock, crits in res.per_episode.items()
+        for crit, v in crits.items()
+    }
+    paths["episodes"] = out_dir / "episodes.npz"
+    np.savez(paths["episodes"], **arrays)
+    trajs = {
+        name: {
+            lock: res.records["xy"][i].reshape((-1,) + res.records["xy"].shape[-2:])
+            for i, lock in enumerate(res.locks)
+        }
+        for name, res in results.items()
+    }
+    paths["fig2"] = figures.plot_trajectories(
+        trajs, out_dir / "fig2_trajectories.png", locks=locks, v_d=first.v_d,
+        duration=first.duration,
+    )  # fmt: skip
+    return paths
+
+
+def evaluate(
+    sources: Sequence[str | PolicySource],
+    locks: str = "test",
+    seeds: int = 3,
+    episodes: int = 64,
+    out: str | Path | None = None,
+    names: list[str] | None = None,
+    protocol: Protocol | None = None,
+    episode_length: float | None = None,
+    seed: int = 0,
+    reward_curves_fig: bool = False,
+    snapshots: bool = False,
+    snapshot_lock: str | None = None,
+    quiet: bool = True,
+) -> dict[str, SweepResult]:
+    """Evaluate every source on every lock; write the outputs into ``out`` (if given)."""
+    protocol = protocol or Protocol()
+    fault_set = faults.parse_fault_set(locks)
+    if snapshot_lock is not None and snapshot_lock not in fault_set.names:
+        raise EvaluationError(f"--snapshot-lock {snapshot_lock!r} is not among {fault_set.names}")
+    if snapshots:
+        from faultquad import figures
+
+        try:
+            figures.gl_backend()
+        except RuntimeError as e:
+            raise EvaluationError(f"--snapshots needs off-screen rendering: {e}") from e
+    loaded = [s if isinstance(s, PolicySource) else load_source(s) for s in sources]
+    if not loaded:
+        raise EvaluationError("no source to evaluate")
+    method_names = _unique_names(loaded, names)
+    results: dict[str, SweepResult] = {}
+    for name, src in zip(method_names, loaded, strict=True):
+        res = evaluate_source(
+            src, fault_set, seeds, episodes, protocol, episode_length, seed, snapshots
+        )
+        results[name] = res
+        if not quiet:
+            print(
+                f"{name}: {len(res.locks)} locks × {res.num_seeds} seeds × {res.episodes} "
+                f"episodes in {res.wall_s:.1f} s (incl. compile)",
+                flush=True,
+            )
+    durations = {round(r.duration, 9) for r in results.values()}
+    if len(durations) > 1:
+        raise EvaluationError(
+            f"sources have different episode lengths {sorted(durations)} s; pass --episode-length"
+        )
+    if out is None:
+        return results
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    first = next(iter(results.values()))
+    meta = {
+        "locks": list(fault_set.names),
+        "lock_spec": locks,
+        "episode_length_s": first.duration,
+        "control_steps": first.n_steps,
+        "ctrl_dt": first.duration / first.n_steps,
+        "v_d": first.v_d,
+        "episodes_per_seed": episodes,
+        "eval_seed": seed,
+        "protocol": dataclasses.asdict(protocol),
+        "aggregation": "episodes averaged per seed; mean and population std over seeds",
+        "methods": {
+            name: {
+                "source": r.source.kind,
+                "path": r.source.path,
+                "seeds": r.num_seeds,
+                "seed_axis": r.seed_axis,
+                "adaptation": protocol_meta(protocol, r.source),
+                "nan_resets": int(r.records["nan_reset"].sum()),
+                "wall_s": round(r.wall_s, 3),
+                **r.source.info,
+            }
+            for name, r in results.items()
+        },
+    }
+    write_outputs(results, out_dir, protocol, meta)
+    if reward_curves_fig:
+        from faultquad import figures
+
+        curves = {
+            name: reward_curves(r.source.path)
+            for name, r in results.items()
+            if r.source.kind == "run"
+        }
+        if not curves:
+            raise EvaluationError("--reward-curves needs at least one run directory source")
+        figures.plot_reward_curves(curves, out_dir / "fig3_rewards.png")
+    if snapshots:
+        render_snapshot_strip(
+            results, snapshot_lock or first.locks[0], out_dir / "fig4_snapshots.png"
+        )
+    return results
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m faultquad.evaluate",
+        description=__doc__.split("\n\n")[0],
+        epilog="See the module docstring (python -c 'import faultquad.evaluate as e; "
+        "help(e)') for the protocol details.",
+        allow_abbrev=False,
+    )
+    p.add_argument(
+        "sources",
+        nargs="+",
+        metavar="SOURCE",
+        help="run directory, export directory or 'reference'",
+    )
+    p.add_argument("--locks", default="test", help="fault spec list (faults.py syntax)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per method (see docstring)")
+    p.add_argument("--episodes", type=int, default=64, help="episodes per lock and seed")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--names", default=None, help="comma-separated method names, one per SOURCE")
+    p.add_argument("--protocol", choices=PROTOCOLS, default="explore", help="adaptation protocol")
+    p.add_argument("--explore-steps", type=int, default=50, help="exploration control steps")
+    p.add_argument("--explore-z", choices=("mean", "sample"), default="mean")
+    p.add_argument(
+        "--explore-policy", choices=("deterministic", "stochastic"), default="deterministic"
+    )
+    p.add_argument(
+        "--online-context", type=int, default=0, help="online buffer size (0: training's)"
+    )
+    p.add_argument("--episode-length", type=float, default=None, help="scored episode length (s)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation rng seed")
+    p.add_argument("--reward-curves", action="store_true", help="write fig3_rewards.png")
+    p.add_argument("--snapshots", action="store_true", help="write fig4_snapshots.png")
+    p.add_argument("--snapshot-lock", default=None, help="lock of the snapshots (default first)")
+    p.add_argument("--quiet", action="store_true")
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        protocol = Protocol(
+            kind=args.protocol,
+            explore_steps=args.explore_steps,
+            explore_z=args.explore_z,
+            explore_policy=args.explore_policy,
+            online_context=args.online_context,
+        )
+        names = [n.strip() for n in args.names.split(",")] if args.names else None
+        evaluate(
+            args.sources,
+            locks=args.locks,
+            seeds=args.seeds,
+            episodes=args.episodes,
+            out=args.out,
+            names=names,
+            protocol=protocol,
+            episode_length=args.episode_length,
+            seed=args.seed,
+            reward_curves_fig=args.reward_curves,
+            snapshots=args.snapshots,
+            snapshot_lock=args.snapshot_lock,
+            quiet=args.quiet,
+        )
+    except (
+        EvaluationError,
+        faults.FaultSpecError,
+        FileNotFoundError,
+        runs.ConfigError,
+        runs.CheckpointError,
+    ) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        print(f"results in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,356 @@
+"""faultquad.evaluate: batched sweeps end to end, adaptation protocols, export round trip.
+
+One tiny two-seed ref_metarl run is trained once per module; the CLI sweeps share compiled
+programs (a run and its export hit the same cached sweep).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from faultquad import env as fq_env
+from faultquad import evaluate, export, faults, inference, train
+from faultquad.agents.pearl import networks as pn
+from faultquad.agents.pearl.losses import AgentConfig
+
+PNG = b"\x89PNG\r\n\x1a\n"
+LOCKS = "none,HR_knee"
+SHORT = ["--episode-length", "0.2", "--explore-steps", "5", "--seeds", "2", "--episodes", "2"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cfg = train.TrainConfig(
+        method="ref_metarl",
+        num_seeds=2,
+        num_envs=4,
+        iterations=2,
+        env_steps_per_iteration=4,
+        grad_steps_per_iteration=1,
+        warmup_iterations=1,
+        replay_capacity=64,
+        checkpoint_every=1,
+        run_root=str(tmp_path_factory.mktemp("runs")),
+        name="tiny",
+        tensorboard=False,
+        agent=AgentConfig(
+            encoder_hidden=(16, 16),
+            actor_hidden=(16, 16),
+            critic_hidden=(16, 16),
+            value_hidden=(16, 16),
+            batch_size=8,
+            context_size=4,
+        ),
+    )
+    return train.train(cfg, quiet=True)
+
+
+@pytest.fixture(scope="module")
+def export_dir(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "policy"
+    assert export.main([str(run_dir), str(out), "--seed-index", "0"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def sweep(run_dir: Path, export_dir: Path, tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("sweep")
+    argv = [str(run_dir), str(export_dir), "reference", "--names", "run,export,reference"]
+    argv += ["--locks", LOCKS, "--out", str(out), "--reward-curves", "--quiet", *SHORT]
+    if _has_gl():
+        argv.append("--snapshots")
+    assert evaluate.main(argv) == 0
+    return out
+
+
+def _has_gl() -> bool:
+    from faultquad import figures
+
+    try:
+        figures.gl_backend()
+    except RuntimeError:
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------- fast unit tests
+
+
+class _FakeEnv:
+    """A 1-D walker: x += 1 per step; falls (terminated) at step ``fall_at``, explodes at
+    ``nan_at`` (a fresh reset at x = 0 flagged nan_reset, as FaultQuadEnv.step does)."""
+
+    action_size = 1
+
+    def __init__(self, fall_at: int = 10**6, nan_at: int = 10**6) -> None:
+        self.fall_at, self.nan_at = fall_at, nan_at
+
+    def reset(self, x0: float = 0.0) -> fq_env.State:
+        info = {
+            "base_pos": jnp.array([x0, 0.0, 0.3]),
+            "yaw": jnp.float32(0.0),
+            "step": jnp.int32(0),
+            "terminated": jnp.float32(0.0),
+            "nan_reset": jnp.float32(0.0),
+            "next_obs": jnp.zeros(1),
+        }
+        return fq_env.State(
+            data=SimpleNamespace(), obs=jnp.zeros(1), reward=jnp.float32(0.0),
+            done=jnp.float32(0.0), metrics={}, info=info,
+        )  # fmt: skip
+
+    def step(self, state: fq_env.State, action: jax.Array) -> fq_env.State:
+        step = state.info["step"] + 1
+        moved = state.info["base_pos"].at[0].add(1.0)
+        fallen = step == self.fall_at
+        nan = step == self.nan_at
+        info = dict(state.info)
+        info.update(
+            base_pos=jnp.where(nan, self.reset().info["base_pos"], moved),
+            step=jnp.where(nan, 0, step),
+            terminated=fallen.astype(jnp.float32),
+            nan_reset=nan.astype(jnp.float32),
+        )
+        return state.replace(done=(fallen | nan).astype(jnp.float32), info=info)
+
+
+def _fake_run(env: _FakeEnv, n: int = 8):
+    act = lambda c, s, k: jnp.zeros(1)  # noqa: E731
+    observe = lambda c, s, a, st, v: (c + v.astype(jnp.int32), v)  # noqa: E731
+    rec, count = evaluate.run_episode(
+        env, env.reset(), n, act, observe, jnp.int32(0), jax.random.PRNGKey(0)
+    )
+    return jax.tree.map(np.asarray, rec), int(count)
+
+
+def test_run_episode_freezes_at_first_done() -> None:
+    rec, count = _fake_run(_FakeEnv(fall_at=3))
+    np.testing.assert_array_equal(rec["xy"][:, 0], [0, 1, 2, 3, 3, 3, 3, 3, 3])
+    np.testing.assert_array_equal(rec["fallen"], [0, 0, 0, 1, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(rec["valid"], [1, 1, 1, 0, 0, 0, 0, 0])
+    assert count == 3 and rec["xy"].shape == (9, 2)
+    free, _ = _fake_run(_FakeEnv())
+    np.testing.assert_array_equal(free["xy"][:, 0], np.arange(9))
+    assert free["fallen"].sum() == 0
+
+
+def test_run_episode_explosion_keeps_pre_explosion_state() -> None:
+    rec, count = _fake_run(_FakeEnv(nan_at=4))
+    # Step 4 exploded: env.step handed back a reset (x = 0); the record keeps x = 3.
+    np.testing.assert_array_equal(rec["xy"][:, 0], [0, 1, 2, 3, 3, 3, 3, 3, 3])
+    np.testing.assert_array_equal(rec["fallen"], [0, 0, 0, 0, 1, 0, 0, 0, 0])
+    assert rec["nan_reset"].sum() == 1 and count == 3
+
+
+def test_episode_keys_shared_and_distinct() -> None:
+    k = np.asarray(evaluate.episode_keys(0, 2, 3))
+    assert k.shape[:2] == (2, 3)
+    assert len({tuple(x) for x in k.reshape(6, -1)}) == 6
+    np.testing.assert_array_equal(np.asarray(evaluate.episode_keys(0, 1, 3)), k[:1])
+
+
+def test_protocol_and_source_errors(tmp_path: Path, capsys) -> None:
+    with pytest.raises(evaluate.EvaluationError, match="protocol"):
+        evaluate.Protocol(kind="magic")
+    with pytest.raises(evaluate.EvaluationError, match="explore_steps"):
+        evaluate.Protocol(explore_steps=0)
+    assert evaluate.main([str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "neither 'reference' nor an existing directory" in capsys.readouterr().err
+    (tmp_path / "junk").mkdir()
+    assert evaluate.main([str(tmp_path / "junk"), "--out", str(tmp_path / "o")]) == 2
+    assert "neither a run directory" in capsys.readouterr().err
+    assert evaluate.main(["reference", "--locks", "XX_knee", "--out", str(tmp_path / "o")]) == 2
+    assert "unknown motor" in capsys.readouterr().err
+    assert evaluate.main(["reference", "reference", "--out", str(tmp_path / "o")]) == 2
+    assert "more than once" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # nothing ran, nothing written
+
+
+def test_inference_normalization_from_manifest(tmp_path: Path) -> None:
+    nets = pn.make_networks(37, 12, latent_size=0, actor_hidden=(8,))
+    params = nets.init_params(jax.random.PRNGKey(0)).actor
+    m = {
+        "action": {"mode": "residual", "bound": [0.2, 0.4, 0.4]},
+        "observation_normalization": {"offset": [0.5] * 37, "scale": [2.0] * 37},
+    }
+    pol = inference.Policy.load(export.export_policy(tmp_path / "p", params, None, m))
+    obs = np.linspace(-1, 1, 37)
+    np.testing.assert_allclose(pol.normalize(obs), (obs - 0.5) * 2.0)
+    np.testing.assert_allclose(pol.act(obs), pol.act((obs - 0.5) * 2.0, normalized=True))
+    bad = dict(m, observation_normalization={"offset": [0.0] * 3, "scale": [1.0] * 3})
+    with pytest.raises(ValueError, match="observation_normalization"):
+        export.export_policy(tmp_path / "q", params, None, bad)
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+@pytest.mark.slow
+def test_sweep_writes_outputs(sweep: Path) -> None:
+    names = ["fig2_trajectories.png", "fig3_rewards.png"]
+    if _has_gl():
+        names.append("fig4_snapshots.png")
+    for name in names:
+        assert (sweep / name).read_bytes()[:8] == PNG, name
+    res = json.loads((sweep / "results.json").read_text())
+    meta = res.pop("_meta")
+    assert sorted(res) == ["export", "reference", "run"]
+    for method in res:
+        assert sorted(res[method]) == ["HR_knee", "none"]
+        cell = res[method]["HR_knee"]
+        assert set(cell) == {"x_distance", "cos_theta", "yaw", "fall_rate", "distance_ratio"}
+        assert cell["x_distance"]["n_seeds"] == 2
+        assert 0.0 <= cell["fall_rate"]["mean"] <= 1.0
+        assert np.isfinite(cell["x_distance"]["mean"])
+    assert meta["control_steps"] == 10 and meta["episode_length_s"] == pytest.approx(0.2)
+    assert meta["protocol"]["explore_steps"] == 5 and meta["protocol"]["kind"] == "explore"
+    assert meta["methods"]["run"]["seed_axis"].startswith("trained seeds")
+    assert meta["methods"]["export"]["seed_axis"].startswith("evaluation rng")
+    assert meta["methods"]["run"]["adaptation"]["kind"] == "explore"
+    assert meta["methods"]["reference"]["adaptation"]["kind"] == "none"
+    table = (sweep / "table.md").read_text()
+    assert "exploration rollout of 5 steps" in table and "| Criterion | Method |" in table
+    assert table.count("| run |") == 5 and "HR_knee" in table
+    csv = (sweep / "results.csv").read_text().splitlines()
+    assert csv[0] == "method,lock,criterion,mean,std,n_seeds" and len(csv) == 1 + 3 * 2 * 5
+
+
+@pytest.mark.slow
+def test_reference_walks_forward(sweep: Path) -> None:
+    with np.load(sweep / "episodes.npz") as ep:
+        x = ep["reference/none/x_distance"]
+        assert x.shape == (2, 2)
+        # 0.2 s of the trot reference: moving, forwards, not falling
+        assert np.all(x > 0.0) and np.all(ep["reference/none/fall_rate"] == 0.0)
+
+
+@pytest.mark.slow
+def test_export_evaluates_like_run(sweep: Path) -> None:
+    with np.load(sweep / "episodes.npz") as ep:
+        keys = [k for k in ep.files if k.startswith("run/")]
+        assert len(keys) == 2 * 5
+        for k in keys:
+            run, exp = ep[k], ep["export/" + k[4:]]
+            # seed slot 0: trained seed 0 (run) == the export of seed 0, same episode keys
+            np.testing.assert_allclose(exp[0], run[0], rtol=0, atol=1e-6, err_msg=k)
+            # the export's second slot is the same policy on other episodes
+            assert exp.shape == (2, 2)
+
+
+@pytest.mark.slow
+def test_numpy_policy_matches_jax(run_dir: Path, export_dir: Path, tmp_path: Path) -> None:
+    actor, encoder, manifest = train.load_run_policy(run_dir, 0)
+    src = evaluate.load_run_source(run_dir)
+    nets = src.networks
+    env = fq_env.FaultQuadEnv(src.env_config)
+    fs = faults.parse_fault_set("none,HR_knee,FL_hip")
+    reset = jax.jit(jax.vmap(env.reset))
+    states = reset(jax.random.split(jax.random.PRNGKey(1), 3), fs.faults)
+    rng = np.random.default_rng(0)
+    base = np.asarray(states.obs, np.float32)  # real reset observations (joints ~ J_init)
+    obs = np.concatenate([base, base + rng.normal(0, 0.3, (3, 37)).astype(np.float32)])
+    z = rng.normal(0, 1, (6, nets.latent_size)).astype(np.float32)
+
+    def jax_act(actor_params):
+        o = train.normalize_obs(jnp.asarray(obs))
+        return np.asarray(pn.policy_deterministic(nets, actor_params, o, jnp.asarray(z)))
+
+    pol = inference.Policy.load(export_dir)
+    assert pol.manifest["observation_normalization"]["scale"] == train.OBS_SCALE.tolist()
+    assert np.max(np.abs(pol.act(obs, z) - jax_act(actor))) <= 1e-5
+    # The tiny net's output layer starts at 3e-3 scale: amplify it (in the JAX params and in a
+    # copy of the export alike) so actions are O(1) and a missing normalisation would show.
+    amp = jax.tree_util.tree_map_with_path(
+        lambda p, x: x * 300.0 if "out" in jax.tree_util.keystr(p) else x, actor
+    )
+    copy = tmp_path / "amp"
+    shutil.copytree(export_dir, copy)
+    with np.load(copy / "params.npz") as f:
+        arrays = {k: f[k] * (300.0 if k.startswith("actor/") and "/out/" in k else 1.0)
+                  for k in f.files}  # fmt: skip
+    np.savez(copy / "params.npz", **arrays)
+    pol = inference.Policy.load(copy)
+    ref = jax_act(amp)
+    assert 0.05 < np.abs(ref).mean() < 0.95
+    assert np.max(np.abs(pol.act(obs, z) - ref)) <= 1e-5
+    assert np.max(np.abs(pol.act(obs, z, normalized=True) - ref)) > 1e-2
+    # The encoder: context from raw transitions, as evaluate builds it.
+    nxt = obs[::-1].copy()
+    act, rew = rng.uniform(-1, 1, (6, 12)), rng.normal(0, 1, 6)
+    ctx = pol.context(obs, act, rew, nxt)
+    jctx = jnp.concatenate(
+        [train.normalize_obs(jnp.asarray(obs)), jnp.asarray(act, jnp.float32),
+         jnp.asarray(rew, jnp.float32)[:, None], train.normalize_obs(jnp.asarray(nxt))], -1
+    )  # fmt: skip
+    mu, _ = pn.infer_posterior(nets, encoder, jctx)
+    np.testing.assert_allclose(pol.infer_latent(ctx), np.asarray(mu), atol=1e-5)
+    assert manifest["observation_normalization"]["offset"] == train.OBS_OFFSET.tolist()
+
+
+@pytest.mark.slow
+def test_export_cli_errors(run_dir: Path, export_dir: Path, tmp_path: Path, capsys) -> None:
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(run_dir / "config.json", bare / "config.json")
+    assert export.main([str(bare), str(tmp_path / "o1")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "o1").exists()
+    assert export.main([str(run_dir), str(export_dir)]) == 2  # exists, not empty
+    assert "not empty" in capsys.readouterr().err
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert export.main([str(run_dir), str(afile)]) == 2
+    assert "not a directory" in capsys.readouterr().err
+    assert export.main([str(run_dir), str(run_dir / "inside")]) == 2
+    assert "outside the run directory" in capsys.readouterr().err
+    assert export.main([str(run_dir), str(tmp_path / "o2"), "--seed-index", "7"]) == 2
+    assert "seed_index" in capsys.readouterr().err
+    # Evaluating a run directory without a checkpoint is a clear error too.
+    assert evaluate.main([str(bare), "--out", str(tmp_path / "ev")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    m = json.loads((export_dir / "manifest.json").read_text())
+    assert m["networks"]["encoder"]["context_size"] == 4
+    assert m["seed_index"] == 0 and len(m["observation_normalization"]["offset"]) == 37
+
+
+@pytest.mark.slow
+def test_online_protocol_mid_episode_onset(run_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "online"
+    argv = [str(run_dir), "--locks", "HR_knee:0.1", "--protocol", "online", "--out", str(out)]
+    argv += ["--online-context", "6", "--quiet", "--episode-length", "0.2", "--seeds", "1"]
+    argv += ["--episodes", "2"]
+    assert evaluate.main(argv) == 0
+    meta = json.loads((out / "results.json").read_text())["_meta"]
+    assert meta["methods"]["ref_metarl"]["adaptation"] == {
+        "kind": "online",
+        "context_buffer": 6,
+        "scored_z": "posterior mean of the episode's newest transitions, updated every step",
+        "scored_policy": "deterministic",
+    }
+    assert meta["locks"] == ["HR_knee:0.1"]
+    assert "online adaptation" in (out / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_freeze_at_done_real_env() -> None:
+    # A fall height above the standing torso: every episode ends (falls) on its first step.
+    cfg = fq_env.EnvConfig(fall_height=1.0, episode_length_s=0.2)
+    res = evaluate.evaluate_source(
+        evaluate.reference_source(cfg), faults.parse_fault_set("none"), seeds=1, episodes=2
+    )
+    xy, fallen = res.records["xy"], res.records["fallen"]
+    assert xy.shape == (1, 1, 2, 11, 2)
+    np.testing.assert_array_equal(fallen[..., 1], 1.0)
+    assert fallen.sum() == 2
+    np.testing.assert_array_equal(
+        xy[..., 2:, :], np.broadcast_to(xy[..., 1:2, :], xy[..., 2:, :].shape)
+    )
+    assert np.all(res.per_episode["none"]["fall_rate"] == 1.0)

@@ -1,0 +1,177 @@
+"""Trainer: determinism, resume == uninterrupted, checkpoint integrity, CLI, NaN filtering.
+
+All tests share one tiny config, so the compiled iteration functions are built once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from faultquad import runs, train
+from faultquad.agents.pearl.losses import AgentConfig
+
+TINY_AGENT = AgentConfig(
+    encoder_hidden=(16, 16),
+    actor_hidden=(16, 16),
+    critic_hidden=(16, 16),
+    value_hidden=(16, 16),
+    batch_size=8,
+    context_size=4,
+)
+
+
+def tiny(tmp_path, **kw) -> train.TrainConfig:
+    base = dict(
+        num_envs=4,
+        iterations=3,
+        env_steps_per_iteration=4,
+        grad_steps_per_iteration=2,
+        warmup_iterations=1,
+        replay_capacity=64,
+        checkpoint_every=1,
+        keep_checkpoints=3,
+        run_root=str(tmp_path),
+        tensorboard=False,
+        agent=TINY_AGENT,
+    )
+    base.update(kw)
+    return train.TrainConfig(**base)
+
+
+def _leaves_equal(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(la, lb, strict=True)
+    )
+
+
+@pytest.fixture(scope="module")
+def trainer(tmp_path_factory):
+    return train.Trainer.build(tiny(tmp_path_factory.mktemp("runs")))
+
+
+def _run(trainer, iterations: int):
+    state = trainer.init()
+    for it in range(iterations):
+        fn = trainer.iteration_fn(warmup=it < trainer.config.warmup_iterations)
+        state, _ = fn(state)
+    return state
+
+
+@pytest.mark.slow
+def test_same_seed_same_result_and_seeds_differ(trainer):
+    a = _run(trainer, 2)
+    b = _run(trainer, 2)
+    assert _leaves_equal(a, b)
+    other = train.Trainer.build(dataclasses.replace(trainer.config, seed=1))
+    assert other.iteration_fn(False) is not None
+    c = other.init()
+    assert not _leaves_equal(a.agent.params.actor, c.agent.params.actor)
+
+
+@pytest.mark.slow
+def test_resume_continues_like_an_uninterrupted_run(trainer, tmp_path):
+    cfg = tiny(tmp_path, name="killed", iterations=2)
+    path = train.train(cfg, quiet=True)
+    # A killed run resumes from its last checkpoint and continues to 3 iterations.
+    train.train(None, resume=str(path), quiet=True, iterations=3)
+    _, _, resumed, step = train.load_run(path)
+    assert step == 3
+    straight = _run(trainer, 3)
+    assert _leaves_equal(resumed, straight)
+    lines = (path / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in lines] == [1, 2, 3]
+    assert json.loads((path / "config.json").read_text())["iterations"] == 3
+
+
+@pytest.mark.slow
+def test_corrupt_checkpoint_is_refused_and_previous_used(tmp_path):
+    path = train.train(tiny(tmp_path, name="c", iterations=2), quiet=True)
+    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    assert store.steps() == [1, 2]
+    # Flip bytes in the newest checkpoint's largest data file.
+    files = [f for f in (path / "checkpoints" / "2").rglob("*") if f.is_file()]
+    target = max(files, key=lambda f: f.stat().st_size)
+    data = bytearray(target.read_bytes())
+    for i in range(0, len(data), max(1, len(data) // 50)):
+        data[i] ^= 0xFF
+    target.write_bytes(bytes(data))
+    with pytest.raises(runs.CheckpointError):
+        store.verify(2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _, _, _, step = train.load_run(path)
+    assert step == 1
+    assert any("2" in str(w.message) for w in caught)
+
+
+def test_run_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        train.load_run(tmp_path)
+
+
+def test_cli_help_lists_every_field(capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for flag in (
+        "--method", "--num-envs", "--seed", "--num-seeds", "--train-locks",
+        "--grad-steps-per-iteration", "--agent.batch-size", "--agent.latent-size",
+        "--env.reward.forward-velocity", "--env.gait.swing-height", "--env.action.mode",
+        "--resume", "--config",
+    ):  # fmt: skip
+        assert flag in out, flag
+    assert "(default: 128)" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--num-envs", "0"], "num_envs must be >= 1"),
+        (["--num-envs", "many"], "--num-envs: expected int"),
+        (["--train-locks", "HR_kne"], "unknown motor 'HR_kne'"),
+        (["--method", "magic"], "ref_metarl"),
+        (["--env.action.mode", "torque"], "residual"),
+        (["--agent.gamma", "1.5"], "gamma"),
+    ],
+)
+def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        train.main(argv + ["--run-root", str(tmp_path)])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_presets_set_the_method_defaults():
+    cfg = runs.config_from_dict(train.TrainConfig, train.PRESETS["noref_sac"])
+    assert cfg.env.action.mode == "absolute" and cfg.agent.latent_size == 0
+    assert cfg.train_locks == "all8"
+    cfg = runs.config_from_dict(train.TrainConfig, train.PRESETS["ref_metarl"])
+    assert cfg.env.action.mode == "residual" and cfg.agent.latent_size == 5
+    assert cfg.train_locks == "train"
+
+
+@pytest.mark.slow
+def test_nan_transitions_never_reach_the_replay(trainer):
+    state = trainer.init()
+    qvel = state.env_state.data.qvel.at[0, 1, 7].set(jnp.nan)  # seed 0, env 1
+    state = state.replace(
+        env_state=state.env_state.replace(data=state.env_state.data.replace(qvel=qvel))
+    )
+    state, metrics = trainer.iteration_fn(warmup=True)(state)
+    assert float(metrics["nan_resets"][0]) == 1.0
+    replay = state.replay
+    for leaf in jax.tree.leaves(replay.data):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    cfg = trainer.config
+    assert int(replay.size.sum()) == cfg.num_envs * cfg.env_steps_per_iteration - 1
