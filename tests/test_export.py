@@ -229,16 +229,26 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
     run.mkdir()
     fake = types.ModuleType("faultquad.train")
 
-    def missing(run_dir: Path):
+    def missing(run_dir: Path, seed_index: int = 0):
         raise FileNotFoundError(f"{run_dir}/checkpoints")
 
     fake.load_run_policy = missing
     monkeypatch.setitem(sys.modules, "faultquad.train", fake)
     assert export.main([str(run), str(tmp_path / "out")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
-    fake.load_run_policy = lambda run_dir: (p.actor, p.encoder, MANIFEST)
+    seen = []
+
+    def fake_policy(run_dir: Path, seed_index: int = 0):
+        seen.append(seed_index)
+        return p.actor, p.encoder, MANIFEST
+
+    fake.load_run_policy = fake_policy
     assert export.main([str(run), str(tmp_path / "out")]) == 0
+    assert seen == [0]
     assert inference.Policy.load(tmp_path / "out").latent_size == LATENT
     assert export.main([str(run), str(tmp_path / "out")]) == 2  # exists, no --overwrite
     assert "not empty" in capsys.readouterr().err
-    assert export.main([str(run), str(tmp_path / "out"), "--overwrite"]) == 0
+    assert export.main([str(run), str(tmp_path / "out"), "--overwrite", "--seed-index", "1"]) == 0
+    assert seen == [0, 0, 1]
+    assert export.main([str(run), str(run / "inside")]) == 2  # OUT inside RUN_DIR
+    assert "outside the run directory" in capsys.readouterr().err

@@ -100,6 +100,10 @@ class TrainConfig:
     run_root: str = field(default="runs", metadata={"help": "directory holding run directories"})
     name: str = field(default="", metadata={"help": "run name (default: <method>-s<seed>-<time>)"})
     tensorboard: bool = field(default=True, metadata={"help": "also write TensorBoard events"})
+    time_limit_s: float = field(
+        default=0.0,
+        metadata={"help": "checkpoint and stop once this wall time (s) has passed; 0: no limit"},
+    )
     env: fq_env.EnvConfig = field(default_factory=fq_env.EnvConfig)
     agent: losses.AgentConfig = field(default_factory=losses.AgentConfig)
 
@@ -372,7 +376,7 @@ def _compute_key(config: TrainConfig) -> TrainConfig:
     """``config`` without the fields that do not change the compiled computation."""
     return dataclasses.replace(
         config, iterations=1, name="", run_root="", checkpoint_every=1, keep_checkpoints=1,
-        tensorboard=False,
+        tensorboard=False, time_limit_s=0.0,
     )  # fmt: skip
 
 
@@ -514,8 +518,13 @@ def train(
                 if k in host
             }
             print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+        out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations or out_of_time:
             store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
+        if out_of_time:
+            if not quiet:
+                print(f"time limit {config.time_limit_s} s reached after {it + 1} iterations")
+            break
     logger.close()
     return run_dir.path
 
