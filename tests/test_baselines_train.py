@@ -67,9 +67,8 @@ def test_env_reward_wrapper_equals_reward_from_obs():
     a = jax.random.uniform(k3, (2, 6, fq_env.ACTION_SIZE), minval=-1, maxval=1)
     r = np.asarray(jax.jit(fn)(s, a, s1))
     assert r.shape == (2, 6)
-    ref = np.array(
-        [[float(fq_env.reward_from_obs(s[i, j], s1[i, j], cfg)) for j in range(6)] for i in range(2)]
-    )
+    one = jax.jit(lambda x, y: fq_env.reward_from_obs(x, y, cfg))
+    ref = np.array([[float(one(s[i, j], s1[i, j])) for j in range(6)] for i in range(2)])
     np.testing.assert_allclose(r, ref, rtol=1e-6, atol=1e-6)
     # unbatched, and the MPC's broadcast of one current state against many candidates
     np.testing.assert_allclose(fn(s[0, 0], a[0, 0], s1[0, 0]), ref[0, 0], rtol=1e-6)
@@ -133,6 +132,47 @@ def test_resume_refuses_config_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
         tmb.main(["--resume", str(tmp_path), "--num-envs", "8"])
     assert "only --iterations" in capsys.readouterr().err
+
+
+def test_dispatch_helpers(tmp_path):
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"method": "rebal"}))
+    other = tmp_path / "o"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"method": "ref_metarl"}))
+    assert tmb.handles(["--method", "grbal", "--num-envs", "4"])
+    assert tmb.handles(["--method=rebal"])
+    assert tmb.handles(["--resume", str(run)]) and tmb.is_mb_run(run)
+    assert not tmb.handles(["--resume", str(other)]) and not tmb.is_mb_run(other)
+    assert not tmb.handles(["--method", "ref_sac"]) and not tmb.handles([])
+    assert not tmb.is_mb_run(tmp_path / "missing")
+
+
+def test_episode_hooks_match_batched_controller():
+    from types import SimpleNamespace
+
+    from faultquad.baselines import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
+
+    g, r = (
+        GrBALConfig(hidden=(16,), past_m=2, future_k=2),
+        ReBALConfig(lstm_size=8, seq_len=4, context_len=2),
+    )
+    mpc = MPCConfig(num_candidates=8, horizon=2)
+    ctl = tmb.make_mb_controller("grbal", g, r, mpc, fq_env.EnvConfig())
+    data = Transitions.make(jnp.ones((2, 4, 37)), jnp.zeros((2, 4, 12)), jnp.ones((2, 4, 37)))
+    model = init_model_state(jax.random.key(0), data, g)
+    params = tmb.MBParams(model.params, model.norm)
+    act, observe, carry = tmb.episode_hooks(ctl, params)
+    obs = 0.1 * jax.random.normal(jax.random.key(1), (2, 37))
+    state = SimpleNamespace(obs=obs[0])
+    stepped = SimpleNamespace(obs=obs[1], info={"next_obs": obs[1]})
+    a = act(carry, state, jax.random.key(2))
+    a_ref, _ = ctl.act(params, ctl.init(1), obs[:1], jax.random.key(2))
+    np.testing.assert_array_equal(a, a_ref[0])
+    carry, _ = observe(carry, state, a, stepped, jnp.bool_(True))
+    np.testing.assert_array_equal(carry.valid, [[0.0, 1.0]])
+    np.testing.assert_array_equal(carry.next_obs[0, -1], obs[1])
 
 
 # ------------------------------------------------------------------------------- end to end

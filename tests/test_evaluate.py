@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -103,7 +102,7 @@ class _FakeEnv:
             "next_obs": jnp.zeros(1),
         }
         return fq_env.State(
-            data=SimpleNamespace(), obs=jnp.zeros(1), reward=jnp.float32(0.0),
+            data={}, obs=jnp.zeros(1), reward=jnp.float32(0.0),
             done=jnp.float32(0.0), metrics={}, info=info,
         )  # fmt: skip
 

@@ -74,7 +74,7 @@ class RewardConfig:
         default=0.1, metadata={"help": "weight of the mean foot forward velocity / v_d (clipped)"}
     )
     motor_cost: float = field(
-        default=0.002, metadata={"help": "weight of -sum |tau * qd| (mechanical power, W)"}
+        default=0.001, metadata={"help": "weight of -sum |tau * qd| (mechanical power, W)"}
     )
     body_contact: float = field(
         default=0.5, metadata={"help": "weight of -(number of torso/knee points on the ground)"}

@@ -262,7 +262,9 @@ def load_source(spec: str) -> PolicySource:
         try:
             return load_run_source(path)
         except FileNotFoundError as e:
-            raise EvaluationError(f"run directory {path}: {e}") from e
+            raise EvaluationError(
+                f"run directory {path} has no checkpoint to evaluate ({e})"
+            ) from e
     if (path / "manifest.json").is_file() and (path / "params.npz").is_file():
         return load_export_source(path)
     raise EvaluationError(

@@ -55,6 +55,13 @@ Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
 METHODS: tuple[str, ...] = ("ref_metarl", "ref_sac", "noref_sac", "noref_metarl")
 
 
+# Tuned for this env (per-step rewards of order 0.5): a larger reward scale than PEARL's 5 keeps
+# the critic loss from being swamped by the KL term (which otherwise collapses q(z|c) onto the
+# prior), and a learnt entropy weight (SAC's automatic temperature, target -12 nats) lets the
+# 12-d residual's exploration noise shrink instead of toppling the robot.
+DEFAULT_AGENT = losses.AgentConfig(reward_scale=20.0, alpha=0.1, learn_alpha=True)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything that determines a training run (the CLI accepts exactly these fields)."""
@@ -105,7 +112,7 @@ class TrainConfig:
         metadata={"help": "checkpoint and stop once this wall time (s) has passed; 0: no limit"},
     )
     env: fq_env.EnvConfig = field(default_factory=fq_env.EnvConfig)
-    agent: losses.AgentConfig = field(default_factory=losses.AgentConfig)
+    agent: losses.AgentConfig = field(default_factory=lambda: DEFAULT_AGENT)
 
     def __post_init__(self) -> None:
         positive = (
@@ -531,6 +538,10 @@ def train(
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from faultquad.baselines import train_mb  # the model-based baselines have their own config
+
+    if train_mb.handles(argv):
+        return train_mb.main(argv)
     parser = argparse.ArgumentParser(
         prog="python -m faultquad.train",
         description=__doc__,

@@ -46,6 +46,8 @@ re-adapts from the meta-trained prior on the last ``grbal.past_m`` transitions a
 from a zero LSTM carry (``online_mode="window"``, default) or carries its hidden state
 (``"stream"``). ``params`` is an :class:`MBParams` pytree (pass it as a jit argument);
 ``controller`` is static (close over it). ``mb_act`` / ``mb_update`` are the same functions.
+:func:`episode_hooks` adapts them to ``faultquad.evaluate.run_episode``'s unbatched
+``act(carry, state, key)`` / ``observe(carry, state, action, stepped, valid)``.
 
 Checkpoints hold the whole :class:`MBState` (model params, optimiser state, normaliser, ring
 data set, env state, controller memory, rng, counters); ``--resume RUN_DIR`` continues a run
@@ -57,6 +59,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import json
 import sys
 import time
 from collections.abc import Callable
@@ -631,6 +634,54 @@ def mb_update(
     return controller.update(params, mem, obs, action, next_obs, done, valid)
 
 
+def episode_hooks(
+    controller: MBController, params: MBParams
+) -> tuple[Callable[..., Array], Callable[..., tuple[Any, None]], Any]:
+    """``(act, observe, carry0)`` for ``faultquad.evaluate.run_episode`` (one unbatched env).
+
+    ``act(carry, state, key) -> action (A,)``; ``observe(carry, state, action, stepped, valid)
+    -> (carry, None)`` records ``(state.obs, action, stepped.info["next_obs"])`` (skipped where
+    ``valid`` is False); ``carry0`` is the empty memory of one env. Vmap-safe.
+    """
+
+    def act(carry: Any, state: Any, key: Array) -> Array:
+        return controller.act(params, carry, state.obs[None], key)[0][0]
+
+    def observe(carry: Any, state: Any, action: Array, stepped: Any, valid: Array):
+        v = jnp.asarray(valid, jnp.float32)[None]
+        done = jnp.zeros_like(v)  # run_episode freezes at the first done; nothing to forget
+        nxt = stepped.info["next_obs"][None]
+        return controller.update(params, carry, state.obs[None], action[None], nxt, done, v), None
+
+    return act, observe, controller.init(1)
+
+
+def is_mb_run(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds a GrBAL/ReBAL run (its ``config.json`` method)."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return json.loads(path.read_text()).get("method") in METHODS
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def handles(argv: list[str]) -> bool:
+    """Whether a ``python -m faultquad.train`` command line is for this trainer.
+
+    True for ``--method grbal|rebal`` (also ``--method=...``) and for ``--resume RUN_DIR`` of a
+    GrBAL/ReBAL run, so ``faultquad.train.main`` can dispatch before parsing its own config.
+    """
+    for i, a in enumerate(argv):
+        key, eq, val = a.partition("=")
+        if key in ("--method", "--resume") and not eq:
+            val = argv[i + 1] if i + 1 < len(argv) else ""
+        if key == "--method" and val in METHODS:
+            return True
+        if key == "--resume" and val and is_mb_run(val):
+            return True
+    return False
+
+
 # --------------------------------------------------------------------------- CLI
 
 
@@ -648,13 +699,17 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
     if ns.resume:
-        allowed = ("--resume", "--quiet", "--iterations")
+        allowed = ("--resume", "--quiet", "--iterations", "--method")
         extra = [a for a in argv if a.startswith("--") and a.split("=")[0] not in allowed]
         if extra:
             parser.error(
                 "--resume continues the stored config; only --iterations may be given (got "
                 f"{' '.join(extra)})"
             )
+        if any(a.split("=")[0] == "--method" for a in argv) and is_mb_run(ns.resume):
+            stored = json.loads((Path(ns.resume) / "config.json").read_text())["method"]
+            if stored != config.method:
+                parser.error(f"--method {config.method} differs from the run's method {stored}")
     given = any(a.split("=")[0] == "--iterations" for a in argv)
     iterations = config.iterations if ns.resume and given else None
     try:

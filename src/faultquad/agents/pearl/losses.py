@@ -62,6 +62,8 @@ class AgentConfig:
     tau: float = 0.005
     reward_scale: float = 5.0
     alpha: float = 1.0
+    learn_alpha: bool = False
+    target_entropy: float | None = None
     kl_beta: float = 1.0
     kl_warmup_steps: int = 0
     context_size: int = 100
@@ -113,6 +115,12 @@ class AgentConfig:
             v = getattr(self, name)
             if not is_num(v) or v < 0:
                 fail(name, "must be a non-negative number", "float >= 0")
+        if not isinstance(self.learn_alpha, bool):
+            fail("learn_alpha", "not a bool", "True or False")
+        if self.target_entropy is not None and not is_num(self.target_entropy):
+            fail("target_entropy", "not a number", "None (= -action_size) or a float")
+        if self.learn_alpha and not self.alpha > 0:
+            fail("alpha", "the initial alpha must be positive when learn_alpha", "float > 0")
         if not isinstance(self.use_next_obs_in_context, bool):
             fail("use_next_obs_in_context", "not a bool", "True or False")
         if not is_num(self.min_var) or not self.min_var > 0:
@@ -156,6 +164,8 @@ class TrainingState:
     critic_opt_state: optax.OptState
     value_opt_state: optax.OptState
     step: Array
+    log_alpha: Array  # entropy weight log(alpha); constant unless config.learn_alpha
+    alpha_opt_state: optax.OptState
 
 
 def _optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
@@ -173,6 +183,7 @@ def make_optimizers(config: AgentConfig) -> dict[str, optax.GradientTransformati
         "actor": _optimizer(config.actor_lr, g),
         "critic": _optimizer(config.critic_lr, g),
         "value": _optimizer(config.value_lr, g),
+        "alpha": optax.adam(config.actor_lr),
     }
 
 
@@ -192,6 +203,8 @@ def init_training_state(networks: PearlNetworks, config: AgentConfig, rng: Array
         critic_opt_state=opt["critic"].init(params.critic),
         value_opt_state=opt["value"].init(params.value),
         step=jnp.zeros((), jnp.int32),
+        log_alpha=jnp.log(jnp.asarray(config.alpha, jnp.float32)),
+        alpha_opt_state=opt["alpha"].init(jnp.zeros((), jnp.float32)),
     )
 
 
@@ -248,10 +261,12 @@ def value_loss(
     z_bar: Array,
     min_q_new: Array,
     log_prob_new: Array,
+    alpha: Array | float | None = None,
 ) -> tuple[Array, Metrics]:
     """V(s, z-bar) regressed to stop_grad(min Q(s, a~pi, z-bar) - alpha log pi)."""
     v = nets.state_value(networks, value_params, batch.obs, z_bar[:, None, :])
-    v_target = jax.lax.stop_gradient(min_q_new - config.alpha * log_prob_new)
+    alpha = config.alpha if alpha is None else alpha
+    v_target = jax.lax.stop_gradient(min_q_new - alpha * log_prob_new)
     loss = 0.5 * jnp.mean(jnp.square(v - v_target))
     return loss, {"v_mean": jnp.mean(v)}
 
@@ -264,6 +279,7 @@ def actor_loss(
     batch: Transition,
     z_bar: Array,
     rng: Array,
+    alpha: Array | float | None = None,
 ) -> tuple[Array, tuple[Array, Array, Metrics]]:
     """Eq. 14: alpha log pi(a|s, z-bar) - min_i Q_i(s, a, z-bar), a = tanh(mean + std eps),
     plus policy_mean_reg * mean^2 + policy_std_reg * log_std^2 (PEARL). Returns aux
@@ -277,7 +293,8 @@ def actor_loss(
     reg = config.policy_mean_reg * jnp.mean(jnp.sum(jnp.square(mean), -1)) + (
         config.policy_std_reg * jnp.mean(jnp.sum(jnp.square(log_std), -1))
     )
-    loss = jnp.mean(config.alpha * log_prob - min_q) + reg
+    alpha = config.alpha if alpha is None else alpha
+    loss = jnp.mean(alpha * log_prob - min_q) + reg
     metrics = {
         "entropy": -jnp.mean(log_prob),
         "policy_log_std": jnp.mean(log_std),
@@ -339,6 +356,7 @@ def sgd_step(
         context = jnp.zeros((num_tasks, 1, 0), batch.obs.dtype)
 
     kl_beta = kl_weight(config, state.step)
+    alpha = jnp.exp(state.log_alpha) if config.learn_alpha else jnp.float32(config.alpha)
 
     # --- critic + encoder (eq. 12, 13): one loss, grads to both ---------------------------
     def critic_encoder_objective(critic_params: Any, encoder_params: Any) -> tuple[Array, Any]:
@@ -357,13 +375,13 @@ def sgd_step(
 
     # --- actor (eq. 14) --------------------------------------------------------------------
     (pi_loss, (min_q_new, log_prob_new, pi_metrics)), g_actor = jax.value_and_grad(
-        lambda p: actor_loss(networks, config, p, params.critic, batch, z_bar, rng_pi),
+        lambda p: actor_loss(networks, config, p, params.critic, batch, z_bar, rng_pi, alpha),
         has_aux=True,
     )(params.actor)
 
     # --- value -----------------------------------------------------------------------------
     (v_loss, v_metrics), g_value = jax.value_and_grad(
-        lambda p: value_loss(networks, config, p, batch, z_bar, min_q_new, log_prob_new),
+        lambda p: value_loss(networks, config, p, batch, z_bar, min_q_new, log_prob_new, alpha),
         has_aux=True,
     )(params.value)
 
@@ -375,6 +393,16 @@ def sgd_step(
     encoder_p, encoder_s = apply("encoder", params.encoder, g_encoder, state.encoder_opt_state)
     actor_p, actor_s = apply("actor", params.actor, g_actor, state.actor_opt_state)
     value_p, value_s = apply("value", params.value, g_value, state.value_opt_state)
+    # Entropy weight (SAC with automatic temperature): drive E[-log pi] towards the target.
+    log_alpha, alpha_s = state.log_alpha, state.alpha_opt_state
+    if config.learn_alpha:
+        target = (
+            -float(networks.action_size) if config.target_entropy is None else config.target_entropy
+        )
+        entropy_gap = jax.lax.stop_gradient(jnp.mean(log_prob_new) + target)
+        g_alpha = -entropy_gap  # d/d log_alpha of -log_alpha * (log pi + target)
+        updates, alpha_s = opt["alpha"].update(g_alpha, alpha_s, log_alpha)
+        log_alpha = optax.apply_updates(log_alpha, updates)
     target_p = jax.tree_util.tree_map(
         lambda t, v: (1.0 - config.tau) * t + config.tau * v, params.target_value, value_p
     )
@@ -392,6 +420,8 @@ def sgd_step(
         critic_opt_state=critic_s,
         value_opt_state=value_s,
         step=state.step + 1,
+        log_alpha=log_alpha,
+        alpha_opt_state=alpha_s,
     )
     metrics: Metrics = {
         "loss/critic": q_loss,
@@ -400,6 +430,7 @@ def sgd_step(
         "loss/encoder": q_loss + kl_beta * kl_mean,
         "kl": kl_mean,
         "kl_beta": kl_beta,
+        "alpha": alpha,
         "reward_mean": jnp.mean(batch.reward),
         **{f"critic/{k}": v for k, v in q_metrics.items()},
         **{f"value/{k}": v for k, v in v_metrics.items()},
