@@ -14,6 +14,7 @@
 #   reference             reference generator table -> $OUT/reference_gait.md
 #   train:METHOD:SECONDS  train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
 #                         -> /tmp/runs/METHOD; its metrics and log copied to $OUT
+#   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD
 #   eval                  evaluate every run in /tmp/runs plus the reference on all8 + none
 #   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
 set -euo pipefail
@@ -44,6 +45,9 @@ for step in "$@"; do
         --replay-capacity 1000000 --warmup-iterations 5 --checkpoint-every 100 \
         2>&1 | tee "$OUT/train_$method.log"
       cp "/tmp/runs/$method/metrics.csv" "$OUT/train_${method}_metrics.csv" ;;
+    export:*)
+      method=${step#export:}
+      python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method" ;;
     eval)
       python3 -m faultquad.evaluate reference /tmp/runs/* --locks none,all8 --seeds 3 \
         --episodes 16 --out "$OUT/eval" 2>&1 | tee "$OUT/eval.log" ;;
