@@ -28,7 +28,6 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-GPU_ENVS=${GPU_ENVS:-4096}
 for step in "$@"; do
   echo "=== $step $(date +%T)"
   case $step in
@@ -39,11 +38,10 @@ for step in "$@"; do
       python3 experiments/reference_gait.py --episodes 32 --seed 0 --out "$OUT/reference_gait.md" ;;
     train:*)
       IFS=: read -r _ method seconds <<<"$step"
-      python3 -m faultquad.train --method "$method" --time-limit-s "$seconds" --iterations 100000 \
-        --run-root /tmp/runs --name "$method" --num-envs "$GPU_ENVS" --num-seeds "${GPU_SEEDS:-1}" \
-        --env-steps-per-iteration 10 --grad-steps-per-iteration "${GPU_GRAD_STEPS:-50}" \
-        --replay-capacity 1000000 --warmup-iterations 5 --checkpoint-every 100 \
-        2>&1 | tee "$OUT/train_$method.log"
+      # The GPU sizes of experiments/configs/gpu_ref_metarl.toml, for any method.
+      python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
+        --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" \
+        --num-seeds "${GPU_SEEDS:-1}" 2>&1 | tee "$OUT/train_$method.log"
       cp "/tmp/runs/$method/metrics.csv" "$OUT/train_${method}_metrics.csv" ;;
     export:*)
       method=${step#export:}

@@ -554,7 +554,13 @@ def main(argv: list[str] | None = None) -> int:
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--method", default="ref_metarl")
     pre.add_argument("--preset", default=None)
+    pre.add_argument("--config", default=None)
     known, _ = pre.parse_known_args(argv)
+    if known.config and not any(a == "--method" or a.startswith("--method=") for a in argv):
+        try:  # a config file's method picks the preset too
+            known.method = runs.load_config_file(known.config).get("method", known.method)
+        except (OSError, ValueError) as e:
+            parser.error(f"--config {known.config}: {e}")
     if known.preset is None and known.method in PRESETS:
         argv = argv + ["--preset", known.method]
     try:
