@@ -1410,3 +1410,35 @@ def seed_everything(seed: int) -> jax.Array:
 def host_rng(seed: int, *stream: int) -> np.random.Generator:
     """numpy Generator derived from `seed` (and optional stream ids) for host-side randomness."""
     return np.random.default_rng(np.random.SeedSequence([_check_seed(seed), *map(int, stream)]))
+
+
+# --------------------------------------------------------------------------- training CLIs
+
+
+def check_resume_flags(
+    parser: argparse.ArgumentParser, argv: Sequence[str], allowed: Sequence[str]
+) -> None:
+    """``--resume`` continues the stored config: refuse any other config flag."""
+    extra = [a for a in argv if a.startswith("--") and a.split("=")[0] not in allowed]
+    if extra:
+        parser.error(
+            "--resume continues the stored config; only --iterations may be given (got "
+            f"{' '.join(extra)})"
+        )
+
+
+def run_training_cli(
+    train_fn: Any, config: Any, ns: argparse.Namespace, argv: Sequence[str]
+) -> int:
+    """Call ``train_fn(config | None, resume=, quiet=, iterations=)`` as the CLIs do; exit code."""
+    given = any(a.split("=")[0] == "--iterations" for a in argv)
+    iterations = config.iterations if ns.resume and given else None
+    try:
+        path = train_fn(
+            None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
+        )
+    except (ValueError, FileNotFoundError, FileExistsError, CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"run directory: {path}")
+    return 0

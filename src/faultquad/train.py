@@ -568,28 +568,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
     if ns.resume:
-        config_flags = [
-            a
-            for a in argv
-            if a.startswith("--")
-            and a.split("=")[0]
-            not in ("--resume", "--quiet", "--iterations", "--preset", "--method")
-        ]
-        if config_flags or known.method != "ref_metarl" and "--method" in argv:
-            parser.error(
-                f"--resume continues the stored config; only --iterations may be given (got "
-                f"{' '.join(config_flags) or '--method'})"
-            )
-    iterations = config.iterations if ns.resume and "--iterations" in argv else None
-    try:
-        path = train(
-            None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
-        )
-    except (ValueError, FileNotFoundError, FileExistsError, runs.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"run directory: {path}")
-    return 0
+        runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--preset"))
+    return runs.run_training_cli(train, config, ns, argv)
 
 
 if __name__ == "__main__":

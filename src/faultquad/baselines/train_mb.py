@@ -699,28 +699,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
     if ns.resume:
-        allowed = ("--resume", "--quiet", "--iterations", "--method")
-        extra = [a for a in argv if a.startswith("--") and a.split("=")[0] not in allowed]
-        if extra:
-            parser.error(
-                "--resume continues the stored config; only --iterations may be given (got "
-                f"{' '.join(extra)})"
-            )
+        runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--method"))
         if any(a.split("=")[0] == "--method" for a in argv) and is_mb_run(ns.resume):
             stored = json.loads((Path(ns.resume) / "config.json").read_text())["method"]
             if stored != config.method:
                 parser.error(f"--method {config.method} differs from the run's method {stored}")
-    given = any(a.split("=")[0] == "--iterations" for a in argv)
-    iterations = config.iterations if ns.resume and given else None
-    try:
-        path = train(
-            None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
-        )
-    except (ValueError, FileNotFoundError, FileExistsError, runs.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(f"run directory: {path}")
-    return 0
+    return runs.run_training_cli(train, config, ns, argv)
 
 
 if __name__ == "__main__":
