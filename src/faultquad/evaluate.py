@@ -43,6 +43,12 @@ Adaptation (context methods, latent size > 0; paper §II-C, method.md §5):
 
 Non-context methods (latent size 0) and ``reference`` run only the scored episode.
 
+Several devices (``--devices N``, 0 = all; :mod:`faultquad.distributed`): the lock and episode
+axes are flattened into one batch, padded to a multiple of N (padding repeats the last item and
+is dropped afterwards) and sharded over a 1-D mesh (``NamedSharding``; policy parameters
+replicated, the seed axis kept whole on every device); the numbers are those of the
+one-device sweep. Multi-host: only process 0 writes ``--out``.
+
 Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol), ``results.csv``,
 ``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
@@ -69,8 +75,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from faultquad import distributed, faults, metrics, runs
 from faultquad import env as fq_env
-from faultquad import faults, metrics, runs
 from faultquad.agents.pearl import networks as nets
 from faultquad.replay import transition_to_context
 
@@ -480,6 +486,57 @@ def sweep_fn(
     return _SWEEP_CACHE[key]
 
 
+def sharded_sweep_fn(
+    source: PolicySource,
+    env_config: fq_env.EnvConfig,
+    protocol: Protocol,
+    record_qpos: bool,
+    num_devices: int,
+):
+    """:func:`sweep_fn` with the (lock x episode) batch sharded over ``num_devices`` devices.
+
+    Same signature and result ``(L, S, E, ...)``; inside, a vmap over seeds of a vmap over the
+    flattened, padded lock x episode axis, jitted with that axis split over the mesh."""
+    context = source.latent_size > 0
+    online_k = (protocol.online_context or source.context_size) if context else 0
+    key = (
+        "sharded", num_devices, _spec_key(source), env_config, protocol if context else None,
+        online_k, record_qpos,
+    )  # fmt: skip
+    if key not in _SWEEP_CACHE:
+        env = fq_env.FaultQuadEnv(env_config)
+        mesh = distributed.make_mesh(num_devices)
+        ep = make_episode_fn(source.networks, env, protocol, online_k, record_qpos)
+        over_m = jax.vmap(ep, in_axes=(None, None, None, None, 0, 0))
+        over_s = jax.vmap(over_m, in_axes=(0, 0, None, None, None, 0))
+        rep = distributed.replicated_sharding(mesh)
+        items = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(0))
+        per_seed = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(1))
+        jitted = jax.jit(
+            over_s, in_shardings=(rep, rep, rep, rep, items, per_seed), out_shardings=per_seed
+        )
+
+        def run(actor, encoder, offset, scale, fault, keys):
+            num_locks = jax.tree.leaves(fault)[0].shape[0]
+            num_seeds, episodes = keys.shape[:2]
+            m = num_locks * episodes
+            pad = distributed.pad_to_multiple(m, num_devices)
+            idx = np.minimum(np.arange(pad), m - 1)  # padding repeats the last item
+            lock_idx, ep_idx = idx // episodes, idx % episodes
+            fault_m = jax.tree.map(lambda x: jnp.asarray(x)[lock_idx], fault)
+            keys_m = jnp.asarray(keys)[:, ep_idx]
+            out = distributed.to_host(jitted(actor, encoder, offset, scale, fault_m, keys_m))
+
+            def unflatten(x):
+                x = np.asarray(x)[:, :m].reshape((num_seeds, num_locks, episodes) + x.shape[2:])
+                return np.swapaxes(x, 0, 1)
+
+            return jax.tree.map(unflatten, out)
+
+        _SWEEP_CACHE[key] = (env, run)
+    return _SWEEP_CACHE[key]
+
+
 def episode_keys(seed: int, num_seeds: int, episodes: int) -> jax.Array:
     """``(S, E)`` keys: ``fold_in(fold_in(PRNGKey(seed), s), e)`` (shared by locks, sources)."""
     base = jax.random.PRNGKey(seed)
@@ -517,8 +574,11 @@ def evaluate_source(
     episode_length: float | None = None,
     seed: int = 0,
     record_qpos: bool = False,
+    num_devices: int = 1,
 ) -> SweepResult:
-    """Run one source's whole sweep (one jitted call) and compute the Table III criteria."""
+    """Run one source's whole sweep (one jitted call) and compute the Table III criteria.
+
+    ``num_devices`` > 1 (0: all) shards the sweep (:func:`sharded_sweep_fn`)."""
     if seeds < 1 or episodes < 1:
         raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
     protocol = protocol or Protocol()
@@ -526,7 +586,14 @@ def evaluate_source(
     if episode_length is not None:
         env_config = dataclasses.replace(env_config, episode_length_s=float(episode_length))
     t0 = time.time()
-    env, fn = sweep_fn(source, env_config, protocol, record_qpos)
+    try:
+        num_devices = distributed.resolve_num_devices(num_devices)
+    except ValueError as e:
+        raise EvaluationError(f"--devices: {e}") from None
+    if num_devices > 1:
+        env, fn = sharded_sweep_fn(source, env_config, protocol, record_qpos, num_devices)
+    else:
+        env, fn = sweep_fn(source, env_config, protocol, record_qpos)
     if source.num_trained_seeds > 1:
         n_seeds = min(seeds, source.num_trained_seeds)
         seed_axis = f"trained seeds 0..{n_seeds - 1}"
@@ -738,8 +805,10 @@ def evaluate(
     snapshots: bool = False,
     snapshot_lock: str | None = None,
     quiet: bool = True,
+    num_devices: int = 1,
 ) -> dict[str, SweepResult]:
-    """Evaluate every source on every lock; write the outputs into ``out`` (if given)."""
+    """Evaluate every source on every lock; write the outputs into ``out`` (if given; on
+    process 0 only). ``num_devices`` > 1 (0: all) shards every sweep over the devices."""
     protocol = protocol or Protocol()
     fault_set = faults.parse_fault_set(locks)
     if snapshot_lock is not None and snapshot_lock not in fault_set.names:
@@ -758,10 +827,11 @@ def evaluate(
     results: dict[str, SweepResult] = {}
     for name, src in zip(method_names, loaded, strict=True):
         res = evaluate_source(
-            src, fault_set, seeds, episodes, protocol, episode_length, seed, snapshots
-        )
+            src, fault_set, seeds, episodes, protocol, episode_length, seed, snapshots,
+            num_devices=num_devices,
+        )  # fmt: skip
         results[name] = res
-        if not quiet:
+        if not quiet and distributed.is_main_process():
             print(
                 f"{name}: {len(res.locks)} locks × {res.num_seeds} seeds × {res.episodes} "
                 f"episodes in {res.wall_s:.1f} s (incl. compile)",
@@ -772,7 +842,7 @@ def evaluate(
         raise EvaluationError(
             f"sources have different episode lengths {sorted(durations)} s; pass --episode-length"
         )
-    if out is None:
+    if out is None or not distributed.is_main_process():
         return results
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -854,12 +924,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--reward-curves", action="store_true", help="write fig3_rewards.png")
     p.add_argument("--snapshots", action="store_true", help="write fig4_snapshots.png")
     p.add_argument("--snapshot-lock", default=None, help="lock of the snapshots (default first)")
+    p.add_argument(
+        "--devices", type=int, default=1, help="devices to shard each sweep over (0: all)"
+    )
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
+    distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
     try:
         protocol = Protocol(
             kind=args.protocol,
@@ -883,6 +957,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             snapshots=args.snapshots,
             snapshot_lock=args.snapshot_lock,
             quiet=args.quiet,
+            num_devices=args.devices,
         )
     except (
         EvaluationError,
@@ -893,7 +968,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not args.quiet:
+    if not args.quiet and distributed.is_main_process():
         print(f"results in {args.out}")
     return 0
 

@@ -19,6 +19,17 @@ noref_metarl    absolute       5             train
 Collection (PEARL): each parallel env carries a task (its fault's index in the training set);
 at every iteration each env draws, with probability ``collect_prior_fraction``, a z from the prior
 N(0, I), otherwise the z of its task's posterior given that task's recent context (sampler S_c).
+
+Several devices (``--num-devices N``, 0 = all; :mod:`faultquad.distributed`): the iteration
+runs under ``jax.shard_map`` over a 1-D mesh. Each device steps ``num_envs / N`` envs and keeps
+their transitions in its own shard of every task's replay (``replay_capacity / N`` slots per
+task), collects with z from its own shard's context, and takes every gradient step on its own
+``batch_size / N`` transitions per task (so ``batch_size`` stays the global batch) with its own
+context of ``context_size`` transitions (from its shard's ``context_window / N`` newest ones);
+gradients and metrics are averaged across devices, the parameters and optimizer states are
+replicated. ``num_envs``, ``replay_capacity`` and ``agent.batch_size`` must be multiples of N.
+With N = 1 the program is exactly the unsharded one. Multi-host: only process 0 writes the run
+directory (logs, checkpoints); the others compute and read it.
 """
 
 from __future__ import annotations
@@ -37,8 +48,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.experimental import multihost_utils
+from jax.sharding import PartitionSpec as P
 
-from faultquad import __version__, actions, faults, runs
+from faultquad import __version__, actions, distributed, faults, runs
 from faultquad import env as fq_env
 from faultquad.agents.pearl import losses
 from faultquad.agents.pearl import networks as nets
@@ -107,6 +120,13 @@ class TrainConfig:
     run_root: str = field(default="runs", metadata={"help": "directory holding run directories"})
     name: str = field(default="", metadata={"help": "run name (default: <method>-s<seed>-<time>)"})
     tensorboard: bool = field(default=True, metadata={"help": "also write TensorBoard events"})
+    num_devices: int = field(
+        default=1,
+        metadata={
+            "help": "devices the run is sharded over (1-D mesh; 0: all devices); num_envs, "
+            "replay_capacity and agent.batch_size must be multiples of it"
+        },
+    )
     time_limit_s: float = field(
         default=0.0,
         metadata={"help": "checkpoint and stop once this wall time (s) has passed; 0: no limit"},
@@ -130,6 +150,10 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.num_devices < 0:
+            raise ValueError(f"TrainConfig.num_devices must be >= 0, got {self.num_devices}")
+        if self.num_devices > 0:
+            self.check_divisible(self.num_devices)
         if not 0.0 <= self.collect_prior_fraction <= 1.0:
             raise ValueError(
                 "TrainConfig.collect_prior_fraction must lie in [0, 1], got "
@@ -145,6 +169,15 @@ class TrainConfig:
     @property
     def fault_set(self) -> faults.FaultSet:
         return faults.parse_fault_set(self.train_locks)
+
+    def check_divisible(self, num_devices: int) -> None:
+        """ValueError unless the sharded sizes are multiples of ``num_devices``."""
+        for what, value in (
+            ("TrainConfig.num_envs", self.num_envs),
+            ("TrainConfig.replay_capacity", self.replay_capacity),
+            ("TrainConfig.agent.batch_size", self.agent.batch_size),
+        ):
+            distributed.check_divisible(what, value, num_devices)
 
 
 def _preset(mode: str, latent: int, locks: str, method: str) -> dict[str, Any]:
@@ -228,6 +261,51 @@ class Trainer:
         auto = max(1, cfg.num_envs * cfg.env_steps_per_iteration // self.num_tasks)
         return cfg.context_window or auto
 
+    # -- devices -------------------------------------------------------------------------
+    @functools.cached_property
+    def num_devices(self) -> int:
+        """Devices the run is sharded over (``config.num_devices``, 0 resolved to all)."""
+        n = distributed.resolve_num_devices(self.config.num_devices)
+        self.config.check_divisible(n)
+        return n
+
+    @functools.cached_property
+    def mesh(self) -> jax.sharding.Mesh | None:
+        """The 1-D device mesh; None for one device (the unsharded program)."""
+        return distributed.make_mesh(self.num_devices) if self.num_devices > 1 else None
+
+    @functools.cache  # noqa: B019
+    def state_specs(self) -> TrainState:
+        """PartitionSpecs of the global TrainState (module docstring of faultquad.distributed):
+        envs on axis 1, replay capacity on axis 2, device-major ring pointers on axis 1,
+        everything else replicated."""
+        abstract = jax.eval_shape(self._global_init_fn(1), self._seed_keys())
+        envs, cap, rep = distributed.sharded_spec(1), distributed.sharded_spec(2), P()
+        return TrainState(
+            env_state=jax.tree.map(lambda _: envs, abstract.env_state),
+            replay=ReplayBuffer(
+                data=jax.tree.map(lambda _: cap, abstract.replay.data),
+                insert_pos=envs,
+                size=envs,
+            ),
+            agent=jax.tree.map(lambda _: rep, abstract.agent),
+            rng=rep,
+            episode_return=envs,
+            iteration=rep,
+            env_steps=rep,
+        )
+
+    def state_shardings(self) -> TrainState | None:
+        """NamedShardings of the global TrainState on :attr:`mesh` (None: one device)."""
+        if self.mesh is None:
+            return None
+        return distributed.shardings(self.mesh, self.state_specs())
+
+    def place(self, ts: TrainState) -> TrainState:
+        """Put a (restored, host) state onto the devices the run shards over."""
+        sh = self.state_shardings()
+        return ts if sh is None else distributed.place(ts, sh)
+
     # -- init ----------------------------------------------------------------------------
     def init_one(self, rng: jax.Array) -> TrainState:
         k_env, k_agent, k_run = jax.random.split(rng, 3)
@@ -245,38 +323,75 @@ class Trainer:
             env_steps=jnp.int32(0),
         )
 
+    def _seed_keys(self) -> jax.Array:
+        return jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.num_seeds)
+
     def init(self) -> TrainState:
-        """Fresh state for all seeds, determined by ``config.seed`` alone."""
-        keys = jax.random.split(jax.random.PRNGKey(self.config.seed), self.config.num_seeds)
-        return self._init_fn()(keys)
+        """Fresh state for all seeds, determined by ``config.seed`` alone (on several devices:
+        the same values, with the per-device replay pointers of the sharded layout)."""
+        if self.mesh is None:
+            return self._init_fn()(self._seed_keys())
+        fn = jax.jit(self._global_init_fn(self.num_devices), out_shardings=self.state_shardings())
+        return fn(self._seed_keys())
 
     @functools.cache  # noqa: B019
     def _init_fn(self):
         return jax.jit(jax.vmap(self.init_one))
 
+    def _global_init_fn(self, num_devices: int):
+        """vmap(init_one) with the ring pointers repeated per device: ``(S, D * T)``."""
+
+        def init(keys: jax.Array) -> TrainState:
+            ts = jax.vmap(self.init_one)(keys)
+            if num_devices == 1:
+                return ts
+            tile = lambda x: jnp.tile(x, (1, num_devices))  # noqa: E731
+            replay = ts.replay.replace(
+                insert_pos=tile(ts.replay.insert_pos), size=tile(ts.replay.size)
+            )
+            return ts.replace(replay=replay)
+
+        return init
+
     # -- one iteration -------------------------------------------------------------------
-    def task_posteriors(self, ts: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _window(self, num_shards: int) -> int:
+        """S_c window of one replay shard (the whole window when unsharded)."""
+        return self.context_window if num_shards == 1 else max(1, self.context_window // num_shards)
+
+    def task_posteriors(
+        self, ts: TrainState, rng: jax.Array, num_shards: int = 1
+    ) -> tuple[jax.Array, jax.Array]:
         """(mu, var) per task from S_c (prior where a task has no data yet)."""
         cfg = self.config
         ctx = sample_recent_context(
             ts.replay, rng, jnp.arange(self.num_tasks), cfg.agent.context_size,
-            self.context_window, cfg.agent.use_next_obs_in_context,
+            self._window(num_shards), cfg.agent.use_next_obs_in_context,
         )  # fmt: skip
         mask = jnp.broadcast_to((ts.replay.size > 0)[:, None], ctx.shape[:2])
         return nets.infer_posterior(self.networks, ts.agent.params.encoder, ctx, mask)
 
     def collect(
-        self, ts: TrainState, random_actions: bool
+        self, ts: TrainState, random_actions: bool, axis_name: str | None = None
     ) -> tuple[TrainState, dict[str, jax.Array]]:
-        """``env_steps_per_iteration`` steps of every env into the replay."""
+        """``env_steps_per_iteration`` steps of every env into the replay.
+
+        ``axis_name``: under ``shard_map``, ``ts`` is this device's shard (its envs, its replay
+        shard); its randomness is folded with the device index and the metrics are reduced
+        over the devices."""
         cfg = self.config
         latent = self.networks.latent_size
+        num_envs = ts.episode_return.shape[0]  # this device's envs
+        shards = cfg.num_envs // num_envs
         rng, k_ctx, k_task_z, k_prior_z, k_use, k_steps = jax.random.split(ts.rng, 6)
+        dkey = functools.partial(distributed.device_key, axis_name=axis_name)
+        k_ctx, k_task_z, k_prior_z, k_use, k_steps = map(
+            dkey, (k_ctx, k_task_z, k_prior_z, k_use, k_steps)
+        )
         if latent > 0:
-            mu, var = self.task_posteriors(ts, k_ctx)
+            mu, var = self.task_posteriors(ts, k_ctx, shards)
             task_z = nets.sample_z(k_task_z, mu, var)  # (T, L)
-            prior_z = jax.random.normal(k_prior_z, (cfg.num_envs, latent))
-            use_prior = jax.random.uniform(k_use, (cfg.num_envs,)) < cfg.collect_prior_fraction
+            prior_z = jax.random.normal(k_prior_z, (num_envs, latent))
+            use_prior = jax.random.uniform(k_use, (num_envs,)) < cfg.collect_prior_fraction
         params = ts.agent.params
 
         def step(carry, key):
@@ -288,7 +403,7 @@ class Trainer:
                 z = jnp.where(use_prior[:, None], prior_z, task_z[task_id])
             if random_actions:
                 action = jax.random.uniform(
-                    key, (cfg.num_envs, self.env.action_size), minval=-1, maxval=1
+                    key, (num_envs, self.env.action_size), minval=-1, maxval=1
                 )
             else:
                 action, _ = nets.policy_sample(self.networks, params.actor, obs, z, key)
@@ -318,16 +433,19 @@ class Trainer:
         (env_state, replay, ep_return), stats = jax.lax.scan(
             step, (ts.env_state, ts.replay, ts.episode_return), keys
         )
-        episodes = jnp.sum(stats["episodes"])
+        total = functools.partial(distributed.axis_sum, axis_name=axis_name)
+        mean = functools.partial(distributed.axis_mean, axis_name=axis_name)
+        episodes = total(jnp.sum(stats["episodes"]))
+        return_sum = total(jnp.sum(stats["return_sum"]))
         metrics = {
             "episode_return": jnp.where(
-                episodes > 0, jnp.sum(stats["return_sum"]) / jnp.maximum(episodes, 1), jnp.nan
+                episodes > 0, return_sum / jnp.maximum(episodes, 1), jnp.nan
             ),
             "episodes": episodes,
-            "fall_rate": jnp.sum(stats["falls"]) / jnp.maximum(episodes, 1),
-            "nan_resets": jnp.sum(stats["nan_resets"]),
-            "step_reward": jnp.mean(stats["reward"]),
-            **{k: jnp.mean(stats[k]) for k in stats if k.startswith("reward/")},
+            "fall_rate": total(jnp.sum(stats["falls"])) / jnp.maximum(episodes, 1),
+            "nan_resets": total(jnp.sum(stats["nan_resets"])),
+            "step_reward": mean(jnp.mean(stats["reward"])),
+            **{k: mean(jnp.mean(stats[k])) for k in stats if k.startswith("reward/")},
         }
         new = ts.replace(
             env_state=env_state,
@@ -338,27 +456,41 @@ class Trainer:
         )
         return new, metrics
 
-    def update(self, ts: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-        """``grad_steps_per_iteration`` gradient steps on batches from the replay."""
+    def update(
+        self, ts: TrainState, axis_name: str | None = None
+    ) -> tuple[TrainState, dict[str, jax.Array]]:
+        """``grad_steps_per_iteration`` gradient steps on batches from the replay.
+
+        ``axis_name``: under ``shard_map`` every device samples ``batch_size / N`` transitions
+        per task (and its context) from its replay shard; the tasks of a step are the same on
+        every device and the gradients are averaged (``sgd_step(axis_name=...)``)."""
         cfg = self.config
         rng, k_steps = jax.random.split(ts.rng)
         meta_batch = cfg.meta_batch or self.num_tasks
         replay = ts.replay
+        shards = cfg.num_envs // ts.episode_return.shape[0]
+        batch_size = cfg.agent.batch_size // shards
+        window = self._window(shards)
 
         def grad_step(agent, key):
             k_tasks, k_batch, k_ctx, k_sgd = jax.random.split(key, 4)
+            k_batch, k_ctx, k_sgd = (
+                distributed.device_key(k, axis_name) for k in (k_batch, k_ctx, k_sgd)
+            )
             if meta_batch == self.num_tasks:
                 tasks = jnp.arange(self.num_tasks)
             else:
                 tasks = jax.random.choice(k_tasks, self.num_tasks, (meta_batch,), replace=False)
-            batch = replay_sample(replay, k_batch, tasks, cfg.agent.batch_size)
+            batch = replay_sample(replay, k_batch, tasks, batch_size)
             context = None
             if self.networks.latent_size > 0:
                 context = sample_recent_context(
-                    replay, k_ctx, tasks, cfg.agent.context_size, self.context_window,
+                    replay, k_ctx, tasks, cfg.agent.context_size, window,
                     cfg.agent.use_next_obs_in_context,
                 )  # fmt: skip
-            return losses.sgd_step(self.networks, cfg.agent, agent, batch, context, k_sgd)
+            return losses.sgd_step(
+                self.networks, cfg.agent, agent, batch, context, k_sgd, axis_name=axis_name
+            )
 
         agent, metrics = jax.lax.scan(
             grad_step, ts.agent, jax.random.split(k_steps, cfg.grad_steps_per_iteration)
@@ -367,16 +499,32 @@ class Trainer:
 
     @functools.cache  # noqa: B019 - trainers live as long as the process by design
     def iteration_fn(self, warmup: bool):
-        """The jitted (over seeds vmapped) training iteration; ``warmup`` collects randomly."""
+        """The jitted (over seeds vmapped) training iteration; ``warmup`` collects randomly.
+        On several devices: the same iteration under ``shard_map`` over :attr:`mesh`."""
+        return self.iteration_fn_on(self.mesh, warmup)
+
+    def iteration_fn_on(self, mesh: jax.sharding.Mesh | None, warmup: bool):
+        """:meth:`iteration_fn` on ``mesh`` (None: unsharded); uncached, for tests/benchmarks."""
+        axis_name = None if mesh is None else distributed.AXIS
 
         def one(ts: TrainState):
-            ts, metrics = self.collect(ts, random_actions=warmup)
+            ts, metrics = self.collect(ts, random_actions=warmup, axis_name=axis_name)
             if not warmup and self.config.grad_steps_per_iteration > 0:
-                ts, update_metrics = self.update(ts)
+                ts, update_metrics = self.update(ts, axis_name=axis_name)
                 metrics.update(update_metrics)
             return ts.replace(iteration=ts.iteration + 1), metrics
 
-        return jax.jit(jax.vmap(one))
+        if mesh is None:
+            return jax.jit(jax.vmap(one))
+        self.config.check_divisible(mesh.size)
+        specs = self.state_specs()
+        # check_vma=False: MJX's solver (lax.cond on per-env values) is not written for JAX's
+        # replication typing; replication of the P() outputs comes from the pmean-ed
+        # gradients and metrics instead (tests/test_sharding.py checks it).
+        sharded = jax.shard_map(
+            jax.vmap(one), mesh=mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False
+        )
+        return jax.jit(sharded)
 
 
 def _compute_key(config: TrainConfig) -> TrainConfig:
@@ -463,8 +611,11 @@ def train(
 ) -> Path:
     """Run a new training (``config``) or continue one (``resume`` = its run directory).
 
-    A resumed run takes its stored config; ``iterations`` may extend it.
+    A resumed run takes its stored config; ``iterations`` may extend it. Multi-process runs
+    (:func:`faultquad.distributed.maybe_initialize_distributed`): every process computes, only
+    process 0 writes the run directory (give ``--name`` so all processes agree on it).
     """
+    main = distributed.is_main_process()
     if resume:
         path = Path(resume)
         if not (path / "config.json").is_file():
@@ -477,25 +628,59 @@ def train(
         if config is None:
             raise ValueError("train() needs a config for a new run")
         name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+        if not main:  # process 0 alone creates and writes the run directory
+            return _train_worker(config, None, Path(config.run_root) / name)
         run_dir = runs.RunDir(config.run_root, name)
+    if not main:
+        return _train_worker(config, run_dir.path / "checkpoints", run_dir.path)
     if resume:  # the stored config, possibly with more iterations
         runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
     else:
         run_dir.write_config(config)
     trainer = Trainer.build(config)
     store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
-    start = 0
-    state = None
-    if resume:
-        restored = store.restore_latest(_abstract_state(trainer))
-        if restored is not None:
-            start, state, _ = restored
-    if state is None:
-        state = trainer.init()
+    start, state = _initial_state(trainer, store if resume else None)
     logger = run_dir.metrics(
         tensorboard=config.tensorboard, truncate_after=start if resume else None
     )
     run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+    _loop(config, trainer, state, start, store, logger, quiet)
+    logger.close()
+    return run_dir.path
+
+
+def _initial_state(trainer: Trainer, store: runs.CheckpointStore | None) -> tuple[int, TrainState]:
+    """(start iteration, state on the run's devices): the newest checkpoint or a fresh init."""
+    if store is not None:
+        restored = store.restore_latest(_abstract_state(trainer))
+        if restored is not None:
+            start, state, _ = restored
+            return start, trainer.place(state)
+    return 0, trainer.init()
+
+
+def _train_worker(config: TrainConfig, checkpoints: Path | None, path: Path) -> Path:
+    """A non-zero process of a multi-process run: same computation, writes nothing."""
+    trainer = Trainer.build(config)
+    store = None
+    if checkpoints is not None and checkpoints.is_dir():
+        store = runs.CheckpointStore(checkpoints, max_to_keep=None, create=False)
+    start, state = _initial_state(trainer, store)
+    _loop(config, trainer, state, start, None, None, quiet=True)
+    return path
+
+
+def _loop(
+    config: TrainConfig,
+    trainer: Trainer,
+    state: TrainState,
+    start: int,
+    store: runs.CheckpointStore | None,
+    logger: Any,
+    quiet: bool,
+) -> None:
+    """Iterations ``start..config.iterations``; ``store`` / ``logger`` None on other processes
+    than 0 (they still take part in the collective gather of a checkpoint)."""
     warm_fn = trainer.iteration_fn(warmup=True)
     learn_fn = trainer.iteration_fn(warmup=False)
     progress = runs.ProgressTracker(config.iterations, start_step=start)
@@ -517,7 +702,8 @@ def train(
             iteration_s=dt,
             wall_s=time.time() - t_start,
         )
-        logger.log(it + 1, host)
+        if logger is not None:
+            logger.log(it + 1, host)
         if not quiet:
             shown = {
                 k: host[k]
@@ -526,14 +712,17 @@ def train(
             }
             print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
         out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
+        if jax.process_count() > 1:  # every process must stop at the same iteration
+            out_of_time = bool(multihost_utils.broadcast_one_to_all(np.asarray(out_of_time)))
         if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations or out_of_time:
-            store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
+            host_state = distributed.to_host(state)  # collective when multi-process
+            if store is not None:
+                extra = {"iteration": it + 1, "env_steps": host["env_steps"]}
+                store.save(it + 1, host_state, extra)
         if out_of_time:
             if not quiet:
                 print(f"time limit {config.time_limit_s} s reached after {it + 1} iterations")
             break
-    logger.close()
-    return run_dir.path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -542,6 +731,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if train_mb.handles(argv):
         return train_mb.main(argv)
+    distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
     parser = argparse.ArgumentParser(
         prog="python -m faultquad.train",
         description=__doc__,

@@ -339,6 +339,7 @@ def sgd_step(
     context: Array | None,
     rng: Array,
     context_mask: Array | None = None,
+    axis_name: str | None = None,
 ) -> tuple[TrainingState, Metrics]:
     """One gradient step on all networks (eq. 12-14) + Polyak update of V-bar.
 
@@ -346,6 +347,12 @@ def sgd_step(
     context: ``(T, N_ctx, context_dim)`` from S_c (ignored, may be None, when latent_size == 0);
     context_mask: optional ``(T, N_ctx)``. One z per task is shared by that task's batch.
     ``networks`` and ``config`` are static (close over them or mark them static under jit).
+
+    ``axis_name``: data-parallel training under ``shard_map`` / a named ``vmap`` axis — every
+    device holds its own shard of the batch (and its own context); the gradients, the entropy
+    gap of the temperature update and the metrics are ``jax.lax.pmean``-ed over that axis, so
+    replicated parameters and optimizer states stay identical on every device. None (default):
+    no collective, exactly the single-device step.
     """
     _check_shapes(networks, batch, context)
     opt = make_optimizers(config)
@@ -372,6 +379,8 @@ def sgd_step(
         critic_encoder_objective, argnums=(0, 1), has_aux=True
     )(params.critic, params.encoder)
     z_bar = jax.lax.stop_gradient(z)
+    if axis_name is not None:
+        g_critic, g_encoder = jax.lax.pmean((g_critic, g_encoder), axis_name)
 
     # --- actor (eq. 14) --------------------------------------------------------------------
     (pi_loss, (min_q_new, log_prob_new, pi_metrics)), g_actor = jax.value_and_grad(
@@ -384,6 +393,9 @@ def sgd_step(
         lambda p: value_loss(networks, config, p, batch, z_bar, min_q_new, log_prob_new, alpha),
         has_aux=True,
     )(params.value)
+
+    if axis_name is not None:
+        g_actor, g_value = jax.lax.pmean((g_actor, g_value), axis_name)
 
     def apply(name: str, p: Any, g: Any, s: Any) -> tuple[Any, Any]:
         updates, s = opt[name].update(g, s, p)
@@ -399,7 +411,10 @@ def sgd_step(
         target = (
             -float(networks.action_size) if config.target_entropy is None else config.target_entropy
         )
-        entropy_gap = jax.lax.stop_gradient(jnp.mean(log_prob_new) + target)
+        mean_log_prob = jnp.mean(log_prob_new)
+        if axis_name is not None:
+            mean_log_prob = jax.lax.pmean(mean_log_prob, axis_name)
+        entropy_gap = jax.lax.stop_gradient(mean_log_prob + target)
         g_alpha = -entropy_gap  # d/d log_alpha of -log_alpha * (log pi + target)
         updates, alpha_s = opt["alpha"].update(g_alpha, alpha_s, log_alpha)
         log_alpha = optax.apply_updates(log_alpha, updates)
@@ -445,4 +460,6 @@ def sgd_step(
                 "z/sample_std": jnp.std(z),
             }
         )
+    if axis_name is not None:
+        metrics = jax.lax.pmean(metrics, axis_name)
     return new_state, metrics
