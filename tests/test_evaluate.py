@@ -14,11 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_configs import tiny_train_config
 
 from faultquad import env as fq_env
 from faultquad import evaluate, export, faults, inference, train
 from faultquad.agents.pearl import networks as pn
-from faultquad.agents.pearl.losses import AgentConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"
 LOCKS = "none,HR_knee"
@@ -27,27 +27,14 @@ SHORT = ["--episode-length", "0.2", "--explore-steps", "5", "--seeds", "2", "--e
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cfg = train.TrainConfig(
+    cfg = tiny_train_config(
+        tmp_path_factory.mktemp("runs"),
         method="ref_metarl",
         num_seeds=2,
-        num_envs=4,
         iterations=2,
-        env_steps_per_iteration=4,
         grad_steps_per_iteration=1,
-        warmup_iterations=1,
-        replay_capacity=64,
-        checkpoint_every=1,
-        run_root=str(tmp_path_factory.mktemp("runs")),
+        keep_checkpoints=2,
         name="tiny",
-        tensorboard=False,
-        agent=AgentConfig(
-            encoder_hidden=(16, 16),
-            actor_hidden=(16, 16),
-            critic_hidden=(16, 16),
-            value_hidden=(16, 16),
-            batch_size=8,
-            context_size=4,
-        ),
     )
     return train.train(cfg, quiet=True)
 

@@ -13,36 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_configs import tiny_train_config
 
 from faultquad import runs, train
-from faultquad.agents.pearl.losses import AgentConfig
-
-TINY_AGENT = AgentConfig(
-    encoder_hidden=(16, 16),
-    actor_hidden=(16, 16),
-    critic_hidden=(16, 16),
-    value_hidden=(16, 16),
-    batch_size=8,
-    context_size=4,
-)
 
 
 def tiny(tmp_path, **kw) -> train.TrainConfig:
-    base = dict(
-        num_envs=4,
-        iterations=3,
-        env_steps_per_iteration=4,
-        grad_steps_per_iteration=2,
-        warmup_iterations=1,
-        replay_capacity=64,
-        checkpoint_every=1,
-        keep_checkpoints=3,
-        run_root=str(tmp_path),
-        tensorboard=False,
-        agent=TINY_AGENT,
-    )
-    base.update(kw)
-    return train.TrainConfig(**base)
+    return tiny_train_config(tmp_path, **kw)
 
 
 def _leaves_equal(a, b) -> bool:
