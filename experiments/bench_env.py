@@ -3,6 +3,8 @@
 For each ``num_envs``:
   (a) bare: ``jax.vmap`` of a ``lax.scan`` over control steps of ``n_substeps`` ``mjx.step`` calls
       on the same model, constant controls;
+  (c) with ``--breakdown``: the vmapped ``FaultQuadEnv.step_unchecked`` alone (locks, generator,
+      PD, observation, reward; no NaN handling, no auto-reset), to attribute the cost of (b);
   (b) full: ``VecEnv.step`` (per-env lock model, trot generator, residual actions, PD at every
       physics step, observation, six reward terms, NaN check, auto-reset with a fresh fault drawn
       from ``all8``), random policy actions.
@@ -58,6 +60,22 @@ def _full_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
     return lambda: run(state0, jax.random.PRNGKey(1)).obs
 
 
+def _step_only_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
+    vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
+    state0 = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+    step = jax.vmap(env.step_unchecked)
+
+    @jax.jit
+    def run(state, rng):
+        def body(s, key):
+            a = jax.random.uniform(key, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            return step(s, a)[0], None
+
+        return jax.lax.scan(body, state, jax.random.split(rng, steps))[0]
+
+    return lambda: run(state0, jax.random.PRNGKey(1)).obs
+
+
 def _time(fn, repeats: int) -> float:
     jax.block_until_ready(fn())  # compile + warm up
     best = float("inf")
@@ -75,6 +93,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-envs", default="256,1024", help="comma-separated batch sizes")
     parser.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
+    parser.add_argument(
+        "--breakdown", action="store_true", help="also time the step without auto-reset (c)"
+    )
     parser.add_argument("--out", default=None, help="append the Markdown table to this file")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.num_envs.split(",")]
@@ -86,14 +107,17 @@ def main(argv: list[str] | None = None) -> None:
         f"steps per control step, {args.steps} control steps per call",
         "",
         "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) "
-        "| ratio b/a |",
-        "| ---: | ---: | ---: | ---: |",
+        "| ratio b/a |" + (" step only (c) | ratio c/a |" if args.breakdown else ""),
+        "| ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if args.breakdown else ""),
     ]
     print("\n".join(rows), flush=True)
     for n in sizes:
         bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
         full = n * args.steps / _time(_full_fn(env, n, args.steps), args.repeats)
         row = f"| {n} | {bare:,.0f} | {full:,.0f} | {full / bare:.3f} |"
+        if args.breakdown:
+            only = n * args.steps / _time(_step_only_fn(env, n, args.steps), args.repeats)
+            row += f" {only:,.0f} | {only / bare:.3f} |"
         rows.append(row)
         print(row, flush=True)
     if args.out:

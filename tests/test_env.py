@@ -299,6 +299,67 @@ def test_vec_env_auto_reset_draws_faults_and_keeps_transition(env):
     np.testing.assert_array_equal(np.asarray(new.info["next_obs"])[4:], np.asarray(new.obs)[4:])
 
 
+def test_feet_world_positions_equal_mujoco_kinematics():
+    """The closed-form world foot positions (used for the foot-velocity reward) equal the
+    ``<leg>_foot_site`` positions of plain MuJoCo's kinematics, base rotated and displaced."""
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(3)
+    lo, hi = robot.JOINT_RANGE[:, 0], robot.JOINT_RANGE[:, 1]
+    sites = [m.site(f"{leg}_foot_site").id for leg in robot.LEG_NAMES]
+    for _ in range(5):
+        quat = rng.normal(size=4)
+        d.qpos[:] = np.concatenate(
+            [rng.normal(size=3), quat / np.linalg.norm(quat), rng.uniform(lo, hi)]
+        )
+        mujoco.mj_kinematics(m, d)
+        got = np.asarray(E.feet_world_positions(jnp.asarray(d.qpos, jnp.float32)))
+        np.testing.assert_allclose(got, d.site_xpos[sites], atol=2e-6)
+
+
+def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
+    """An auto-reset env carries exactly the state fields, obs and info of ``env.reset`` (which
+    runs kinematics); its next step equals stepping that full reset; an exploded env leaves no
+    NaN anywhere in the batch state."""
+    vec = E.VecEnv(env, faults.parse_fault_set("train"), num_envs=3)
+    state = jax.jit(vec.reset)(jax.random.PRNGKey(4))
+    qpos = state.data.qpos.at[0, 2].set(0.1)  # env 0 falls
+    qvel = state.data.qvel.at[1, 8].set(jnp.nan)  # env 1 explodes
+    state = state.replace(data=state.data.replace(qpos=qpos, qvel=qvel))
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32)
+    step = jax.jit(vec.step)
+    new = step(state, cmd)
+    np.testing.assert_array_equal(np.asarray(new.info["nan_reset"]), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(new.done), [1.0, 1.0, 0.0])
+    for leaf in jax.tree.leaves(new):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+    # The fresh episode of env 0 is env.reset's with the same key and fault (kinematics on).
+    # (VecEnv: rng -> (rng, reset_rng); reset_rng -> (fault_rng, key of env.reset).)
+    one = jax.tree.map(lambda x: x[0], new)
+    full = jax.jit(env.reset)(
+        jax.random.split(jax.random.split(state.info["rng"][0])[1])[1],
+        one.info["fault"],
+        one.info["task_id"],
+    )
+    for f in E.DATA_STATE_FIELDS:
+        for a, b in zip(
+            jax.tree.leaves(getattr(one.data, f)),
+            jax.tree.leaves(getattr(full.data, f)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f)
+    np.testing.assert_array_equal(np.asarray(one.obs), np.asarray(full.obs))
+    np.testing.assert_allclose(np.asarray(one.info["foot_pos"]), np.asarray(full.info["foot_pos"]))
+    # Stepping the auto-reset env equals stepping the fully consistent reset.
+    a = jnp.asarray(robot.J_INIT, jnp.float32)
+    s_auto, _ = jax.jit(env.step_unchecked)(one, a)
+    full = full.replace(info={**full.info, "rng": one.info["rng"]})
+    s_full, _ = jax.jit(env.step_unchecked)(full, a)
+    np.testing.assert_allclose(np.asarray(s_auto.obs), np.asarray(s_full.obs), atol=1e-5)
+    np.testing.assert_allclose(float(s_auto.reward), float(s_full.reward), atol=1e-5)
+
+
 def test_random_actions_stay_finite(env):
     """Thousands of env steps of random policy actions: no explosion, no NaN reset."""
     cfg = dataclasses.replace(CFG, action=actions.ActionConfig(mode="absolute"))

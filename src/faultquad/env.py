@@ -327,8 +327,20 @@ class FaultQuadEnv:
         return data, jnp.mean(power)
 
     # -- reset / step ---------------------------------------------------------------------
-    def reset(self, rng: jax.Array, fault: Fault, task_id: jax.Array | int = -1) -> State:
-        """A fresh episode in the standing pose (with small joint noise) under ``fault``."""
+    def reset(
+        self,
+        rng: jax.Array,
+        fault: Fault,
+        task_id: jax.Array | int = -1,
+        kinematics: bool = True,
+    ) -> State:
+        """A fresh episode in the standing pose (with small joint noise) under ``fault``.
+
+        ``kinematics=False`` skips ``mjx.kinematics``: only the state fields of ``data``
+        (:data:`DATA_STATE_FIELDS`) are then those of the new pose, the derived ones (``xpos``,
+        ``site_xpos``, ...) still the home pose's until the first ``step`` recomputes them. The
+        observation and ``info`` are the same either way (the auto-reset of :class:`VecEnv`
+        uses it: it is ~8 % of a control step's FLOPs, for fields nothing reads)."""
         rng, noise_rng = jax.random.split(rng)
         cfg = self.config
         noise = jax.random.uniform(
@@ -349,7 +361,8 @@ class FaultQuadEnv:
             eq_active=locked0,
             time=jnp.zeros_like(self._home_data.time),
         )
-        data = mjx.kinematics(model, data)
+        if kinematics:
+            data = mjx.kinematics(model, data)
         foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)
         foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
         gait_state = gait.init_gait_state(locked0, 0.0)
@@ -369,6 +382,7 @@ class FaultQuadEnv:
             "foot_contact": foot_contact,
             "foot_force_z": foot_force,
             "base_pos": data.qpos[0:3],
+            "foot_pos": feet_world_positions(qpos),
             "yaw": obs[OBS_SLICES["rpy"]][2],
             "q_ref": q_ref,
             "q_target": q_ref,
@@ -399,14 +413,15 @@ class FaultQuadEnv:
         q_target = actions.joint_targets(action, q_ref, cfg.action)
         model = self.model_for(fault)
         data0 = state.data.replace(eq_active=locked)
-        feet_before = data0.site_xpos[self._foot_site_ids]
+        feet_before = info["foot_pos"]
         data, power = self.physics(model, data0, q_target, locked)
 
         foot_force = self.foot_force_z(data)
         foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
         obs = self._observe(data, foot_contact)
         rpy = obs[OBS_SLICES["rpy"]]
-        foot_vel_x = (data.site_xpos[self._foot_site_ids, 0] - feet_before[:, 0]) / cfg.ctrl_dt
+        feet_after = feet_world_positions(data.qpos)
+        foot_vel_x = (feet_after[:, 0] - feet_before[:, 0]) / cfg.ctrl_dt
         heights = data.site_xpos[self._body_point_ids, 2]
         w = cfg.reward
         terms = {
@@ -446,6 +461,7 @@ class FaultQuadEnv:
             foot_contact=foot_contact,
             foot_force_z=foot_force,
             base_pos=data.qpos[0:3],
+            foot_pos=feet_after,
             yaw=rpy[2],
             q_ref=q_ref,
             q_target=q_target,
@@ -470,6 +486,22 @@ class FaultQuadEnv:
         return fresh.replace(done=jnp.float32(1.0), info=info)
 
 
+def feet_world_positions(qpos: jax.Array) -> jax.Array:
+    """(4, 3) world positions (m) of the foot centres (the ``<leg>_foot_site`` sites) for a
+    full ``qpos`` (19,): base position + base rotation @ the closed-form leg FK
+    (:func:`faultquad.gait.legs_fk`); equals ``mjx.kinematics`` without running it."""
+    rot = quat_to_mat(qpos[3:7])
+    return qpos[0:3] + gait.legs_fk(qpos[7:]) @ rot.T
+
+
+# The mjx.Data fields that carry state from one physics step to the next; mjx.step recomputes
+# every other field (kinematics, contacts, constraint rows, forces) from these before use.
+DATA_STATE_FIELDS: tuple[str, ...] = (
+    "time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl",
+    "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata",
+)  # fmt: skip
+
+
 def _replace_where(cond: jax.Array, if_true: State, if_false: State) -> State:
     """Per-environment select between two states (``cond`` is a scalar inside a vmap)."""
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), if_true, if_false)
@@ -490,22 +522,31 @@ class VecEnv:
         self.fault_set = fault_set
         self.num_envs = num_envs
 
-    def _reset_one(self, rng: jax.Array) -> State:
+    def _reset_one(self, rng: jax.Array, kinematics: bool = True) -> State:
         fault_rng, reset_rng = jax.random.split(rng)
         task_id, fault = self.fault_set.sample(fault_rng)
-        return self.env.reset(reset_rng, fault, task_id)
+        return self.env.reset(reset_rng, fault, task_id, kinematics=kinematics)
 
     def reset(self, rng: jax.Array) -> State:
         """Reset all ``num_envs`` environments, each with a fault drawn uniformly."""
         return jax.vmap(self._reset_one)(jax.random.split(rng, self.num_envs))
 
     def step(self, state: State, action: jax.Array) -> State:
-        """Step every environment; those that are done are reset with a newly drawn fault."""
+        """Step every environment; those that are done are reset with a newly drawn fault.
 
-        def one(s: State, a: jax.Array) -> State:
+        The reset costs no kinematics and no select over the derived fields of ``data``: a done
+        environment gets the new episode's :data:`DATA_STATE_FIELDS`, observation and ``info``,
+        while its derived fields (``xpos``, contacts, ...) stay those of the last step until the
+        next ``mjx.step`` recomputes them from the state (nothing reads them in between; call
+        ``env.reset`` for a fully consistent ``Data``). Only when some environment exploded are
+        the derived fields of the exploded ones replaced too (a batch-level ``lax.cond``), so no
+        NaN leaves ``step``.
+        """
+
+        def one(s: State, a: jax.Array) -> tuple[State, State, jax.Array]:
             stepped, exploded = self.env.step_unchecked(s, a)
             rng, reset_rng = jax.random.split(stepped.info["rng"])
-            fresh = self._reset_one(reset_rng)  # one reset serves both done and exploded envs
+            fresh = self._reset_one(reset_rng, kinematics=False)  # serves done and exploded
             zero = jnp.float32(0.0)
             # The transition's own record; an exploded one is flagged, zeroed and not learnt.
             record = {
@@ -515,18 +556,46 @@ class VecEnv:
                 "next_obs": jnp.where(exploded, fresh.obs, stepped.info["next_obs"]),
                 "rng": rng,
             }
+            done = (stepped.done > 0) | exploded
             stepped = stepped.replace(
+                obs=jnp.where(done, fresh.obs, stepped.obs),
                 reward=jnp.where(exploded, zero, stepped.reward),
                 done=jnp.where(exploded, 1.0, stepped.done),
                 metrics={k: jnp.where(exploded, zero, v) for k, v in stepped.metrics.items()},
-                info={**stepped.info, **record},
+                info=_where(done, {**fresh.info, **record}, {**stepped.info, **record}),
             )
-            reset_state = stepped.replace(
-                data=fresh.data, obs=fresh.obs, info={**fresh.info, **record}
-            )
-            return _replace_where(stepped.done > 0, reset_state, stepped)
+            return stepped, fresh, exploded
 
-        return jax.vmap(one)(state, action)
+        stepped, fresh, exploded = jax.vmap(one)(state, action)
+        done = stepped.done > 0
+        data = stepped.data
+        fields = {f.name for f in dataclasses.fields(data)} - {"_impl"}
+        state_fields = {f: getattr(data, f) for f in DATA_STATE_FIELDS}
+        new = _where(done, {f: getattr(fresh.data, f) for f in DATA_STATE_FIELDS}, state_fields)
+        data = data.replace(**new)
+        derived = sorted(fields - set(DATA_STATE_FIELDS)) + ["_impl"]
+
+        def scrub(d: mjx.Data) -> mjx.Data:
+            vals = _where(
+                exploded,
+                {f: getattr(fresh.data, f) for f in derived},
+                {f: getattr(d, f) for f in derived},
+            )
+            return d.replace(**vals)
+
+        data = jax.lax.cond(jnp.any(exploded), scrub, lambda d: d, data)
+        return stepped.replace(data=data)
+
+
+def _where(cond: jax.Array, if_true: Any, if_false: Any) -> Any:
+    """Leafwise select of two pytrees; ``cond`` is per environment (scalar or (N,)) and
+    broadcast over each leaf's trailing axes."""
+
+    def sel(a: jax.Array, b: jax.Array) -> jax.Array:
+        c = jnp.reshape(cond, cond.shape + (1,) * (jnp.ndim(b) - cond.ndim))
+        return jnp.where(c, a, b)
+
+    return jax.tree.map(sel, if_true, if_false)
 
 
 def make_env(config: EnvConfig | None = None, **overrides: Any) -> FaultQuadEnv:
