@@ -13,9 +13,11 @@
 #   bench                 env throughput table (experiments/bench_env.py) -> $OUT/bench_gpu.md
 #   reference             reference generator table -> $OUT/reference_gait.md
 #   train:METHOD:SECONDS  train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
-#                         -> /tmp/runs/METHOD; its metrics and log copied to $OUT
+#                         -> /tmp/runs/METHOD; its metrics, config and log copied to $OUT
+#                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags)
 #   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD
 #   eval                  evaluate every run in /tmp/runs plus the reference on all8 + none
+#                         (3 seeds x EVAL_EPISODES, default 16) -> $OUT/eval
 #   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,8 +34,8 @@ for step in "$@"; do
   echo "=== $step $(date +%T)"
   case $step in
     bench)
-      python3 experiments/bench_env.py --num-envs 256,1024,4096,16384,65536 --steps 50 \
-        --out "$OUT/bench_gpu.md" ;;
+      python3 experiments/bench_env.py --num-envs ${BENCH_SIZES:-256,1024,4096,16384,65536} \
+        --steps 50 --breakdown --out "$OUT/bench_gpu.md" ;;
     reference)
       python3 experiments/reference_gait.py --episodes 32 --seed 0 --out "$OUT/reference_gait.md" ;;
     train:*)
@@ -41,14 +43,16 @@ for step in "$@"; do
       # The GPU sizes of experiments/configs/gpu_ref_metarl.toml, for any method.
       python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
         --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" \
-        --num-seeds "${GPU_SEEDS:-1}" 2>&1 | tee "$OUT/train_$method.log"
-      cp "/tmp/runs/$method/metrics.csv" "$OUT/train_${method}_metrics.csv" ;;
+        --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
+      mkdir -p "$OUT/run_$method"
+      cp /tmp/runs/$method/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$method/" ;;
     export:*)
       method=${step#export:}
       python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method" ;;
     eval)
       python3 -m faultquad.evaluate reference /tmp/runs/* --locks none,all8 --seeds 3 \
-        --episodes 16 --out "$OUT/eval" 2>&1 | tee "$OUT/eval.log" ;;
+        --episodes "${EVAL_EPISODES:-16}" --reward-curves --out "$OUT/eval" 2>&1 \
+        | tee "$OUT/eval.log" ;;
     mpc)
       python3 experiments/bench_mpc.py --out "$OUT/bench_mpc.md" ;;
     *) echo "unknown step $step"; exit 2 ;;
