@@ -14,10 +14,12 @@
 #   reference             reference generator table -> $OUT/reference_gait.md
 #   train:METHOD:SECONDS  train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
 #                         -> /tmp/runs/METHOD; its metrics, config and log copied to $OUT
-#                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags)
+#                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags;
+#                         grbal/rebal use experiments/configs/gpu_<method>.toml, no time limit)
 #   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD
-#   eval                  evaluate every run in /tmp/runs plus the reference on all8 + none
-#                         (3 seeds x EVAL_EPISODES, default 16) -> $OUT/eval
+#   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
+#                         reference) on EVAL_LOCKS (default none,all8), 3 seeds x EVAL_EPISODES
+#                         (default 16) -> $OUT/eval
 #   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -40,17 +42,29 @@ for step in "$@"; do
       python3 experiments/reference_gait.py --episodes 32 --seed 0 --out "$OUT/reference_gait.md" ;;
     train:*)
       IFS=: read -r _ method seconds <<<"$step"
-      # The GPU sizes of experiments/configs/gpu_ref_metarl.toml, for any method.
-      python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
-        --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" \
-        --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
       mkdir -p "$OUT/run_$method"
+      if [[ -f experiments/configs/gpu_$method.toml ]]; then  # grbal, rebal: own config
+        python3 -m faultquad.train --config "experiments/configs/gpu_$method.toml" \
+          --run-root /tmp/runs --name "$method" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
+      else  # the PEARL/SAC methods: the GPU sizes of gpu_ref_metarl.toml, --method METHOD
+        python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
+          --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" \
+          --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
+      fi
       cp /tmp/runs/$method/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$method/" ;;
     export:*)
       method=${step#export:}
       python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method" ;;
-    eval)
-      python3 -m faultquad.evaluate reference /tmp/runs/* --locks none,all8 --seeds 3 \
+    eval|eval:*)  # eval: every run in /tmp/runs + reference; eval:A,B: those (names or reference)
+      sources=(reference /tmp/runs/*)
+      if [[ $step == eval:* ]]; then
+        IFS=, read -ra names <<<"${step#eval:}"
+        sources=()
+        for n in "${names[@]}"; do
+          [[ $n == reference ]] && sources+=(reference) || sources+=("/tmp/runs/$n")
+        done
+      fi
+      python3 -m faultquad.evaluate "${sources[@]}" --locks "${EVAL_LOCKS:-none,all8}" --seeds 3 \
         --episodes "${EVAL_EPISODES:-16}" --reward-curves --out "$OUT/eval" 2>&1 \
         | tee "$OUT/eval.log" ;;
     mpc)

@@ -1,0 +1,144 @@
+"""Merge the sweeps of several GPU jobs into one results directory (issue 7).
+
+Each GPU job (``experiments/reproduce.sh``) evaluates what it trained into its own folder
+(``results/jobs/<job>/eval``: ``results.json`` with ``_meta``, ``trajectories.npz``) and brings
+its runs' training curves back (``results/jobs/<job>/run_<method>/metrics.jsonl``). This script
+puts them together:
+
+    python experiments/merge_results.py results/jobs --out results \
+        --paper ../shared/paper_table3.csv
+
+writes ``table.md`` (ours, Table III layout), ``comparison.md`` (ours next to the paper's),
+``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
+``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and ``fig3_rewards.png`` (from
+the runs' ``metrics.jsonl``). Every job must have used the same locks and episode length; a
+method found in two jobs is refused (name the jobs to merge instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from faultquad import evaluate, figures, metrics
+
+# The paper's method names for ours (the comparison table pairs them).
+PAPER_NAMES = {
+    "ref_metarl": "Ref+MetaRL",
+    "ref_sac": "Ref+SAC",
+    "noref_sac": "NoRef+SAC",
+    "noref_metarl": "NoRef+MetaRL",
+    "grbal": "GrBAL",
+    "rebal": "ReBAL",
+}
+ORDER = ("reference", "noref_sac", "noref_metarl", "ref_sac", "ref_metarl", "grbal", "rebal")
+
+
+def _as_stats(by_lock: dict[str, Any]) -> dict[str, dict[str, tuple[float, float, int | None]]]:
+    nan = float("nan")
+    return {
+        lock: {
+            c: (
+                nan if v["mean"] is None else v["mean"],
+                nan if v["std"] is None else v["std"],
+                v.get("n_seeds"),
+            )
+            for c, v in crits.items()
+        }
+        for lock, crits in by_lock.items()
+    }
+
+
+def collect(job_dirs: list[Path]) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """(results {method: {lock: {crit: (mean, std, n)}}}, meta {method: job meta},
+    trajectories {method: {lock: (N, T, 2)}}) of every ``<job>/eval`` folder."""
+    results: dict[str, Any] = {}
+    meta: dict[str, Any] = {}
+    trajs: dict[str, Any] = {}
+    shape: tuple[Any, ...] | None = None
+    for job in job_dirs:
+        path = job / "eval" / "results.json"
+        if not path.is_file():
+            continue
+        tree = json.loads(path.read_text(encoding="utf-8"))
+        m = tree.pop("_meta", {})
+        this = (tuple(m.get("locks", ())), m.get("episode_length_s"), m.get("control_steps"))
+        if shape is not None and this != shape:
+            raise SystemExit(f"{path}: locks/episode length {this} differ from {shape}")
+        shape = this
+        for method, by_lock in tree.items():
+            if method in results:
+                raise SystemExit(f"{path}: method {method!r} already came from {meta[method]['job']}")
+            results[method] = _as_stats(by_lock)
+            meta[method] = {
+                "job": job.name,
+                **{k: v for k, v in m.items() if k != "methods"},
+                **m.get("methods", {}).get(method, {}),
+            }
+        tpath = job / "eval" / "trajectories.npz"
+        if tpath.is_file():
+            with np.load(tpath) as npz:
+                for key in npz.files:
+                    method, lock = key.split("/", 1)
+                    trajs.setdefault(method, {})[lock] = npz[key]
+    if not results:
+        raise SystemExit(f"no <job>/eval/results.json under {[str(j) for j in job_dirs]}")
+    order = [m for m in ORDER if m in results] + [m for m in results if m not in ORDER]
+    return {m: results[m] for m in order}, meta, trajs
+
+
+def curves(job_dirs: list[Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    out: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for job in job_dirs:
+        for run in sorted(job.glob("run_*")):
+            if (run / "metrics.jsonl").is_file():
+                out[run.name.removeprefix("run_")] = evaluate.reward_curves(run)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("jobs", help="folder holding one sub-folder per GPU job")
+    p.add_argument("--out", required=True, help="results directory to write")
+    p.add_argument("--paper", default=None, help="the paper's Table III CSV (comparison.md)")
+    args = p.parse_args(argv)
+    job_dirs = sorted(d for d in Path(args.jobs).iterdir() if d.is_dir())
+    results, meta, trajs = collect(job_dirs)
+    out = Path(args.out)
+    locks = list(next(iter(meta.values())).get("locks") or [])
+    paths = metrics.write_results(results, out, locks=locks or None)
+    tree = json.loads(paths["json"].read_text(encoding="utf-8"))
+    tree["_meta"] = meta
+    paths["json"].write_text(json.dumps(tree, indent=2) + "\n", encoding="utf-8")
+    if args.paper:
+        paper = metrics.load_paper_table3(args.paper)
+        ours = {PAPER_NAMES.get(m, m): v for m, v in results.items()}
+        merged = metrics.merge_results(ours, paper)
+        order = [n for pair in ((k, f"{k} (paper)") for k in ours) for n in pair] + [
+            k for k in merged if k not in ours and k.removesuffix(" (paper)") not in ours
+        ]
+        merged = {k: merged[k] for k in order if k in merged}
+        (out / "comparison.md").write_text(
+            metrics.table3_markdown(merged, locks=locks or None), encoding="utf-8"
+        )
+    if trajs:
+        first = next(iter(meta.values()))
+        figures.plot_trajectories(
+            trajs, out / "fig2_trajectories.png", locks=locks or None,
+            v_d=float(first.get("v_d", 0.5)), duration=float(first.get("episode_length_s", 5.0)),
+        )  # fmt: skip
+    c = curves(job_dirs)
+    if c:
+        figures.plot_reward_curves(c, out / "fig3_rewards.png")
+    print(f"merged {list(results)} from {[j.name for j in job_dirs]} -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
