@@ -72,7 +72,8 @@ def collect(job_dirs: list[Path]) -> tuple[dict[str, Any], dict[str, Any], dict[
         shape = this
         for method, by_lock in tree.items():
             if method in results:
-                raise SystemExit(f"{path}: method {method!r} already came from {meta[method]['job']}")
+                first = meta[method]["job"]
+                raise SystemExit(f"{path}: method {method!r} already came from job {first}")
             results[method] = _as_stats(by_lock)
             meta[method] = {
                 "job": job.name,
