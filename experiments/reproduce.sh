@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The method's experiments (method.md §6, issue 7) as GPU jobs of at most 10 minutes each.
+#
+# Each JOB is one GPU call (carry .whl, see experiments/gpu_job.sh); it trains what it names,
+# evaluates it with the common sweep (none + the 8 single locks, 3 seeds x 16 episodes, the
+# default explore protocol) and writes everything under $OUT. Keep each job's $OUT as
+# results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then merge on any CPU:
+#
+#   bash experiments/reproduce.sh ref_metarl        # on the GPU machine, one job per call
+#   python experiments/merge_results.py results/jobs --out results --paper docs/paper_table3.csv
+#
+# Jobs:
+#   ref_metarl ref_sac noref_sac noref_metarl   3 vmapped seeds x 2048 envs, TRAIN_S seconds of
+#                                               training (default 330), eval, export of seed 0
+#   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml),
+#                                               eval, planning cost (bench_mpc.py)
+#   reference                                   the generator alone: eval + reference table
+set -euo pipefail
+cd "$(dirname "$0")/.."
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac noref_sac noref_metarl mb reference)}
+case $job in
+  ref_metarl|ref_sac|noref_sac|noref_metarl)
+    GPU_SEEDS=3 TRAIN_FLAGS="--num-envs 2048" bash experiments/gpu_job.sh \
+      "train:$job:${TRAIN_S:-330}" "eval:$job" "export:$job" ;;
+  mb)
+    bash experiments/gpu_job.sh train:grbal:0 train:rebal:0 eval:grbal,rebal mpc ;;
+  reference)
+    bash experiments/gpu_job.sh eval:reference reference ;;
+  *) echo "unknown job $job"; exit 2 ;;
+esac
