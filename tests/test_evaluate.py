@@ -340,3 +340,37 @@ def test_freeze_at_done_real_env() -> None:
         xy[..., 2:, :], np.broadcast_to(xy[..., 1:2, :], xy[..., 2:, :].shape)
     )
     assert np.all(res.per_episode["none"]["fall_rate"] == 1.0)
+
+
+@pytest.mark.slow
+def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
+    """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
+    merges job folders into one results directory with the paper side by side."""
+    import importlib.util
+    import shutil
+
+    with np.load(sweep / "trajectories.npz") as tr, np.load(sweep / "episodes.npz") as ep:
+        xy = tr["reference/none"]
+        assert xy.shape == (2 * 2, 3, 2)  # 11 points (10 steps) every 5th + the last: 0, 5, 10
+        x = xy[:, -1, 0] - xy[:, 0, 0]
+        np.testing.assert_allclose(x, ep["reference/none/x_distance"].reshape(-1), atol=1e-5)
+    jobs = tmp_path / "jobs"
+    shutil.copytree(sweep, jobs / "a" / "eval")
+    spec = importlib.util.spec_from_file_location(
+        "merge_results", Path(__file__).parents[1] / "experiments" / "merge_results.py"
+    )
+    merge = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(merge)
+    paper = Path(__file__).parents[1] / "docs" / "paper_table3.csv"
+    out = tmp_path / "results"
+    assert merge.main([str(jobs), "--out", str(out), "--paper", str(paper)]) == 0
+    merged = json.loads((out / "results.json").read_text())
+    assert merged["_meta"]["run"]["job"] == "a"
+    original = json.loads((sweep / "results.json").read_text())
+    assert merged["run"]["HR_knee"] == original["run"]["HR_knee"]
+    comparison = (out / "comparison.md").read_text()
+    assert "| Ref+MetaRL (paper) |" in comparison and "| reference |" in comparison
+    assert (out / "fig2_trajectories.png").read_bytes()[:8] == PNG
+    shutil.copytree(sweep, jobs / "b" / "eval")  # the same methods twice: refused
+    with pytest.raises(SystemExit, match="already came from job a"):
+        merge.main([str(jobs), "--out", str(out)])

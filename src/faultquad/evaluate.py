@@ -52,7 +52,9 @@ one-device sweep. Multi-host: only process 0 writes ``--out``.
 Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol), ``results.csv``,
 ``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
-``method/lock/criterion``, arrays (seeds, episodes)), ``fig2_trajectories.png``; with
+``method/lock/criterion``, arrays (seeds, episodes)), ``trajectories.npz`` (base xy paths, keys
+``method/lock``, (seeds x episodes, points, 2), every 5th control step and the last),
+``fig2_trajectories.png``; with
 ``--reward-curves`` ``fig3_rewards.png`` (run directories' ``metrics.jsonl``), with
 ``--snapshots`` ``fig4_snapshots.png`` (one rendered episode per method, needs a headless GL
 backend).
@@ -738,13 +740,25 @@ def render_snapshot_strip(
     return path
 
 
+TRAJECTORY_STRIDE = 5  # control steps between the saved trajectory points (0.1 s)
+
+
+def _subsample_path(xy: np.ndarray) -> np.ndarray:
+    """``(N, T, 2)`` -> every TRAJECTORY_STRIDE-th point along T, the last point always kept."""
+    idx = np.arange(0, xy.shape[1], TRAJECTORY_STRIDE)
+    if idx[-1] != xy.shape[1] - 1:
+        idx = np.append(idx, xy.shape[1] - 1)
+    return np.asarray(xy)[:, idx]
+
+
 def write_outputs(
     results: dict[str, SweepResult],
     out_dir: Path,
     protocol: Protocol,
     meta: dict[str, Any],
 ) -> dict[str, Path]:
-    """table.md, results.csv, results.json (+ _meta), episodes.npz, fig2_trajectories.png."""
+    """table.md, results.csv, results.json (+ _meta), episodes.npz, trajectories.npz,
+    fig2_trajectories.png."""
     from faultquad import figures
 
     first = next(iter(results.values()))
@@ -784,6 +798,17 @@ def write_outputs(
         }
         for name, res in results.items()
     }
+    # Top-view base paths for later merging (experiments/merge_results.py): every
+    # TRAJECTORY_STRIDE-th point and the last, float32, keys method/lock, (seeds x episodes, T, 2).
+    paths["trajectories"] = out_dir / "trajectories.npz"
+    np.savez_compressed(
+        paths["trajectories"],
+        **{
+            f"{name}/{lock}": _subsample_path(xy).astype(np.float32)
+            for name, by_lock in trajs.items()
+            for lock, xy in by_lock.items()
+        },
+    )
     paths["fig2"] = figures.plot_trajectories(
         trajs, out_dir / "fig2_trajectories.png", locks=locks, v_d=first.v_d,
         duration=first.duration,
