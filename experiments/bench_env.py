@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--breakdown", action="store_true", help="also time the step without auto-reset (c)"
     )
-    parser.add_argument("--out", default=None, help="append the Markdown table to this file")
+    parser.add_argument("--out", default=None, help="write the Markdown table to this file")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.num_envs.split(",")]
     env = fq_env.FaultQuadEnv()
@@ -120,9 +120,9 @@ def main(argv: list[str] | None = None) -> None:
             row += f" {only:,.0f} | {only / bare:.3f} |"
         rows.append(row)
         print(row, flush=True)
-    if args.out:
-        with open(args.out, "a") as f:
-            f.write("\n".join(rows) + "\n\n")
+        if args.out:  # rewritten after every row: a job cut short keeps what it measured
+            with open(args.out, "w") as f:
+                f.write("\n".join(rows) + "\n\n")
 
 
 if __name__ == "__main__":

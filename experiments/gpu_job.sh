@@ -43,7 +43,7 @@ for step in "$@"; do
     train:*)
       IFS=: read -r _ method seconds <<<"$step"
       mkdir -p "$OUT/run_$method"
-      if [[ -f experiments/configs/gpu_$method.toml ]]; then  # grbal, rebal: own config
+      if [[ $method == grbal || $method == rebal ]]; then  # their own trainer and config
         python3 -m faultquad.train --config "experiments/configs/gpu_$method.toml" \
           --run-root /tmp/runs --name "$method" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
       else  # the PEARL/SAC methods: the GPU sizes of gpu_ref_metarl.toml, --method METHOD
