@@ -16,7 +16,8 @@
 #                         -> /tmp/runs/METHOD; its metrics, config and log copied to $OUT
 #                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags;
 #                         grbal/rebal use experiments/configs/gpu_<method>.toml, no time limit)
-#   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD
+#   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD, and the other
+#                         GPU_SEEDS trained seeds -> $OUT/export_METHOD_seed<k>
 #   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
 #                         reference) on EVAL_LOCKS (default none,all8), 3 seeds x EVAL_EPISODES
 #                         (default 16) -> $OUT/eval
@@ -52,9 +53,13 @@ for step in "$@"; do
           --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
       fi
       cp /tmp/runs/$method/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$method/" ;;
-    export:*)
+    export:*)  # every trained seed: export_METHOD (seed 0), export_METHOD_seed1, ...
       method=${step#export:}
-      python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method" ;;
+      python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method"
+      for ((k = 1; k < ${GPU_SEEDS:-1}; k++)); do
+        python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_${method}_seed$k" \
+          --seed-index "$k"
+      done ;;
     eval|eval:*)  # eval: every run in /tmp/runs + reference; eval:A,B: those (names or reference)
       sources=(reference /tmp/runs/*)
       if [[ $step == eval:* ]]; then
