@@ -1,13 +1,21 @@
-"""Tests of the GrBAL / ReBAL training loop (faultquad.baselines.train_mb) at tiny sizes.
+"""Tests of the GrBAL / ReBAL training loop (faultquad.baselines.train_mb) at tiny sizes, and of
+their evaluation (``faultquad.evaluate``) and dynamics-model export (``faultquad.export``).
 
 The env step is the slow compile on CPU: the end-to-end runs share compiled programs through
 the trainer cache (keyed by the configuration fields that change programs), so the grbal run,
-its resume and the evaluation hook compile the loop once.
+its resume and the evaluation hook compile the loop once. The tiny grbal and rebal runs are
+module fixtures shared by the training and the evaluation tests; one in-process sweep evaluates
+both (and the grbal export, which hits the run's compiled sweep), while the same grbal sweep
+sharded over 2 forced CPU devices runs in a background subprocess started before it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +23,7 @@ import numpy as np
 import pytest
 
 from faultquad import env as fq_env
+from faultquad import evaluate, export, faults, inference, metrics
 from faultquad.baselines import Transitions, sample_segments
 from faultquad.baselines import train_mb as tmb
 
@@ -207,11 +216,15 @@ def test_cli_grbal_end_to_end(grbal_run):
     assert float(state.dataset.valid.sum()) == 2 * 4 * 5  # ring of 2 iterations, full
 
 
+@pytest.fixture(scope="module")
+def rebal_run(tmp_path_factory):
+    return _run(tmp_path_factory.mktemp("mb_runs_rebal"), "rebal", "rebal-a", 2)
+
+
 @pytest.mark.slow
-def test_cli_rebal_end_to_end(tmp_path):
-    run_dir = _run(tmp_path, "rebal", "rebal-a", 2)
-    _check_run_dir(run_dir, "rebal")
-    _check_eval_hook(run_dir, "rebal")
+def test_cli_rebal_end_to_end(rebal_run):
+    _check_run_dir(rebal_run, "rebal")
+    _check_eval_hook(rebal_run, "rebal")
 
 
 @pytest.mark.slow
@@ -259,3 +272,203 @@ def _check_eval_hook(run_dir, method: str):
     # the same functions through the module-level names
     a2, _ = tmb.mb_act(controller, params, controller.init(N), obs_seq[0], jax.random.key(1))
     assert a2.shape == (N, fq_env.ACTION_SIZE)
+
+
+# ------------------------------------------------------------------ evaluation and export
+EVAL_LOCKS = "none,HR_knee"
+EVAL = ["--locks", EVAL_LOCKS, "--seeds", "2", "--episodes", "1", "--episode-length", "0.1"]
+EVAL += ["--quiet"]
+CRITERIA = ("x_distance", "cos_theta", "yaw", "fall_rate", "distance_ratio")
+
+
+@pytest.fixture(scope="module")
+def mb_export(grbal_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mb_export") / "grbal"
+    assert export.main([str(grbal_run), str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def sharded_proc(grbal_run, tmp_path_factory):
+    """``python -m faultquad.evaluate GRBAL --devices 2`` on 2 forced CPU devices, started in
+    the background (it compiles while this process trains rebal and runs its own sweep)."""
+    out = tmp_path_factory.mktemp("mb_sharded")
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    env["JAX_PLATFORMS"] = "cpu"
+    cmd = [sys.executable, "-m", "faultquad.evaluate", str(grbal_run), *EVAL]
+    cmd += ["--devices", "2", "--out", str(out)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    yield proc, out
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.fixture(scope="module")
+def mb_sweep(sharded_proc, grbal_run, rebal_run, mb_export, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mb_sweep")
+    argv = [str(grbal_run), str(rebal_run), str(mb_export), "--names", "grbal,rebal,grbal_export"]
+    argv += [*EVAL, "--reward-curves", "--out", str(out)]
+    assert evaluate.main(argv) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_mb_sources_keys_and_options(grbal_run, rebal_run, mb_export, capsys):
+    """Loading (no sweep, no compile): kinds, cache keys, planner override, option errors."""
+    g, r, x = (evaluate.load_source(str(p)) for p in (grbal_run, rebal_run, mb_export))
+    assert (g.kind, r.kind, x.kind) == ("mb", "mb", "mb_export")
+    assert (g.name, r.name, x.name) == ("grbal", "rebal", "grbal")
+    assert g.env_config.action.mode == "absolute" and g.num_trained_seeds == 1
+    assert g.info["checkpoint_iteration"] == 2 and x.info["checkpoint_iteration"] == 2
+    assert (g.info["mpc_num_candidates"], g.info["mpc_horizon"]) == (16, 3)
+    assert g.info["mpc_cem_iterations"] == 0 and r.info["context_len"] == 2
+    # a run and its export share one compiled sweep; methods and planner sizes do not
+    assert evaluate._spec_key(g) == evaluate._spec_key(x) != evaluate._spec_key(r)
+    small = evaluate.with_mpc(g, num_candidates=8)
+    assert small.mb.mpc.num_candidates == 8 and small.info["mpc_num_candidates"] == 8
+    assert evaluate._spec_key(small) != evaluate._spec_key(g)
+    assert evaluate.protocol_meta(evaluate.Protocol(), r)["kind"] == "online model adaptation"
+    out = str(grbal_run.parent / "never")
+    assert evaluate.main(["reference", "--mpc-candidates", "8", "--out", out]) == 2
+    assert "only to GrBAL/ReBAL" in capsys.readouterr().err
+    assert evaluate.main([str(grbal_run), "--mpc-horizon", "0", "--out", out]) == 2
+    assert "horizon" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_mb_sweep_outputs(mb_sweep):
+    res = json.loads((mb_sweep / "results.json").read_text())
+    meta = res.pop("_meta")
+    assert sorted(res) == ["grbal", "grbal_export", "rebal"]
+    for method, cells in res.items():
+        assert sorted(cells) == ["HR_knee", "none"], method
+        for cell in cells.values():
+            assert set(cell) == set(CRITERIA)
+            assert all(np.isfinite(c["mean"]) and c["n_seeds"] == 2 for c in cell.values())
+            assert 0.0 <= cell["fall_rate"]["mean"] <= 1.0
+    info = meta["methods"]
+    kinds = [info[m]["source"] for m in ("grbal", "rebal", "grbal_export")]
+    assert kinds == ["mb", "mb", "mb_export"]
+    for m in ("grbal", "rebal"):
+        assert info[m]["adaptation"]["kind"] == "online model adaptation"
+        assert info[m]["adaptation"]["exploration"].startswith("none")
+        assert info[m]["seed_axis"] == "evaluation rng seeds (one model)"
+        assert info[m]["checkpoint_iteration"] == 2 and info[m]["mpc_num_candidates"] == 16
+        assert info[m]["mpc_horizon"] == 3 and info[m]["mpc_cem_iterations"] == 0
+    assert "M=2" in info["grbal"]["adaptation"]["how"]
+    table = (mb_sweep / "table.md").read_text()
+    assert table.count("| grbal |") == 5 and table.count("| rebal |") == 5
+    assert "online model adaptation" in table and "exploration rollout" not in table
+    csv = (mb_sweep / "results.csv").read_text().splitlines()
+    assert len(csv) == 1 + 3 * 2 * 5 and any(ln.startswith("rebal,HR_knee,") for ln in csv)
+    for name in ("fig2_trajectories.png", "fig3_rewards.png"):
+        assert (mb_sweep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    with np.load(mb_sweep / "episodes.npz") as ep:
+        for lock in ("none", "HR_knee"):
+            for c in CRITERIA:
+                run, exp = ep[f"grbal/{lock}/{c}"], ep[f"grbal_export/{lock}/{c}"]
+                assert run.shape == (2, 1) and np.all(np.isfinite(ep[f"rebal/{lock}/{c}"]))
+                np.testing.assert_array_equal(exp, run)  # the export is the run's model
+        # the seed axis is evaluation rng streams: the MPC's candidates differ per seed
+        assert any(ep[f"grbal/{lock}/{c}"][0, 0] != ep[f"grbal/{lock}/{c}"][1, 0]
+                   for lock in ("none", "HR_knee") for c in ("yaw", "cos_theta"))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_mb_sweep_equals_direct_run_episode(grbal_run, mb_sweep):
+    """One (lock, seed, episode) of the sweep, recomputed by run_episode + episode_hooks."""
+    controller, params, _ = tmb.load_mb_controller(grbal_run)
+    env_cfg = dataclasses.replace(runs_config(grbal_run).env, episode_length_s=0.1)
+    env = fq_env.FaultQuadEnv(env_cfg)
+    act, observe, carry0 = tmb.episode_hooks(controller, params)
+    lock, li, s, e = "HR_knee", 1, 1, 0
+    fault = jax.tree.map(lambda x: x[li], faults.parse_fault_set(EVAL_LOCKS).faults)
+    # episode_keys: fold_in(fold_in(PRNGKey(--seed), s), e); split in 5: [3] reset, [4] steps
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), s), e)
+    np.testing.assert_array_equal(key, evaluate.episode_keys(0, 2, 1)[s, e])
+    k = jax.random.split(key, 5)
+
+    @jax.jit
+    def episode(fault, k_reset, k_steps):
+        s0 = env.reset(k_reset, fault)
+        return evaluate.run_episode(env, s0, env.episode_steps, act, observe, carry0, k_steps)
+
+    rec, mem = episode(fault, k[3], k[4])
+    assert rec["xy"].shape == (6, 2) and float(jnp.sum(mem.valid)) == 2  # history M=2 full
+    duration = env.episode_steps * env_cfg.ctrl_dt
+    crit = metrics.episode_metrics(
+        rec["xy"], rec["yaw"], rec["fallen"], v_d=env_cfg.target_velocity, duration=duration
+    )
+    with np.load(mb_sweep / "episodes.npz") as ep:
+        for c in CRITERIA:
+            np.testing.assert_allclose(ep[f"grbal/{lock}/{c}"][s, e], crit[c], atol=1e-5, err_msg=c)
+
+
+@pytest.mark.slow
+def test_mb_export_round_trip(grbal_run, mb_export, capsys):
+    _, params, _ = tmb.load_mb_controller(grbal_run)
+    m = json.loads((mb_export / "manifest.json").read_text())
+    assert m["format"] == inference.MB_FORMAT_NAME and m["format_version"] == 1
+    assert m["method"] == "grbal" and m["checkpoint_iteration"] == 2 and m["package_version"]
+    assert m["action"]["mode"] == "absolute" and len(m["action"]["bound"]) == 12
+    assert m["env"]["action"]["mode"] == "absolute" and m["run_dir"] == str(grbal_run)
+    assert (m["mpc"]["num_candidates"], m["mpc"]["horizon"]) == (16, 3)
+    assert m["grbal"]["past_m"] == 2 and m["grbal"]["hidden"] == [16, 16]
+    layers = m["model"]["layers"]
+    assert [(ly["in"], ly["out"]) for ly in layers] == [(37 + 12, 16), (16, 16), (16, 37)]
+    assert [ly["activation"] for ly in layers] == ["relu", "relu", "linear"]
+    assert m["normalizer"]["fields"] == list(export.NORMALIZER_FIELDS)
+    flat = export.flatten_params(params.model)
+    with np.load(mb_export / "params.npz") as z:
+        assert sorted(z.files) == sorted(
+            [f"model/{k}" for k in flat] + [f"norm/{f}" for f in export.NORMALIZER_FIELDS]
+        )
+        for k, v in flat.items():
+            np.testing.assert_array_equal(z[f"model/{k}"], np.asarray(v), err_msg=k)
+            assert m["model"]["arrays"][k] == list(v.shape)
+        for f in export.NORMALIZER_FIELDS:
+            np.testing.assert_array_equal(z[f"norm/{f}"], np.asarray(getattr(params.norm, f)))
+    manifest, back = export.load_mb_model(mb_export)
+    assert manifest == m
+    la, lb = jax.tree_util.tree_leaves_with_path(params), jax.tree_util.tree_leaves_with_path(back)
+    assert [p for p, _ in la] == [p for p, _ in lb]
+    for (p, a), (_, b) in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(p))
+    # not a policy: numpy inference refuses it, naming what it is and what to do instead
+    with pytest.raises(inference.ExportFormatError, match="dynamics-model export.*not a policy"):
+        inference.Policy.load(mb_export)
+    with pytest.raises(inference.ExportFormatError, match="faultquad.evaluate"):
+        inference.Policy.load(mb_export / "manifest.json")
+    # CLI errors: one model only; an existing export is not overwritten without --overwrite
+    assert export.main([str(grbal_run), str(mb_export.parent / "x"), "--seed-index", "1"]) == 2
+    assert "one model" in capsys.readouterr().err
+    assert export.main([str(grbal_run), str(mb_export)]) == 2
+    assert "not empty" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_mb_rebal_export_manifest(rebal_run, tmp_path):
+    out = export.export_mb_model(tmp_path / "r", *tmb.load_mb_controller(rebal_run)[1:])
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["method"] == "rebal" and m["model"]["type"] == "lstm_reader+mlp_head"
+    assert m["model"]["lstm"]["size"] == 16 and m["rebal"]["context_len"] == 2
+    head = m["model"]["head"]["layers"]
+    assert [(ly["in"], ly["out"]) for ly in head] == [(16 + 37 + 12, 16), (16, 37)]
+    assert m["model"]["arrays"]["params/cell/hi/kernel"] == [16, 16]
+    src = evaluate.load_source(str(out))
+    assert src.kind == "mb_export" and src.name == "rebal"
+
+
+@pytest.mark.slow
+def test_mb_sharded_sweep_equals_unsharded(sharded_proc, mb_sweep):
+    proc, out = sharded_proc
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, stdout[-3000:] + stderr[-3000:]
+    meta = json.loads((out / "results.json").read_text())["_meta"]
+    assert meta["methods"]["grbal"]["source"] == "mb"
+    with np.load(out / "episodes.npz") as sh, np.load(mb_sweep / "episodes.npz") as one:
+        keys = sorted(sh.files)
+        assert keys == sorted(k for k in one.files if k.startswith("grbal/"))
+        for k in keys:  # the same episodes; float rounding of differently batched programs
+            np.testing.assert_allclose(sh[k], one[k], rtol=0, atol=1e-5, err_msg=k)

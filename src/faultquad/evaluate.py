@@ -2,11 +2,21 @@
 
     python -m faultquad.evaluate SOURCE [SOURCE ...] --locks test --seeds 3 --episodes 64 --out DIR
 
-Each SOURCE is a training run directory (``config.json`` + checkpoints, :mod:`faultquad.train`),
-a policy export directory (``manifest.json`` + ``params.npz``, :mod:`faultquad.export`) or the
-literal ``reference`` (the zero-residual trot generator pi_G, ``residual`` action mode). Every
-source is one method, one row per criterion in the table (name: the run's ``config.method``, the
-export's ``manifest["method"]``, ``reference``, or ``--names``).
+Each SOURCE is one of
+
+* ``run``: a training run directory (``config.json`` + checkpoints, :mod:`faultquad.train`);
+* ``export``: a policy export directory (``manifest.json`` + ``params.npz``,
+  :mod:`faultquad.export`);
+* ``mb``: a GrBAL / ReBAL run directory (:mod:`faultquad.baselines.train_mb`, detected by
+  ``train_mb.is_mb_run``): the learned dynamics model and normaliser of its newest checkpoint,
+  driven by its MPC controller in the run's env config (``absolute`` action mode by default);
+* ``mb_export``: a dynamics-model export of such a run (``python -m faultquad.export``,
+  manifest ``format`` ``faultquad-dynamics-model``), evaluated exactly like its run directory;
+* the literal ``reference`` (the zero-residual trot generator pi_G, ``residual`` action mode).
+
+Every source is one method, one row per criterion in the table (name: the run's
+``config.method``, e.g. ``grbal`` / ``rebal``, the export's ``manifest["method"]``,
+``reference``, or ``--names``).
 
 The whole sweep of a source — every lock x seed x episode — is ONE jitted program: a ``vmap``
 over (lock, seed, episode) of a ``lax.scan`` over control steps that calls
@@ -17,10 +27,11 @@ state *before* the explosion (``step`` would otherwise hand back a fresh reset).
 include the reset pose as their first point (``T + 1`` points for ``T`` control steps).
 
 Seeds: for a run trained with ``num_seeds > 1`` the seed axis is the trained seeds (the first
-``min(--seeds, num_seeds)``); otherwise (single-seed runs, exports, ``reference``) the seeds
-are ``--seeds`` independent evaluation rng streams of the one policy. Episode ``e`` of seed
-slot ``s`` uses the key ``fold_in(fold_in(PRNGKey(--seed), s), e)`` for every lock and every
-source (common random numbers), so a run directory and its export give identical numbers.
+``min(--seeds, num_seeds)``); otherwise (single-seed runs, exports, GrBAL/ReBAL, ``reference``)
+the seeds are ``--seeds`` independent evaluation rng streams of the one policy or model.
+Episode ``e`` of seed slot ``s`` uses the key ``fold_in(fold_in(PRNGKey(--seed), s), e)`` for
+every lock and every source (common random numbers), so a run directory and its export give
+identical numbers.
 
 Adaptation (context methods, latent size > 0; paper §II-C, method.md §5):
 
@@ -43,9 +54,21 @@ Adaptation (context methods, latent size > 0; paper §II-C, method.md §5):
 
 Non-context methods (latent size 0) and ``reference`` run only the scored episode.
 
+GrBAL / ReBAL (``mb`` sources) adapt by design, online, and have no exploration phase (the
+``--protocol`` options do not apply to them): the scored episode runs the run's controller
+through ``train_mb.episode_hooks`` — before every step GrBAL takes one inner SGD step from the
+meta-trained prior on the episode's last ``grbal.past_m`` transitions, ReBAL re-reads its last
+``rebal.context_len`` transitions from a zero LSTM carry (``online_mode="window"``) or carries
+its recurrent state (``"stream"``) — and plans with its sampling MPC. ``--mpc-candidates`` /
+``--mpc-horizon`` override the planner size of these sources at evaluation time.
+
+Keys inside an episode: ``jax.random.split(key, 5)`` gives (exploration reset, exploration z,
+exploration steps, scored reset, scored steps); the scored episode is ``run_episode(env,
+env.reset(k[3], fault), T, ..., k[4])`` for every kind of source.
+
 Several devices (``--devices N``, 0 = all; :mod:`faultquad.distributed`): the lock and episode
 axes are flattened into one batch, padded to a multiple of N (padding repeats the last item and
-is dropped afterwards) and sharded over a 1-D mesh (``NamedSharding``; policy parameters
+is dropped afterwards) and sharded over a 1-D mesh (``NamedSharding``; policy or model parameters
 replicated, the seed axis kept whole on every device); the numbers are those of the
 one-device sweep. Multi-host: only process 0 writes ``--out``.
 
@@ -125,7 +148,7 @@ class PolicySource:
     """One method to evaluate: its env settings and policy parameters (leading seed axis)."""
 
     name: str
-    kind: str  # "run", "export" or "reference"
+    kind: str  # "run", "export", "mb", "mb_export" or "reference"
     path: str | None
     env_config: fq_env.EnvConfig
     networks: nets.PearlNetworks | None = None
@@ -136,10 +159,67 @@ class PolicySource:
     obs_scale: np.ndarray | None = None
     context_size: int = 100
     info: dict[str, Any] = field(default_factory=dict)
+    # GrBAL / ReBAL ("mb", "mb_export"): the MPC controller, its params, what it is built from
+    controller: Any = None  # train_mb.MBController (static, closed over by the sweep)
+    model_params: Any = None  # train_mb.MBParams (no seed axis)
+    mb: MBSpec | None = None
 
     @property
     def latent_size(self) -> int:
         return 0 if self.networks is None else self.networks.latent_size
+
+
+@dataclass(frozen=True)
+class MBSpec:
+    """What a GrBAL/ReBAL controller (and so its compiled sweep) is built from; hashable."""
+
+    method: str  # "grbal" or "rebal"
+    model: Any  # GrBALConfig | ReBALConfig
+    mpc: Any  # MPCConfig
+    env: fq_env.EnvConfig  # the run's env config (the MPC reward's weights)
+
+    @staticmethod
+    def from_manifest(manifest: dict[str, Any], source: str) -> MBSpec:
+        """From a ``train_mb.manifest_for`` manifest (a run's or a dynamics-model export's)."""
+        from faultquad.baselines import train_mb
+        from faultquad.baselines.grbal import GrBALConfig
+        from faultquad.baselines.mpc import MPCConfig
+        from faultquad.baselines.rebal import ReBALConfig
+
+        method = manifest.get("method")
+        if method not in train_mb.METHODS:
+            raise EvaluationError(f"{source}: method {method!r} is not one of {train_mb.METHODS}")
+        cls = GrBALConfig if method == "grbal" else ReBALConfig
+        return MBSpec(
+            method=method,
+            model=runs.config_from_dict(cls, manifest.get(method) or {}, source=source),
+            mpc=runs.config_from_dict(MPCConfig, manifest.get("mpc") or {}, source=source),
+            env=runs.config_from_dict(fq_env.EnvConfig, manifest.get("env") or {}, source=source),
+        )
+
+    def make_controller(self) -> Any:
+        from faultquad.baselines import train_mb
+        from faultquad.baselines.grbal import GrBALConfig
+        from faultquad.baselines.rebal import ReBALConfig
+
+        grbal = self.model if self.method == "grbal" else GrBALConfig()
+        rebal = self.model if self.method == "rebal" else ReBALConfig()
+        return train_mb.make_mb_controller(self.method, grbal, rebal, self.mpc, self.env)
+
+    def info(self) -> dict[str, Any]:
+        """Planner and online-adaptation settings, for results.json."""
+        m = self.model
+        out: dict[str, Any] = {
+            "mpc_num_candidates": self.mpc.num_candidates,
+            "mpc_horizon": self.mpc.horizon,
+            "mpc_cem_iterations": self.mpc.cem_iterations,
+            "action_mode": self.env.action.mode,
+        }
+        if self.method == "grbal":
+            out.update(past_m=m.past_m, inner_lr=m.inner_lr, inner_steps=m.inner_steps)
+        else:
+            out.update(online_mode=m.online_mode, context_len=m.context_len)
+        return out
 
 
 def reference_source(env_config: fq_env.EnvConfig | None = None) -> PolicySource:
@@ -173,16 +253,9 @@ def load_run_source(run_dir: str | Path) -> PolicySource:
 
 
 def _unflatten(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, Any]:
-    tree: dict[str, Any] = {}
-    for key, value in arrays.items():
-        parts = key.split("/")
-        if parts[0] != prefix:
-            continue
-        node = tree
-        for p in parts[1:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = jnp.asarray(value)
-    return tree
+    from faultquad.export import unflatten_params
+
+    return jax.tree.map(jnp.asarray, unflatten_params(arrays, prefix))
 
 
 def load_export_source(export_dir: str | Path) -> PolicySource:
@@ -191,6 +264,8 @@ def load_export_source(export_dir: str | Path) -> PolicySource:
 
     d = inference.resolve_export_dir(export_dir)
     manifest = json.loads((d / inference.MANIFEST_NAME).read_text(encoding="utf-8"))
+    if manifest.get("format") == inference.MB_FORMAT_NAME:
+        return load_mb_export_source(d)
     if manifest.get("format") != inference.FORMAT_NAME:
         raise EvaluationError(f"{d}: manifest format {manifest.get('format')!r} is not a policy")
     with np.load(d / inference.PARAMS_NAME, allow_pickle=False) as npz:
@@ -257,15 +332,73 @@ def load_export_source(export_dir: str | Path) -> PolicySource:
     )
 
 
+def _mb_source(
+    name: str, kind: str, path: str, manifest: dict[str, Any], params: Any, controller: Any = None
+) -> PolicySource:
+    spec = MBSpec.from_manifest(manifest, source=path)
+    return PolicySource(
+        name=name,
+        kind=kind,
+        path=path,
+        env_config=spec.env,
+        num_trained_seeds=1,
+        controller=controller if controller is not None else spec.make_controller(),
+        model_params=params,
+        mb=spec,
+        info={
+            **{k: manifest[k] for k in ("checkpoint_iteration", "run_dir") if k in manifest},
+            **spec.info(),
+        },
+    )
+
+
+def load_mb_source(run_dir: str | Path) -> PolicySource:
+    """A GrBAL / ReBAL run directory: its newest checkpoint's model under its MPC controller."""
+    from faultquad.baselines import train_mb
+
+    controller, params, manifest = train_mb.load_mb_controller(run_dir)
+    return _mb_source(manifest["method"], "mb", str(run_dir), manifest, params, controller)
+
+
+def load_mb_export_source(export_dir: str | Path) -> PolicySource:
+    """A dynamics-model export (:func:`faultquad.export.export_mb_model`) of a GrBAL/ReBAL run."""
+    from faultquad import export, inference
+
+    d = Path(export_dir)
+    try:
+        manifest, params = export.load_mb_model(d)
+    except inference.ExportFormatError as e:
+        raise EvaluationError(str(e)) from None
+    return _mb_source(str(manifest.get("method") or d.name), "mb_export", str(d), manifest, params)
+
+
+def with_mpc(source: PolicySource, **overrides: Any) -> PolicySource:
+    """A GrBAL/ReBAL source with planner settings replaced (e.g. ``num_candidates=200``)."""
+    if source.mb is None:
+        raise EvaluationError(f"{source.name}: MPC settings apply only to GrBAL/ReBAL sources")
+    try:
+        mpc = dataclasses.replace(source.mb.mpc, **overrides)
+    except (TypeError, ValueError) as e:
+        raise EvaluationError(f"{source.name}: bad MPC override {overrides}: {e}") from None
+    spec = dataclasses.replace(source.mb, mpc=mpc)
+    info = {**source.info, **spec.info()}
+    return dataclasses.replace(source, mb=spec, controller=spec.make_controller(), info=info)
+
+
 def load_source(spec: str) -> PolicySource:
-    """``reference``, a run directory or an export directory; EvaluationError otherwise."""
+    """``reference``, a run directory (PEARL/SAC or GrBAL/ReBAL) or an export directory (policy
+    or dynamics model); EvaluationError otherwise."""
     if spec == REFERENCE:
         return reference_source()
     path = Path(spec)
     if not path.exists():
         raise EvaluationError(f"source {spec!r} is neither 'reference' nor an existing directory")
     if (path / "config.json").is_file():
+        from faultquad.baselines import train_mb
+
         try:
+            if train_mb.is_mb_run(path):
+                return load_mb_source(path)
             return load_run_source(path)
         except FileNotFoundError as e:
             raise EvaluationError(
@@ -274,7 +407,7 @@ def load_source(spec: str) -> PolicySource:
     if (path / "manifest.json").is_file() and (path / "params.npz").is_file():
         return load_export_source(path)
     raise EvaluationError(
-        f"source {spec!r} is neither a run directory (config.json) nor a policy export "
+        f"source {spec!r} is neither a run directory (config.json) nor an export "
         "(manifest.json + params.npz)"
     )
 
@@ -357,6 +490,8 @@ def zero_action_policy(env: Any):
 
 def _spec_key(source: PolicySource) -> tuple[Any, ...]:
     """What the compiled sweep of a source depends on besides the arrays passed to it."""
+    if source.mb is not None:
+        return ("mb", source.mb)  # method, model / MPC config, the controller's env config
     n = source.networks
     if n is None:
         return ("reference",)
@@ -377,9 +512,14 @@ def make_episode_fn(
     protocol: Protocol,
     online_context: int,
     record_qpos: bool = False,
+    controller: Any = None,
 ):
     """``(actor, encoder, offset, scale, fault, key) -> record`` of one scored episode,
-    including the adaptation the protocol prescribes for a context method."""
+    including the adaptation the protocol prescribes for a context method.
+
+    With a GrBAL/ReBAL ``controller`` (``train_mb.MBController``; ``networks`` None) ``actor``
+    is its ``MBParams`` and the episode runs ``train_mb.episode_hooks`` (online model
+    adaptation, no exploration); ``encoder``, ``offset`` and ``scale`` are unused."""
     n_steps = env.episode_steps
     latent = 0 if networks is None else networks.latent_size
 
@@ -400,7 +540,11 @@ def make_episode_fn(
             return transition_to_context(norm(state.obs), action, stepped.reward, nxt)
 
         extra: dict[str, Any] = {}
-        if networks is None:
+        if controller is not None:
+            from faultquad.baselines import train_mb
+
+            act, observe, carry = train_mb.episode_hooks(controller, actor)
+        elif networks is None:
             act, observe, carry = zero_action_policy(env), _no_observe, None
         elif latent == 0:
             act = lambda c, s, k: policy_action(None, s, k)  # noqa: E731
@@ -471,14 +615,17 @@ def sweep_fn(
     source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
 ):
     """The jitted sweep ``(actor, encoder, offset, scale, faults (L, 12), keys (S, E))`` ->
-    records ``(L, S, E, ...)``: a vmap over (lock, seed, episode) of :func:`make_episode_fn`.
+    records ``(L, S, E, ...)``: a vmap over (lock, seed, episode) of :func:`make_episode_fn`
+    (``actor``: the policy's params, or a GrBAL/ReBAL source's ``MBParams``, leading seed axis).
     Cached on what it depends on, so a run and its export share one compiled program."""
     context = source.latent_size > 0
     online_k = (protocol.online_context or source.context_size) if context else 0
     key = (_spec_key(source), env_config, protocol if context else None, online_k, record_qpos)
     if key not in _SWEEP_CACHE:
         env = fq_env.FaultQuadEnv(env_config)
-        ep = make_episode_fn(source.networks, env, protocol, online_k, record_qpos)
+        ep = make_episode_fn(
+            source.networks, env, protocol, online_k, record_qpos, source.controller
+        )
         over_e = jax.vmap(ep, in_axes=(None, None, None, None, None, 0))
         over_s = jax.vmap(over_e, in_axes=(0, 0, None, None, None, 0))
         over_l = jax.vmap(over_s, in_axes=(None, None, None, None, 0, None))
@@ -506,7 +653,9 @@ def sharded_sweep_fn(
     if key not in _SWEEP_CACHE:
         env = fq_env.FaultQuadEnv(env_config)
         mesh = distributed.make_mesh(num_devices)
-        ep = make_episode_fn(source.networks, env, protocol, online_k, record_qpos)
+        ep = make_episode_fn(
+            source.networks, env, protocol, online_k, record_qpos, source.controller
+        )
         over_m = jax.vmap(ep, in_axes=(None, None, None, None, 0, 0))
         over_s = jax.vmap(over_m, in_axes=(0, 0, None, None, None, 0))
         rep = distributed.replicated_sharding(mesh)
@@ -600,9 +749,13 @@ def evaluate_source(
         take = lambda x: jnp.asarray(x)[:n_seeds]  # noqa: E731
     else:
         n_seeds = seeds
-        seed_axis = "evaluation rng seeds (one policy)"
+        seed_axis = f"evaluation rng seeds (one {'model' if source.mb else 'policy'})"
         take = lambda x: jnp.broadcast_to(jnp.asarray(x)[:1], (n_seeds,) + x.shape[1:])  # noqa: E731
-    if source.networks is None:
+    if source.mb is not None:  # the one model, broadcast over the evaluation seeds
+        actor = jax.tree.map(lambda x: take(jnp.asarray(x)[None]), source.model_params)
+        encoder = jnp.zeros((n_seeds,))
+        offset = scale = jnp.zeros(())
+    elif source.networks is None:
         actor = jnp.zeros((n_seeds,))
         encoder = jnp.zeros((n_seeds,))
         offset = scale = jnp.zeros(())
@@ -638,6 +791,27 @@ def evaluate_source(
 
 def protocol_meta(protocol: Protocol, source: PolicySource) -> dict[str, Any]:
     """What adaptation a source got, for results.json."""
+    if source.mb is not None:
+        m = source.mb.model
+        if source.mb.method == "grbal":
+            how = (
+                f"GrBAL: {m.inner_steps} inner SGD step(s) (lr {m.inner_lr}) from the "
+                f"meta-trained prior on the last M={m.past_m} transitions, every step"
+            )
+        elif m.online_mode == "stream":
+            how = "ReBAL: recurrent state carried over the episode's transitions"
+        else:
+            how = (
+                f"ReBAL: recurrent state re-read from a zero carry over the last "
+                f"{m.context_len} transitions, every step"
+            )
+        return {
+            "kind": "online model adaptation",
+            "how": how,
+            "exploration": "none (adapts by design)",
+            "planner": f"MPC, {source.mb.mpc.num_candidates} candidates x horizon "
+            f"{source.mb.mpc.horizon}, {source.mb.mpc.cem_iterations} CEM iterations",
+        }
     if source.latent_size == 0:
         return {"kind": "none", "why": "no context encoder" if source.networks else "reference"}
     if protocol.kind == "explore":
@@ -671,6 +845,21 @@ def protocol_text(protocol: Protocol, ctrl_dt: float) -> str:
         f"{protocol.online_context or 'context_size'} transitions, updated every step "
         "(deterministic policy)"
     )
+
+
+def adaptation_text(results: dict[str, SweepResult], protocol: Protocol, ctrl_dt: float) -> str:
+    """The table header's adaptation sentence for the kinds of sources present."""
+    sources = [r.source for r in results.values()]
+    parts = []
+    if any(s.latent_size > 0 for s in sources):
+        parts.append(protocol_text(protocol, ctrl_dt))
+    if any(s.mb is not None for s in sources):
+        parts.append(
+            "GrBAL/ReBAL: online model adaptation before every step (GrBAL: one inner SGD step "
+            "on the last M transitions; ReBAL: recurrent state), MPC, no exploration"
+        )
+    parts.append("non-context methods and reference: none")
+    return "; ".join(parts)
 
 
 def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -760,8 +949,7 @@ def write_outputs(
             f"{n}: {r.num_seeds} × {r.episodes} episodes ({r.seed_axis})"
             for n, r in results.items()
         )
-        + f".\nAdaptation: {protocol_text(protocol, ctrl_dt)}; non-context methods and "
-        "reference: none.\n\n"
+        + f".\nAdaptation: {adaptation_text(results, protocol, ctrl_dt)}.\n\n"
     )
     paths["table"].write_text(
         header + metrics.table3_markdown(table, locks=locks), encoding="utf-8"
@@ -806,9 +994,11 @@ def evaluate(
     snapshot_lock: str | None = None,
     quiet: bool = True,
     num_devices: int = 1,
+    mpc: dict[str, Any] | None = None,
 ) -> dict[str, SweepResult]:
     """Evaluate every source on every lock; write the outputs into ``out`` (if given; on
-    process 0 only). ``num_devices`` > 1 (0: all) shards every sweep over the devices."""
+    process 0 only). ``num_devices`` > 1 (0: all) shards every sweep over the devices.
+    ``mpc`` (e.g. ``{"num_candidates": 200}``) overrides the planner of GrBAL/ReBAL sources."""
     protocol = protocol or Protocol()
     fault_set = faults.parse_fault_set(locks)
     if snapshot_lock is not None and snapshot_lock not in fault_set.names:
@@ -823,6 +1013,10 @@ def evaluate(
     loaded = [s if isinstance(s, PolicySource) else load_source(s) for s in sources]
     if not loaded:
         raise EvaluationError("no source to evaluate")
+    if mpc:
+        if not any(s.mb is not None for s in loaded):
+            raise EvaluationError("--mpc-* options apply only to GrBAL/ReBAL sources; none given")
+        loaded = [with_mpc(s, **mpc) if s.mb is not None else s for s in loaded]
     method_names = _unique_names(loaded, names)
     results: dict[str, SweepResult] = {}
     for name, src in zip(method_names, loaded, strict=True):
@@ -879,7 +1073,7 @@ def evaluate(
         curves = {
             name: reward_curves(r.source.path)
             for name, r in results.items()
-            if r.source.kind == "run"
+            if r.source.kind in ("run", "mb")
         }
         if not curves:
             raise EvaluationError("--reward-curves needs at least one run directory source")
@@ -903,7 +1097,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "sources",
         nargs="+",
         metavar="SOURCE",
-        help="run directory, export directory or 'reference'",
+        help="run directory (PEARL/SAC or GrBAL/ReBAL), export directory or 'reference'",
     )
     p.add_argument("--locks", default="test", help="fault spec list (faults.py syntax)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per method (see docstring)")
@@ -927,6 +1121,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--devices", type=int, default=1, help="devices to shard each sweep over (0: all)"
     )
+    p.add_argument(
+        "--mpc-candidates", type=int, default=None, help="GrBAL/ReBAL: MPC candidates override"
+    )
+    p.add_argument(
+        "--mpc-horizon", type=int, default=None, help="GrBAL/ReBAL: MPC horizon override"
+    )
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
 
@@ -943,6 +1143,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             online_context=args.online_context,
         )
         names = [n.strip() for n in args.names.split(",")] if args.names else None
+        mpc = {
+            k: v
+            for k, v in (("num_candidates", args.mpc_candidates), ("horizon", args.mpc_horizon))
+            if v is not None
+        }
         evaluate(
             args.sources,
             locks=args.locks,
@@ -958,6 +1163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             snapshot_lock=args.snapshot_lock,
             quiet=args.quiet,
             num_devices=args.devices,
+            mpc=mpc,
         )
     except (
         EvaluationError,

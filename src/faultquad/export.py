@@ -13,6 +13,15 @@ encoder_params | None, manifest)`` (FileNotFoundError when the run has no checkp
 manifest carries ``observation_normalization``), adds the run's encoder / actor settings from
 its ``config.json`` (``min_var``, ``context_size``, ``use_next_obs_in_context``, log-std
 bounds) under ``networks`` and writes the export.
+
+GrBAL / ReBAL runs (:mod:`faultquad.baselines.train_mb`) have no policy: the CLI writes a
+**dynamics-model export** instead (:func:`export_mb_model`; manifest ``format``
+``faultquad-dynamics-model``, which :mod:`faultquad.inference` refuses): ``params.npz`` holds the
+model parameters under ``model/`` (e.g. ``model/params/hidden_0/kernel``) and the normaliser
+under ``norm/`` (``norm/obs_mean`` ... ``norm/delta_std``); ``manifest.json`` the method, the
+model architecture (layer lists, every array's shape), the normaliser's formulas, the MPC and
+method settings, the env / action config, the checkpoint iteration and the versions.
+:func:`load_mb_model` reads it back and ``faultquad.evaluate`` evaluates it like the run.
 """
 
 from __future__ import annotations
@@ -32,7 +41,16 @@ from typing import Any
 import numpy as np
 
 from faultquad import __version__, robot
-from faultquad.inference import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, PARAMS_NAME
+from faultquad.inference import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MANIFEST_NAME,
+    MB_FORMAT_NAME,
+    MB_FORMAT_VERSION,
+    PARAMS_NAME,
+    ExportFormatError,
+    resolve_export_dir,
+)
 
 OBSERVATION_LAYOUT: tuple[dict[str, Any], ...] = (
     {"name": "base_lin_vel", "start": 0, "stop": 3, "unit": "m/s", "frame": "base"},
@@ -56,6 +74,20 @@ def flatten_params(params: Mapping[str, Any], prefix: str = "") -> dict[str, np.
         else:
             flat[name] = np.asarray(value)
     return flat
+
+
+def unflatten_params(flat: Mapping[str, Any], prefix: str) -> dict[str, Any]:
+    """Inverse of :func:`flatten_params` for the keys under ``prefix/`` (prefix stripped)."""
+    tree: dict[str, Any] = {}
+    for key, value in flat.items():
+        parts = key.split("/")
+        if parts[0] != prefix:
+            continue
+        node = tree
+        for p in parts[1:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return tree
 
 
 def _natural_key(name: str) -> list[Any]:
@@ -119,20 +151,8 @@ def _per_joint(values: Any, name: str) -> list[float]:
     return v.tolist()
 
 
-def build_manifest(
-    actor_flat: Mapping[str, np.ndarray],
-    encoder_flat: Mapping[str, np.ndarray] | None,
-    manifest: Mapping[str, Any],
-) -> dict[str, Any]:
-    """Complete and validate a manifest against the flattened params.
-
-    ``manifest`` must give ``action.mode`` and (for residual/absolute) ``action.bound`` (3 per
-    kind or 12 values, rad); it may give ``generator`` (dict or dataclass), ``latent_size``,
-    ``observation``, ``observation_normalization`` (``offset``/``scale``, one value per
-    observation entry, checked), ``networks.encoder.min_var`` and any extra keys, which are
-    kept.
-    """
-    m: dict[str, Any] = _jsonable(dict(manifest))
+def _action_spec(m: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest's ``action``, validated and completed (per-joint bounds, J_init, ranges)."""
     action = dict(m.get("action") or {})
     mode = action.get("mode")
     if mode not in ("residual", "absolute", "joint"):
@@ -149,12 +169,35 @@ def build_manifest(
     action.setdefault("joint_order", list(robot.JOINT_NAMES))
     action.setdefault("size", robot.NUM_JOINTS)
     action.setdefault("clip", "action to [-1, 1], targets to joint_range")
-    m["action"] = action
+    return action
 
+
+def _observation_spec(m: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest's ``observation`` with size, layout and dtype defaults."""
     obs = dict(m.get("observation") or {})
     obs.setdefault("size", OBS_SIZE)
     obs.setdefault("layout", [dict(x) for x in OBSERVATION_LAYOUT])
     obs.setdefault("dtype", "float32")
+    return obs
+
+
+def build_manifest(
+    actor_flat: Mapping[str, np.ndarray],
+    encoder_flat: Mapping[str, np.ndarray] | None,
+    manifest: Mapping[str, Any],
+) -> dict[str, Any]:
+    """Complete and validate a manifest against the flattened params.
+
+    ``manifest`` must give ``action.mode`` and (for residual/absolute) ``action.bound`` (3 per
+    kind or 12 values, rad); it may give ``generator`` (dict or dataclass), ``latent_size``,
+    ``observation``, ``observation_normalization`` (``offset``/``scale``, one value per
+    observation entry, checked), ``networks.encoder.min_var`` and any extra keys, which are
+    kept.
+    """
+    m: dict[str, Any] = _jsonable(dict(manifest))
+    action = _action_spec(m)
+    m["action"] = action
+    obs = _observation_spec(m)
     m["observation"] = obs
     norm = m.get("observation_normalization")
     if norm is not None:
@@ -231,23 +274,33 @@ def export_policy(
     to a temporary sibling directory first and renamed into place, so a failed export leaves
     nothing half-written. ``encoder_params`` is None (or empty) for plain SAC (latent size 0).
     """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"export path {out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"export directory {out} exists and is not empty (overwrite=True)")
+    out = _check_out_dir(out_dir, overwrite)
     actor_flat = flatten_params(_unwrap(actor_params))
     encoder_flat = flatten_params(_unwrap(encoder_params)) if encoder_params else None
     full = build_manifest(actor_flat, encoder_flat, manifest)
     arrays = {f"actor/{k}": v for k, v in actor_flat.items()}
     if encoder_flat:
         arrays.update({f"encoder/{k}": v for k, v in encoder_flat.items()})
+    return _write_export_dir(out, arrays, full)
+
+
+def _check_out_dir(out_dir: str | os.PathLike[str], overwrite: bool) -> Path:
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"export path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"export directory {out} exists and is not empty (overwrite=True)")
+    return out
+
+
+def _write_export_dir(out: Path, arrays: Mapping[str, np.ndarray], manifest: Any) -> Path:
+    """``params.npz`` + ``manifest.json`` into a temporary sibling, then renamed into place."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         with (tmp / PARAMS_NAME).open("wb") as f:
             np.savez(f, **arrays)
-        (tmp / MANIFEST_NAME).write_text(json.dumps(full, indent=2) + "\n", encoding="utf-8")
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
         old = None
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
@@ -259,6 +312,140 @@ def export_policy(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+# --------------------------------------------------------------------------- GrBAL / ReBAL
+
+NORMALIZER_FIELDS = ("obs_mean", "obs_std", "act_mean", "act_std", "delta_mean", "delta_std")
+
+
+def build_mb_manifest(
+    model_flat: Mapping[str, np.ndarray], manifest: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Complete a GrBAL/ReBAL manifest (``train_mb.manifest_for`` + ``checkpoint_iteration``)
+    with the model architecture, the normaliser's description and the format fields."""
+    m: dict[str, Any] = _jsonable(dict(manifest))
+    method = m.get("method")
+    if method not in ("grbal", "rebal"):
+        raise ValueError(f"manifest method must be grbal or rebal, got {method!r}")
+    for key in ("env", "mpc", method):
+        if not isinstance(m.get(key), dict):
+            raise ValueError(f"manifest {key!r} (the run's {key} config) is missing")
+    m["action"] = _action_spec(m)
+    m["observation"] = _observation_spec(m)
+    m.pop("controller", None)  # the run's loader; an export is read by load_mb_model
+    norm_in = "concat((s - obs_mean) / obs_std, (a - act_mean) / act_std)"
+    model: dict[str, Any] = {
+        "prefix": "model",
+        "arrays": {k: list(np.shape(v)) for k, v in model_flat.items()},
+    }
+    if method == "grbal":
+        model.update(_layer_spec(model_flat, "model", "relu"))
+        model.update(type="mlp", module="faultquad.baselines.dynamics.DynamicsMLP", input=norm_in)
+    else:
+        head = {k[len("params/head/") :]: v for k, v in model_flat.items()
+                if k.startswith("params/head/")}  # fmt: skip
+        cell = m[method].get("lstm_size")
+        model.update(
+            type="lstm_reader+mlp_head",
+            module="faultquad.baselines.rebal.ReBALModel",
+            lstm={
+                "prefix": "model/params/cell",
+                "cell": "flax.linen.OptimizedLSTMCell",
+                "size": cell,
+                "input": "concat(norm(s), norm(a), (s' - s - delta_mean) / delta_std)",
+            },
+            head={
+                **_layer_spec(head, "model/params/head", "relu"),
+                "input": f"concat(h, {norm_in})",
+            },
+        )
+    model["output"] = "normalised delta: s' = s + out * delta_std + delta_mean"
+    m["model"] = model
+    m["normalizer"] = {
+        "prefix": "norm",
+        "fields": list(NORMALIZER_FIELDS),
+        "inputs": norm_in,
+        "delta": "(s' - s - delta_mean) / delta_std",
+    }
+    m["format"] = MB_FORMAT_NAME
+    m["format_version"] = MB_FORMAT_VERSION
+    m["package_version"] = __version__
+    return m
+
+
+def export_mb_model(
+    out_dir: str | os.PathLike[str],
+    params: Any,
+    manifest: Mapping[str, Any],
+    overwrite: bool = False,
+) -> Path:
+    """Write a GrBAL/ReBAL dynamics-model export: ``params`` (``train_mb.MBParams``: model
+    params + :class:`~faultquad.baselines.dynamics.Normalizer`) and the completed manifest."""
+    out = _check_out_dir(out_dir, overwrite)
+    model_flat = flatten_params(_unwrap(params.model))
+    full = build_mb_manifest(model_flat, manifest)
+    arrays = {f"model/{k}": v for k, v in model_flat.items()}
+    arrays.update({f"norm/{f}": np.asarray(getattr(params.norm, f)) for f in NORMALIZER_FIELDS})
+    return _write_export_dir(out, arrays, full)
+
+
+def load_mb_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Any]:
+    """``(manifest, train_mb.MBParams)`` of a dynamics-model export (ExportFormatError if it is
+    something else)."""
+    from faultquad.baselines.dynamics import Normalizer
+    from faultquad.baselines.train_mb import MBParams
+
+    d = resolve_export_dir(path)
+    try:
+        manifest = json.loads((d / MANIFEST_NAME).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ExportFormatError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
+    if manifest.get("format") != MB_FORMAT_NAME:
+        raise ExportFormatError(
+            f"{d}: manifest format is {manifest.get('format')!r}, not a dynamics-model export "
+            f"({MB_FORMAT_NAME!r})"
+        )
+    if int(manifest.get("format_version", -1)) > MB_FORMAT_VERSION:
+        raise ExportFormatError(
+            f"{d}: format_version {manifest.get('format_version')} is newer than this reader "
+            f"({MB_FORMAT_VERSION})"
+        )
+    with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    missing = [f"norm/{f}" for f in NORMALIZER_FIELDS if f"norm/{f}" not in arrays]
+    model = unflatten_params(arrays, "model")
+    if missing or not model:
+        raise ExportFormatError(f"{d / PARAMS_NAME}: missing {missing or 'model/ arrays'}")
+    norm = Normalizer(**{f: arrays[f"norm/{f}"] for f in NORMALIZER_FIELDS})
+    return manifest, MBParams(model=model, norm=norm)
+
+
+def _main_mb(args: argparse.Namespace) -> int:
+    """The CLI for a GrBAL/ReBAL run: a dynamics-model export of its newest checkpoint."""
+    from faultquad.baselines import train_mb
+
+    if args.seed_index != 0:
+        print(
+            f"error: a GrBAL/ReBAL run has one model; --seed-index {args.seed_index} must be 0",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        _, params, manifest = train_mb.load_mb_controller(args.run_dir)
+    except FileNotFoundError as e:
+        print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, RuntimeError) as e:
+        print(f"error: cannot load {args.run_dir}: {e}", file=sys.stderr)
+        return 2
+    try:
+        out = export_mb_model(args.out, params, manifest, args.overwrite)
+    except (FileExistsError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"exported the {manifest['method']} dynamics model of {args.run_dir} -> {out}")
+    return 0
 
 
 def _training_extras(run_dir: Path) -> dict[str, Any]:
@@ -283,7 +470,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     run without a checkpoint, a bad seed index or an unusable OUT."""
     parser = argparse.ArgumentParser(
         prog="python -m faultquad.export",
-        description="Export a training run's policy for numpy-only inference.",
+        description="Export a training run's policy for numpy-only inference (a GrBAL/ReBAL "
+        "run: its dynamics model and normaliser).",
     )
     parser.add_argument("run_dir", type=Path, help="training run directory (with a checkpoint)")
     parser.add_argument("out", type=Path, help="export directory to create")
@@ -301,6 +489,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if out.exists() and not out.is_dir():
         print(f"error: OUT {args.out} exists and is not a directory", file=sys.stderr)
         return 2
+    from faultquad.baselines.train_mb import is_mb_run
+
+    if is_mb_run(args.run_dir):
+        return _main_mb(args)
     try:
         from faultquad.train import load_run_policy
     except ImportError as e:

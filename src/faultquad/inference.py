@@ -7,6 +7,8 @@ computer as a standalone file.
 An export is a directory with ``params.npz`` (flattened parameter arrays, keys like
 ``actor/params/mlp/hidden_0/kernel``) and ``manifest.json`` (observation layout, joint order,
 action mode and bounds, network layer lists, latent size; see ``faultquad.export``).
+GrBAL / ReBAL exports (``format`` ``faultquad-dynamics-model``) hold a dynamics model for MPC,
+not a policy: :class:`Policy` refuses them (``faultquad.evaluate`` runs them).
 
 Maths (method.md §5): the actor is an MLP with ReLU hidden layers on ``concat(obs, z)``; its
 output splits into (mean, log_std) of a tanh-Gaussian and the deterministic action is
@@ -40,6 +42,9 @@ MANIFEST_NAME = "manifest.json"
 PARAMS_NAME = "params.npz"
 FORMAT_NAME = "faultquad-policy"
 FORMAT_VERSION = 1
+#: GrBAL / ReBAL exports: a learned dynamics model for MPC, not a policy (refused here).
+MB_FORMAT_NAME = "faultquad-dynamics-model"
+MB_FORMAT_VERSION = 1
 
 
 class ExportFormatError(ValueError):
@@ -146,6 +151,13 @@ class Policy:
     """An exported actor (and context encoder) evaluated with numpy."""
 
     def __init__(self, manifest: Mapping[str, Any], arrays: Mapping[str, np.ndarray]):
+        if manifest.get("format") == MB_FORMAT_NAME:
+            raise ExportFormatError(
+                f"this is a {manifest.get('method', 'GrBAL/ReBAL')} dynamics-model export "
+                f"(format {MB_FORMAT_NAME!r}), not a policy: its actions come from sampling MPC "
+                "on the learned model, which numpy inference does not run; evaluate it (or its "
+                "run directory) with python -m faultquad.evaluate"
+            )
         if manifest.get("format") != FORMAT_NAME:
             raise ExportFormatError(
                 f"manifest: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}"
