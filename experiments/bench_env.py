@@ -76,6 +76,35 @@ def _step_only_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
     return lambda: run(state0, jax.random.PRNGKey(1)).obs
 
 
+def _xla_cost(env: fq_env.FaultQuadEnv, num_envs: int) -> dict[str, tuple[float, float]]:
+    """XLA's static estimate (FLOPs, bytes accessed) of ONE control step of (a), (b) and (c):
+    deterministic, machine-independent, but a conditional counts both of its branches."""
+    vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
+    state = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+    action = jnp.zeros((num_envs, env.action_size))
+    data = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), env._home_data)
+
+    def bare(d):
+        def one(d):
+            def substep(d, _):
+                return mjx.step(env.mjx_model, d), None
+
+            return jax.lax.scan(substep, d, None, length=env.n_substeps)[0]
+
+        return jax.vmap(one)(d)
+
+    def cost(fn, *args):
+        c = jax.jit(fn).lower(*args).compile().cost_analysis()
+        c = c[0] if isinstance(c, list) else c
+        return float(c.get("flops", 0.0)), float(c.get("bytes accessed", 0.0))
+
+    return {
+        "bare": cost(bare, data),
+        "full": cost(vec.step, state, action),
+        "step only": cost(lambda s, a: jax.vmap(env.step_unchecked)(s, a)[0], state, action),
+    }
+
+
 def _time(fn, repeats: int) -> float:
     jax.block_until_ready(fn())  # compile + warm up
     best = float("inf")
@@ -96,6 +125,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--breakdown", action="store_true", help="also time the step without auto-reset (c)"
     )
+    parser.add_argument(
+        "--xla-cost", action="store_true",
+        help="also print XLA's FLOP/byte estimates of one control step (per batch size)",
+    )  # fmt: skip
     parser.add_argument("--out", default=None, help="write the Markdown table to this file")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.num_envs.split(",")]
@@ -120,9 +153,29 @@ def main(argv: list[str] | None = None) -> None:
             row += f" {only:,.0f} | {only / bare:.3f} |"
         rows.append(row)
         print(row, flush=True)
-        if args.out:  # rewritten after every row: a job cut short keeps what it measured
-            with open(args.out, "w") as f:
-                f.write("\n".join(rows) + "\n\n")
+        _write(args.out, rows)  # after every row: a job cut short keeps what it measured
+    if args.xla_cost:
+        rows += [
+            "",
+            "| num_envs | variant | FLOPs / ctrl step | bytes / ctrl step | ratio to bare |",
+            "| ---: | --- | ---: | ---: | --- |",
+        ]
+        for n in sizes:
+            c = _xla_cost(env, n)
+            for variant, (flops, nbytes) in c.items():
+                rf, rb = flops / c["bare"][0], nbytes / c["bare"][1]
+                rows.append(
+                    f"| {n} | {variant} | {flops:.4g} | {nbytes:.4g} | "
+                    f"FLOPs {rf:.3f}, bytes {rb:.3f} |"
+                )
+                print(rows[-1], flush=True)
+            _write(args.out, rows)
+
+
+def _write(path: str | None, rows: list[str]) -> None:
+    if path:
+        with open(path, "w") as f:
+            f.write("\n".join(rows) + "\n\n")
 
 
 if __name__ == "__main__":

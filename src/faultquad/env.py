@@ -16,9 +16,10 @@ Functional API in the style of Brax / MuJoCo Playground:
 * Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
   base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
   (12, rad/s), foot contacts (4, 0/1) — docs/architecture.md.
-* Reward: six named terms (paper §III-A), each a small function below, weighted by
-  :class:`RewardConfig` and logged as ``metrics["reward/<term>"]`` (weighted values; they sum to
-  the reward).
+* Reward: the paper's six named terms (§III-A) plus our ``heading`` term (-yaw^2; the paper's
+  Table III scores mean |yaw|, which none of the six rewards), each a small function below,
+  weighted by :class:`RewardConfig` and logged as ``metrics["reward/<term>"]`` (weighted
+  values; they sum to the reward).
 * An environment whose state turns non-finite or explodes is reset on that step and flagged
   (``info["nan_reset"] = 1``); no NaN leaves ``step``.
 """
@@ -57,12 +58,14 @@ REWARD_TERMS: tuple[str, ...] = (
     "motor_cost",
     "body_contact",
     "foot_contact",
+    "heading",
 )
 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Weights of the six reward terms (paper §III-A); each term's unit is in its docstring."""
+    """Weights of the reward terms: the paper's six (§III-A) and ``heading`` (ours); each term's
+    unit is in its docstring."""
 
     forward_velocity: float = field(
         default=1.0, metadata={"help": "weight of (min(v_x, v_d) - |v_y|) / v_d, world frame"}
@@ -81,6 +84,10 @@ class RewardConfig:
     )
     foot_contact: float = field(
         default=0.1, metadata={"help": "weight of the fraction of feet in contact"}
+    )
+    heading: float = field(
+        default=0.0,
+        metadata={"help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)"},
     )
 
 
@@ -206,12 +213,18 @@ def reward_foot_contact(foot_contact: jax.Array) -> jax.Array:
     return jnp.mean(foot_contact)
 
 
+def reward_heading(yaw: jax.Array) -> jax.Array:
+    """Ours (not in the paper): -(yaw wrapped to (-pi, pi])^2, rad^2; commanded heading +x."""
+    wrapped = jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw))
+    return -(wrapped**2)
+
+
 def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
     """The part of the reward that is a function of the observation alone (for MPC baselines).
 
-    Terms (1), (2) and (6) with the env's weights; the world-frame velocity is the base-frame
-    velocity turned by yaw (roll and pitch ignored). Terms (3)-(5) need simulator state that the
-    observation does not hold and are left out.
+    Terms (1), (2), (6) and ``heading`` with the env's weights; the world-frame velocity is the
+    base-frame velocity turned by yaw (roll and pitch ignored). Terms (3)-(5) need simulator
+    state that the observation does not hold and are left out.
     """
     del obs
     v_b = next_obs[OBS_SLICES["base_lin_vel"]]
@@ -223,6 +236,7 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
         w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
         + w.roll_pitch * reward_roll_pitch(rpy)
         + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
+        + w.heading * reward_heading(rpy[2])
     )
 
 
@@ -433,6 +447,7 @@ class FaultQuadEnv:
             "motor_cost": w.motor_cost * reward_motor_cost(power),
             "body_contact": w.body_contact * reward_body_contact(heights, cfg.body_contact_height),
             "foot_contact": w.foot_contact * reward_foot_contact(foot_contact),
+            "heading": w.heading * reward_heading(rpy[2]),
         }
         reward = sum(terms.values())
 
