@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> None:
         "--xla-cost", action="store_true",
         help="also print XLA's FLOP/byte estimates of one control step (per batch size)",
     )  # fmt: skip
+    parser.add_argument(
+        "--no-timing", action="store_true", help="skip the timed runs (with --xla-cost)"
+    )
     parser.add_argument("--out", default=None, help="write the Markdown table to this file")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.num_envs.split(",")]
@@ -144,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
         "| ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if args.breakdown else ""),
     ]
     print("\n".join(rows), flush=True)
-    for n in sizes:
+    for n in [] if args.no_timing else sizes:
         bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
         full = n * args.steps / _time(_full_fn(env, n, args.steps), args.repeats)
         row = f"| {n} | {bare:,.0f} | {full:,.0f} | {full / bare:.3f} |"

@@ -11,7 +11,9 @@
 #
 # Jobs:
 #   ref_metarl ref_sac noref_sac noref_metarl   3 vmapped seeds x 2048 envs, TRAIN_S seconds of
-#                                               training (default 330), eval, export of seed 0
+#                                               training (default 300, compilation included),
+#                                               export of every seed, eval (extra TRAIN_FLAGS
+#                                               pass through, e.g. --env.reward.heading 1.0)
 #   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml),
 #                                               eval, planning cost (bench_mpc.py)
 #   reference                                   the generator alone: eval + reference table
@@ -20,8 +22,9 @@ cd "$(dirname "$0")/.."
 job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac noref_sac noref_metarl mb reference)}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
-    GPU_SEEDS=3 TRAIN_FLAGS="--num-envs 2048" bash experiments/gpu_job.sh \
-      "train:$job:${TRAIN_S:-330}" "eval:$job" "export:$job" ;;
+    GPU_SEEDS=3 TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 ${TRAIN_FLAGS:-}" \
+      bash experiments/gpu_job.sh \
+      "train:$job:${TRAIN_S:-300}" "export:$job" "eval:$job" ;;
   mb)
     bash experiments/gpu_job.sh train:grbal:0 train:rebal:0 eval:grbal,rebal mpc ;;
   reference)
