@@ -146,6 +146,8 @@ def main(argv: list[str] | None = None) -> None:
         "| ratio b/a |" + (" step only (c) | ratio c/a |" if args.breakdown else ""),
         "| ---: | ---: | ---: | ---: |" + (" ---: | ---: |" if args.breakdown else ""),
     ]
+    if args.no_timing:
+        rows = rows[:1]
     print("\n".join(rows), flush=True)
     for n in [] if args.no_timing else sizes:
         bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
