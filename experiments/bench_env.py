@@ -45,31 +45,18 @@ def _bare_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
     return lambda: fn(data0, ctrl).qpos
 
 
-def _full_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
+def _env_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int, auto_reset: bool = True):
+    """(b) ``VecEnv.step`` or, with ``auto_reset=False``, (c) the vmapped ``step_unchecked``,
+    over ``steps`` control steps of random actions from the same all8 batch."""
     vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
     state0 = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+    step = vec.step if auto_reset else (lambda s, a: jax.vmap(env.step_unchecked)(s, a)[0])
 
     @jax.jit
     def run(state, rng):
         def body(s, key):
             a = jax.random.uniform(key, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-            return vec.step(s, a), None
-
-        return jax.lax.scan(body, state, jax.random.split(rng, steps))[0]
-
-    return lambda: run(state0, jax.random.PRNGKey(1)).obs
-
-
-def _step_only_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
-    vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
-    state0 = jax.jit(vec.reset)(jax.random.PRNGKey(0))
-    step = jax.vmap(env.step_unchecked)
-
-    @jax.jit
-    def run(state, rng):
-        def body(s, key):
-            a = jax.random.uniform(key, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-            return step(s, a)[0], None
+            return step(s, a), None
 
         return jax.lax.scan(body, state, jax.random.split(rng, steps))[0]
 
@@ -151,10 +138,11 @@ def main(argv: list[str] | None = None) -> None:
     print("\n".join(rows), flush=True)
     for n in [] if args.no_timing else sizes:
         bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
-        full = n * args.steps / _time(_full_fn(env, n, args.steps), args.repeats)
+        full = n * args.steps / _time(_env_fn(env, n, args.steps), args.repeats)
         row = f"| {n} | {bare:,.0f} | {full:,.0f} | {full / bare:.3f} |"
         if args.breakdown:
-            only = n * args.steps / _time(_step_only_fn(env, n, args.steps), args.repeats)
+            only_fn = _env_fn(env, n, args.steps, auto_reset=False)
+            only = n * args.steps / _time(only_fn, args.repeats)
             row += f" {only:,.0f} | {only / bare:.3f} |"
         rows.append(row)
         print(row, flush=True)

@@ -269,7 +269,6 @@ class FaultQuadEnv:
         self._home_data = mjx.put_data(self.mj_model, home, impl="jax")
         self._home_qpos = jnp.asarray(home.qpos, jnp.float32)
         m = self.mj_model
-        self._foot_site_ids = np.array([m.site(f"{leg}_foot_site").id for leg in robot.LEG_NAMES])
         points = [f"torso_corner{i}" for i in range(4)] + [
             f"{leg}_knee_site" for leg in robot.LEG_NAMES
         ]
@@ -412,7 +411,7 @@ class FaultQuadEnv:
         fault), with ``done = 1``, ``reward = 0`` and ``info["nan_reset"] = 1``.
         """
         stepped, exploded = self.step_unchecked(state, action)
-        return _replace_where(exploded, self._exploded_state(state, state.info["fault"]), stepped)
+        return _where(exploded, self._exploded_state(state, state.info["fault"]), stepped)
 
     def step_unchecked(self, state: State, action: jax.Array) -> tuple[State, jax.Array]:
         """``step`` without the explosion reset: (next state, exploded flag). The state may
@@ -517,11 +516,6 @@ DATA_STATE_FIELDS: tuple[str, ...] = (
 )  # fmt: skip
 
 
-def _replace_where(cond: jax.Array, if_true: State, if_false: State) -> State:
-    """Per-environment select between two states (``cond`` is a scalar inside a vmap)."""
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), if_true, if_false)
-
-
 class VecEnv:
     """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``.
 
@@ -584,11 +578,10 @@ class VecEnv:
         stepped, fresh, exploded = jax.vmap(one)(state, action)
         done = stepped.done > 0
         data = stepped.data
-        fields = {f.name for f in dataclasses.fields(data)} - {"_impl"}
         state_fields = {f: getattr(data, f) for f in DATA_STATE_FIELDS}
         new = _where(done, {f: getattr(fresh.data, f) for f in DATA_STATE_FIELDS}, state_fields)
         data = data.replace(**new)
-        derived = sorted(fields - set(DATA_STATE_FIELDS)) + ["_impl"]
+        derived = [f.name for f in dataclasses.fields(data) if f.name not in DATA_STATE_FIELDS]
 
         def scrub(d: mjx.Data) -> mjx.Data:
             vals = _where(
@@ -603,8 +596,8 @@ class VecEnv:
 
 
 def _where(cond: jax.Array, if_true: Any, if_false: Any) -> Any:
-    """Leafwise select of two pytrees; ``cond`` is per environment (scalar or (N,)) and
-    broadcast over each leaf's trailing axes."""
+    """Leafwise select of two pytrees; ``cond`` is per environment (a scalar inside a vmap, or
+    (N,) over a batch) and broadcast over each leaf's trailing axes."""
 
     def sel(a: jax.Array, b: jax.Array) -> jax.Array:
         c = jnp.reshape(cond, cond.shape + (1,) * (jnp.ndim(b) - cond.ndim))
