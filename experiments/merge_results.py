@@ -11,8 +11,8 @@ puts them together:
 writes ``table.md`` (ours, Table III layout), ``comparison.md`` (ours next to the paper's),
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
 ``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and ``fig3_rewards.png`` (from
-the runs' ``metrics.jsonl``). Every job must have used the same locks and episode length; a
-method found in two jobs is refused (name the jobs to merge instead).
+the PEARL/SAC runs' ``metrics.jsonl``). Every job must have used the same locks and episode
+length; a method found in two jobs is refused (name the jobs to merge instead).
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from faultquad import evaluate, figures, metrics
+from faultquad.baselines import train_mb
 
 # The paper's method names for ours (the comparison table pairs them).
 PAPER_NAMES = {
@@ -93,10 +94,13 @@ def collect(job_dirs: list[Path]) -> tuple[dict[str, Any], dict[str, Any], dict[
 
 
 def curves(job_dirs: list[Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Training-return curves of the PEARL/SAC runs (returns of 5 s episodes). GrBAL/ReBAL runs
+    are left out: their logged return is the mean over 100-step collection trajectories, not
+    comparable on one axis."""
     out: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for job in job_dirs:
         for run in sorted(job.glob("run_*")):
-            if (run / "metrics.jsonl").is_file():
+            if (run / "metrics.jsonl").is_file() and not train_mb.is_mb_run(run):
                 out[run.name.removeprefix("run_")] = evaluate.reward_curves(run)
     return out
 

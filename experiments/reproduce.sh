@@ -3,19 +3,22 @@
 #
 # Each JOB is one GPU call (carry .whl, see experiments/gpu_job.sh); it trains what it names,
 # evaluates it with the common sweep (none + the 8 single locks, 3 seeds x 16 episodes, the
-# default explore protocol) and writes everything under $OUT. Keep each job's $OUT as
-# results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then merge on any CPU:
+# default explore protocol) and packs everything into $OUT/job.tar.gz. Unpack each job's tarball
+# as results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then merge on any CPU:
 #
 #   bash experiments/reproduce.sh ref_metarl        # on the GPU machine, one job per call
+#   mkdir -p results/jobs/ref_metarl && tar xzf job.tar.gz -C results/jobs/ref_metarl
 #   python experiments/merge_results.py results/jobs --out results --paper docs/paper_table3.csv
 #
 # Jobs:
 #   ref_metarl ref_sac noref_sac noref_metarl   3 vmapped seeds x 2048 envs, TRAIN_S seconds of
-#                                               training (default 300, compilation included),
+#                                               training (default 350, compilation included),
 #                                               export of every seed, eval (extra TRAIN_FLAGS
-#                                               pass through, e.g. --env.reward.heading 1.0)
-#   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml),
-#                                               eval, planning cost (bench_mpc.py)
+#                                               pass through, e.g. --env.reward.heading 0: the
+#                                               paper's six reward terms only)
+#   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml,
+#                                               MB_TRAIN_S seconds each, default 90), eval,
+#                                               planning cost (bench_mpc.py)
 #   reference                                   the generator alone: eval + reference table
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,9 +27,10 @@ case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
     GPU_SEEDS=3 TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 ${TRAIN_FLAGS:-}" \
       bash experiments/gpu_job.sh \
-      "train:$job:${TRAIN_S:-300}" "export:$job" "eval:$job" ;;
+      "train:$job:${TRAIN_S:-350}" "export:$job" "eval:$job" ;;
   mb)
-    bash experiments/gpu_job.sh train:grbal:0 train:rebal:0 eval:grbal,rebal mpc ;;
+    bash experiments/gpu_job.sh "train:grbal:${MB_TRAIN_S:-90}" "train:rebal:${MB_TRAIN_S:-90}" \
+      eval:grbal,rebal mpc ;;
   reference)
     bash experiments/gpu_job.sh eval:reference reference ;;
   *) echo "unknown job $job"; exit 2 ;;

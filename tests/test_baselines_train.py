@@ -156,6 +156,13 @@ def test_dispatch_helpers(tmp_path):
     assert not tmb.handles(["--resume", str(other)]) and not tmb.is_mb_run(other)
     assert not tmb.handles(["--method", "ref_sac"]) and not tmb.handles([])
     assert not tmb.is_mb_run(tmp_path / "missing")
+    (tmp_path / "g.toml").write_text('method = "grbal"\nnum_envs = 8\n')
+    (tmp_path / "s.toml").write_text('method = "ref_sac"\n')
+    assert tmb.handles(["--config", str(tmp_path / "g.toml"), "--num-envs", "4"])
+    assert tmb.handles([f"--config={tmp_path / 'g.toml'}"])
+    assert not tmb.handles(["--config", str(tmp_path / "s.toml")])
+    assert not tmb.handles(["--config", str(tmp_path / "g.toml"), "--method", "ref_sac"])
+    assert not tmb.handles(["--config", str(tmp_path / "missing.toml")])
 
 
 def test_episode_hooks_match_batched_controller():
@@ -244,6 +251,19 @@ def test_resume_matches_uninterrupted_run(grbal_run, tmp_path):
     for key in ("model/meta_loss", "model/pre_adapt_loss", "step_reward", "dataset_valid"):
         assert ra[1][key] == rb[1][key], key
     _check_eval_hook(grbal_run, "grbal")
+
+
+@pytest.mark.slow
+def test_time_limit_checkpoints_and_stops(grbal_run):
+    """--time-limit-s stops after the first iteration past it and checkpoints that iteration
+    (same compiled programs as grbal_run: the limit is not part of the trainer's key)."""
+    run = _run(grbal_run.parent, "grbal", "grbal-t", 5, "--time-limit-s", "1e-6")
+    assert [r["step"] for r in _records(run)] == [1]
+    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [1]
+    assert runs_config(run).time_limit_s == 1e-6
+    with pytest.raises(ValueError, match="time_limit_s"):
+        tmb.MBTrainConfig(time_limit_s=-1.0)
 
 
 def _check_eval_hook(run_dir, method: str):

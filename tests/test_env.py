@@ -415,18 +415,19 @@ def test_fault_specs_parse():
     assert float(abd.lock_angle[0]) == 0.0
 
 
-def test_heading_term_closed_form_and_off_by_default():
-    """Our heading term is -(wrapped yaw)^2 (rad^2); weight 0 by default (the paper's six terms);
-    reward_from_obs (the MPC baselines' reward) includes it with the env's weight."""
+def test_heading_term_closed_form_and_weight():
+    """Our heading term is -(wrapped yaw)^2 (rad^2), weight 1 by default (tuned, issue 7; 0 gives
+    the paper's six terms); reward_from_obs (the MPC baselines' reward) includes it with the
+    env's weight."""
     yaw = jnp.asarray([0.0, 0.3, -0.3, 2 * np.pi + 0.1, np.pi - 0.05])
     expected = -np.array([0.0, 0.09, 0.09, 0.01, (np.pi - 0.05) ** 2])
     np.testing.assert_allclose(np.asarray(jax.vmap(E.reward_heading)(yaw)), expected, atol=1e-5)
-    assert E.EnvConfig().reward.heading == 0.0
+    assert E.EnvConfig().reward.heading == 1.0
     obs = np.zeros(E.OBS_SIZE, np.float32)
     obs[E.OBS_SLICES["rpy"]] = [0.0, 0.0, 0.3]
-    off = E.EnvConfig()
-    on = dataclasses.replace(off, reward=dataclasses.replace(off.reward, heading=2.0))
+    on = E.EnvConfig()
+    off = dataclasses.replace(on, reward=dataclasses.replace(on.reward, heading=0.0))
     diff = E.reward_from_obs(obs, jnp.asarray(obs), on) - E.reward_from_obs(
         obs, jnp.asarray(obs), off
     )
-    assert float(diff) == pytest.approx(-2.0 * 0.09, abs=1e-6)
+    assert float(diff) == pytest.approx(-1.0 * 0.09, abs=1e-6)

@@ -42,6 +42,32 @@ def test_reward_curves(tmp_path: Path) -> None:
         figures.plot_reward_curves(runs, tmp_path / "x.png", band="iqr")
 
 
+def test_reward_curves_of_vmapped_seeds_use_each_seeds_steps(tmp_path: Path) -> None:
+    import json
+
+    from faultquad import evaluate
+
+    recs = [
+        {
+            "step": i,
+            "env_steps": 3 * 100 * i,
+            **{f"episode_return/seed{k}": i + k for k in range(3)},
+        }
+        for i in (1, 2)
+    ]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    curves = evaluate.reward_curves(tmp_path)
+    assert len(curves) == 3
+    for k, (x, y) in enumerate(curves):
+        np.testing.assert_array_equal(x, [100.0, 200.0])  # the total over 3 seeds / 3
+        np.testing.assert_array_equal(y, [1 + k, 2 + k])
+    (tmp_path / "metrics.jsonl").write_text(
+        json.dumps({"step": 1, "env_steps": 50, "episode_return": 2.0})
+    )
+    ((x, y),) = evaluate.reward_curves(tmp_path)
+    assert x.tolist() == [50.0] and y.tolist() == [2.0]
+
+
 def test_common_grid() -> None:
     s, ys = figures._common_grid([([0, 1, 2, 3], [0, 1, 2, 3]), ([1, 3], [10, 30])])
     np.testing.assert_array_equal(s, [1, 2, 3])

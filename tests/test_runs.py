@@ -171,6 +171,36 @@ def test_saved_config_reloads_as_config_file(tmp_path: Path) -> None:
     assert runs.parse_config(Cfg, ["--config", str(path)]) == NON_DEFAULT
 
 
+@dataclass(frozen=True)
+class LaterCfg:
+    old: int = field(default=1, metadata={"help": "a field older configs have"})
+    later: float = field(default=2.0, metadata={"help": "added later", "stored_default": 0.0})
+
+
+@dataclass(frozen=True)
+class OuterCfg:
+    name: str = field(default="x", metadata={"help": "a name"})
+    inner: LaterCfg = field(default_factory=LaterCfg)
+
+
+def test_stored_configs_take_the_stored_default_of_later_fields(tmp_path: Path) -> None:
+    # a user's config file (or no file) gets today's default; a stored config lacking the key,
+    # even lacking its whole section, means what it meant before the field existed
+    assert runs.config_from_dict(OuterCfg, {"inner": {"old": 3}}).inner.later == 2.0
+    assert runs.config_from_dict(OuterCfg, {"inner": {"old": 3}}, stored=True).inner == LaterCfg(
+        old=3, later=0.0
+    )
+    assert runs.config_from_dict(OuterCfg, {}, stored=True).inner.later == 0.0
+    stated = {"inner": {"later": 5.0}}
+    assert runs.config_from_dict(OuterCfg, stated, stored=True).inner.later == 5.0
+    assert runs.parse_config(OuterCfg, []).inner.later == 2.0
+    # RunDir.load_config reads config.json as stored
+    run_dir = runs.RunDir(tmp_path, "old")
+    runs.atomic_write_json(run_dir.config_path, {"name": "y", "inner": {"old": 4}})
+    loaded = runs.RunDir(tmp_path, "old", resume=True).load_config(OuterCfg)
+    assert loaded == OuterCfg(name="y", inner=LaterCfg(old=4, later=0.0))
+
+
 @pytest.mark.parametrize(
     ("argv", "needles"),
     [

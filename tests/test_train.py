@@ -129,6 +129,27 @@ def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+def test_configs_stored_before_the_heading_term_keep_it_off():
+    """The heading weight's default is 1.0 (tuned); a run directory or export written before
+    the term existed (no ``env.reward.heading``) must still load with 0, or its rewards (which
+    the encoder reads) would change under it."""
+    from faultquad import env as fq_env
+    from faultquad.baselines import train_mb
+
+    TrainConfig = train.TrainConfig
+    assert TrainConfig().env.reward.heading == 1.0
+    assert train_mb.MBTrainConfig().env.reward.heading == 1.0
+    for cls in (TrainConfig, train_mb.MBTrainConfig):
+        old = runs.config_to_dict(cls())
+        del old["env"]["reward"]["heading"]
+        assert runs.config_from_dict(cls, old, stored=True).env.reward.heading == 0.0
+        assert runs.config_from_dict(cls, old).env.reward.heading == 1.0  # a user's file
+    env_section = runs.config_to_dict(TrainConfig().env)
+    del env_section["reward"]["heading"]
+    loaded = runs.config_from_dict(fq_env.EnvConfig, env_section, stored=True)
+    assert loaded.reward.heading == 0.0 and loaded.reward.forward_velocity == 1.0
+
+
 def test_presets_set_the_method_defaults():
     cfg = runs.config_from_dict(train.TrainConfig, train.PRESETS["noref_sac"])
     assert cfg.env.action.mode == "absolute" and cfg.agent.latent_size == 0

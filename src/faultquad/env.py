@@ -86,8 +86,11 @@ class RewardConfig:
         default=0.1, metadata={"help": "weight of the fraction of feet in contact"}
     )
     heading: float = field(
-        default=0.0,
-        metadata={"help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)"},
+        default=1.0,  # tuned (issue 7): cuts mean |yaw| on every lock, results/README.md
+        metadata={
+            "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
+            "stored_default": 0.0,  # runs and exports written before the term existed
+        },
     )
 
 

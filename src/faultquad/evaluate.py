@@ -194,9 +194,15 @@ class MBSpec:
         cls = GrBALConfig if method == "grbal" else ReBALConfig
         return MBSpec(
             method=method,
-            model=runs.config_from_dict(cls, manifest.get(method) or {}, source=source),
-            mpc=runs.config_from_dict(MPCConfig, manifest.get("mpc") or {}, source=source),
-            env=runs.config_from_dict(fq_env.EnvConfig, manifest.get("env") or {}, source=source),
+            model=runs.config_from_dict(
+                cls, manifest.get(method) or {}, source=source, stored=True
+            ),
+            mpc=runs.config_from_dict(
+                MPCConfig, manifest.get("mpc") or {}, source=source, stored=True
+            ),
+            env=runs.config_from_dict(
+                fq_env.EnvConfig, manifest.get("env") or {}, source=source, stored=True
+            ),
         )
 
     def make_controller(self) -> Any:
@@ -299,10 +305,9 @@ def load_export_source(export_dir: str | Path) -> PolicySource:
     add_seed = lambda tree: jax.tree.map(lambda x: x[None], tree)  # noqa: E731
     actor = add_seed(_unflatten(arrays, "actor"))
     encoder = add_seed(_unflatten(arrays, "encoder")) if latent > 0 else None
-    if "env" in manifest:
-        env_config = runs.config_from_dict(fq_env.EnvConfig, manifest["env"], source=str(d))
-    else:
-        env_config = fq_env.EnvConfig()
+    env_config = runs.config_from_dict(
+        fq_env.EnvConfig, manifest.get("env") or {}, source=str(d), stored=True
+    )
     mode = manifest["action"]["mode"]
     if env_config.action.mode != mode:
         env_config = dataclasses.replace(
@@ -865,7 +870,11 @@ def adaptation_text(results: dict[str, SweepResult], protocol: Protocol, ctrl_dt
 
 
 def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per-seed (env steps, episode return) curves from a run's ``metrics.jsonl``."""
+    """Per-seed (env steps of that seed, episode return) curves from a run's ``metrics.jsonl``.
+
+    The logged ``env_steps`` of a run with K vmapped seeds (``episode_return/seed<k>`` keys) is
+    the total over the seeds; each seed's curve is put on its own K-th of it.
+    """
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
         raise EvaluationError(f"{path} not found (no training metrics)")
@@ -875,7 +884,7 @@ def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
         key=lambda k: int(k.rsplit("seed", 1)[1]),
     )
     keys = seed_keys or ["episode_return"]
-    steps = np.array([float(r.get("env_steps", r["step"])) for r in recs])
+    steps = np.array([float(r.get("env_steps", r["step"])) for r in recs]) / len(keys)
     out = []
     for k in keys:
         y = np.array([float(r[k]) if r.get(k) is not None else math.nan for r in recs])

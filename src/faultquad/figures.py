@@ -86,7 +86,7 @@ def plot_reward_curves(
     runs: Mapping[str, Sequence[tuple[Any, Any]]],
     path: str | os.PathLike[str],
     band: str = "minmax",
-    xlabel: str = "environment steps",
+    xlabel: str = "environment steps per seed",
     ylabel: str = "average return",
     title: str | None = None,
 ) -> Path:

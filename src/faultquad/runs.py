@@ -78,6 +78,9 @@ __all__ = [
 
 T = TypeVar("T")
 _MISSING = dataclasses.MISSING
+# Field metadata key: the value that configs stored before the field existed (or before its
+# default changed) implicitly had; `config_from_dict(..., stored=True)` fills it in for them.
+STORED_DEFAULT = "stored_default"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -460,17 +463,26 @@ def _normalize(cls: type, data: Mapping[str, Any], source: str, prefix: str = ""
     return out
 
 
-def _construct(cls: type[T], values: Mapping[str, Any], base: Any, prefix: str = "") -> T:
-    """Build `cls` from normalised values, starting from `base` (an instance) when given."""
+def _construct(
+    cls: type[T], values: Mapping[str, Any], base: Any, prefix: str = "", stored: bool = False
+) -> T:
+    """Build `cls` from normalised values, starting from `base` (an instance) when given.
+
+    ``stored``: the values come from a config written by an older version, so a missing field
+    whose metadata has a ``stored_default`` (a field added later, see `STORED_DEFAULT`) takes
+    that value (what the older version did) instead of today's default.
+    """
     kwargs: dict[str, Any] = {}
     for f, tp in _fields(cls):
-        if _is_dataclass_type(tp) and (f.name in values or base is _MISSING):
+        if _is_dataclass_type(tp) and (f.name in values or base is _MISSING or stored):
             sub_base = getattr(base, f.name) if base is not _MISSING else _field_default(f)
             sub_vals = values.get(f.name, {})
-            if f.name in values or sub_base is _MISSING:
-                kwargs[f.name] = _construct(tp, sub_vals, sub_base, f"{prefix}{f.name}.")
+            if f.name in values or sub_base is _MISSING or stored:
+                kwargs[f.name] = _construct(tp, sub_vals, sub_base, f"{prefix}{f.name}.", stored)
         elif f.name in values:
             kwargs[f.name] = values[f.name]
+        elif stored and STORED_DEFAULT in f.metadata:
+            kwargs[f.name] = f.metadata[STORED_DEFAULT]
         elif base is _MISSING and _field_default(f) is _MISSING:
             raise ConfigError(f"missing required field '{prefix}{f.name}'")
     try:
@@ -497,17 +509,23 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return conv(cfg)
 
 
-def config_from_dict(cls: type[T], data: Mapping[str, Any], *, source: str = "config") -> T:
+def config_from_dict(
+    cls: type[T], data: Mapping[str, Any], *, source: str = "config", stored: bool = False
+) -> T:
     """Nested (or dotted-key) dict -> validated `cls` instance; missing keys keep defaults.
 
     Unknown keys and wrongly typed values raise `ConfigError` naming the key, the value and the
-    expected type. Ints are accepted for float fields; lists for tuple fields.
+    expected type. Ints are accepted for float fields; lists for tuple fields. ``stored=True``
+    for configs written by a run or an export (``config.json``, a manifest): a missing field
+    with a ``stored_default`` in its metadata takes that value, so an old run keeps meaning
+    what it meant when a later version changed that field's default.
     """
     if not isinstance(data, Mapping):
         raise ConfigError(
             f"{source}: expected a table/object at top level, got {type(data).__name__}"
         )
-    return _construct(cls, _normalize(cls, _unflatten(data, source), source), _MISSING)
+    values = _normalize(cls, _unflatten(data, source), source)
+    return _construct(cls, values, _MISSING, stored=stored)
 
 
 def config_to_argv(cfg: Any) -> list[str]:
@@ -732,7 +750,7 @@ class RunDir:
     def load_config(self, cls: type[T]) -> T:
         """Read `config.json` back into `cls` (validated)."""
         data = load_config_file(self.config_path)
-        return config_from_dict(cls, data, source=f"config file '{self.config_path}'")
+        return config_from_dict(cls, data, source=f"config file '{self.config_path}'", stored=True)
 
     def write_json(self, name: str, obj: Any) -> Path:
         """Atomically write `obj` as `<run>/<name>` (e.g. run metadata)."""

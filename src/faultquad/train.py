@@ -569,7 +569,8 @@ def load_run(run_dir: str | Path) -> tuple[TrainConfig, Trainer, TrainState, int
     path = Path(run_dir)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
-    config = runs.config_from_dict(TrainConfig, json.loads((path / "config.json").read_text()))
+    data = json.loads((path / "config.json").read_text())
+    config = runs.config_from_dict(TrainConfig, data, source=str(path), stored=True)
     trainer = Trainer.build(config)
     store = runs.CheckpointStore(path / "checkpoints", create=False)
     restored = store.restore_latest(_abstract_state(trainer))

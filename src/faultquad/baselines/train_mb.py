@@ -124,6 +124,10 @@ class MBTrainConfig:
     run_root: str = field(default="runs", metadata={"help": "directory holding run directories"})
     name: str = field(default="", metadata={"help": "run name (default: <method>-s<seed>-<time>)"})
     tensorboard: bool = field(default=True, metadata={"help": "also write TensorBoard events"})
+    time_limit_s: float = field(
+        default=0.0,
+        metadata={"help": "checkpoint and stop once this wall time (s) has passed; 0: no limit"},
+    )
     env: fq_env.EnvConfig = field(default_factory=_default_env)
     grbal: GrBALConfig = field(default_factory=GrBALConfig)
     rebal: ReBALConfig = field(default_factory=ReBALConfig)
@@ -144,6 +148,8 @@ class MBTrainConfig:
             raise ValueError(
                 f"MBTrainConfig.random_iterations must be >= 0, got {self.random_iterations}"
             )
+        if not self.time_limit_s >= 0:
+            raise ValueError(f"MBTrainConfig.time_limit_s must be >= 0, got {self.time_limit_s}")
         if self.method == "grbal" and self.grbal.segment_length > self.steps_per_iteration:
             raise ValueError(
                 f"MBTrainConfig.steps_per_iteration={self.steps_per_iteration} must be >= "
@@ -302,7 +308,7 @@ def _core(config: MBTrainConfig) -> MBTrainConfig:
     """The fields that change compiled programs (run bookkeeping blanked out)."""
     return dataclasses.replace(
         config, iterations=1, checkpoint_every=1, keep_checkpoints=1, run_root="", name="",
-        tensorboard=False,
+        tensorboard=False, time_limit_s=0.0,
     )  # fmt: skip
 
 
@@ -580,8 +586,13 @@ def train(
             loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
             shown = {k: host[k] for k in ("episode_return", "fall_rate", loss_key) if k in host}
             print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations:
+        out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
+        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations or out_of_time:
             store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
+        if out_of_time:
+            if not quiet:
+                print(f"time limit {config.time_limit_s} s reached after {it + 1} iterations")
+            break
     logger.close()
     return run_dir.path
 
@@ -668,17 +679,25 @@ def is_mb_run(run_dir: str | Path) -> bool:
 def handles(argv: list[str]) -> bool:
     """Whether a ``python -m faultquad.train`` command line is for this trainer.
 
-    True for ``--method grbal|rebal`` (also ``--method=...``) and for ``--resume RUN_DIR`` of a
-    GrBAL/ReBAL run, so ``faultquad.train.main`` can dispatch before parsing its own config.
+    True for ``--method grbal|rebal`` (also ``--method=...``), for ``--config FILE`` whose
+    ``method`` is one of them (unless ``--method`` names another), and for ``--resume RUN_DIR``
+    of a GrBAL/ReBAL run, so ``faultquad.train.main`` can dispatch before parsing its own config.
+    An unreadable config file is left to the parser that reports it.
     """
+    given: dict[str, str] = {}
     for i, a in enumerate(argv):
         key, eq, val = a.partition("=")
-        if key in ("--method", "--resume") and not eq:
-            val = argv[i + 1] if i + 1 < len(argv) else ""
-        if key == "--method" and val in METHODS:
-            return True
-        if key == "--resume" and val and is_mb_run(val):
-            return True
+        if key in ("--method", "--resume", "--config"):
+            given[key] = val if eq else (argv[i + 1] if i + 1 < len(argv) else "")
+    if "--method" in given:
+        return given["--method"] in METHODS
+    if given.get("--resume") and is_mb_run(given["--resume"]):
+        return True
+    if given.get("--config"):
+        try:
+            return runs.load_config_file(given["--config"]).get("method") in METHODS
+        except (runs.ConfigError, AttributeError):
+            return False
     return False
 
 
