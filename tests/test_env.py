@@ -415,6 +415,28 @@ def test_fault_specs_parse():
     assert float(abd.lock_angle[0]) == 0.0
 
 
+def test_overspeed_term_closed_form_and_off_by_default():
+    """Our overspeed term is -(max(v_x - v_d, 0) / v_d)^2 in the world frame, weight 0 by
+    default; reward_from_obs turns the observed base-frame velocity by yaw before it."""
+    v_d = 0.5
+    vx = jnp.asarray([0.0, 0.5, 0.75, 1.0, -1.0])
+    vel = jnp.stack([vx, jnp.zeros_like(vx), jnp.zeros_like(vx)], axis=1)
+    got = np.asarray(jax.vmap(lambda v: E.reward_overspeed(v, v_d))(vel))
+    np.testing.assert_allclose(got, [0.0, 0.0, -0.25, -1.0, 0.0], atol=1e-7)
+    assert E.EnvConfig().reward.overspeed == 0.0
+    obs = np.zeros(E.OBS_SIZE, np.float32)
+    yaw = 0.4
+    obs[E.OBS_SLICES["rpy"]] = [0.0, 0.0, yaw]
+    obs[E.OBS_SLICES["base_lin_vel"]] = [1.0, 0.0, 0.0]  # 1 m/s along the body's x
+    off = E.EnvConfig()
+    on = dataclasses.replace(off, reward=dataclasses.replace(off.reward, overspeed=3.0))
+    diff = E.reward_from_obs(obs, jnp.asarray(obs), on) - E.reward_from_obs(
+        obs, jnp.asarray(obs), off
+    )
+    expected = -3.0 * ((np.cos(yaw) - v_d) / v_d) ** 2
+    assert float(diff) == pytest.approx(expected, abs=1e-5)
+
+
 def test_heading_term_closed_form_and_weight():
     """Our heading term is -(wrapped yaw)^2 (rad^2), weight 1 by default (tuned, issue 7; 0 gives
     the paper's six terms); reward_from_obs (the MPC baselines' reward) includes it with the

@@ -17,7 +17,8 @@ Functional API in the style of Brax / MuJoCo Playground:
   base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
   (12, rad/s), foot contacts (4, 0/1) — docs/architecture.md.
 * Reward: the paper's six named terms (§III-A) plus our ``heading`` term (-yaw^2; the paper's
-  Table III scores mean |yaw|, which none of the six rewards), each a small function below,
+  Table III scores mean |yaw|, which none of the six rewards) and ``overspeed`` term (off by
+  default: -(max(v_x - v_d, 0) / v_d)^2), each a small function below,
   weighted by :class:`RewardConfig` and logged as ``metrics["reward/<term>"]`` (weighted
   values; they sum to the reward).
 * An environment whose state turns non-finite or explodes is reset on that step and flagged
@@ -59,13 +60,14 @@ REWARD_TERMS: tuple[str, ...] = (
     "body_contact",
     "foot_contact",
     "heading",
+    "overspeed",
 )
 
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Weights of the reward terms: the paper's six (§III-A) and ``heading`` (ours); each term's
-    unit is in its docstring."""
+    """Weights of the reward terms: the paper's six (§III-A), ``heading`` and ``overspeed`` (ours);
+    each term's unit is in its docstring."""
 
     forward_velocity: float = field(
         default=1.0, metadata={"help": "weight of (min(v_x, v_d) - |v_y|) / v_d, world frame"}
@@ -91,6 +93,10 @@ class RewardConfig:
             "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
             "stored_default": 0.0,  # runs and exports written before the term existed
         },
+    )
+    overspeed: float = field(
+        default=0.0,
+        metadata={"help": "weight of -(max(v_x - v_d, 0) / v_d)^2, world frame (ours)"},
     )
 
 
@@ -222,12 +228,18 @@ def reward_heading(yaw: jax.Array) -> jax.Array:
     return -(wrapped**2)
 
 
+def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
+    """Ours (not in the paper): -(max(v_x - v_d, 0) / v_d)^2; term (1) is capped at v_d but
+    nothing in the paper's six terms stops the robot from running faster than commanded."""
+    return -((jnp.maximum(base_vel_world[0] - target_velocity, 0.0) / target_velocity) ** 2)
+
+
 def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
     """The part of the reward that is a function of the observation alone (for MPC baselines).
 
-    Terms (1), (2), (6) and ``heading`` with the env's weights; the world-frame velocity is the
-    base-frame velocity turned by yaw (roll and pitch ignored). Terms (3)-(5) need simulator
-    state that the observation does not hold and are left out.
+    Terms (1), (2), (6), ``heading`` and ``overspeed`` with the env's weights; the world-frame
+    velocity is the base-frame velocity turned by yaw (roll and pitch ignored). Terms (3)-(5)
+    need simulator state that the observation does not hold and are left out.
     """
     del obs
     v_b = next_obs[OBS_SLICES["base_lin_vel"]]
@@ -240,6 +252,7 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
         + w.roll_pitch * reward_roll_pitch(rpy)
         + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
         + w.heading * reward_heading(rpy[2])
+        + w.overspeed * reward_overspeed(v_w, cfg.target_velocity)
     )
 
 
@@ -450,6 +463,7 @@ class FaultQuadEnv:
             "body_contact": w.body_contact * reward_body_contact(heights, cfg.body_contact_height),
             "foot_contact": w.foot_contact * reward_foot_contact(foot_contact),
             "heading": w.heading * reward_heading(rpy[2]),
+            "overspeed": w.overspeed * reward_overspeed(data.qvel[0:3], cfg.target_velocity),
         }
         reward = sum(terms.values())
 
