@@ -39,7 +39,7 @@ from flax import struct
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support
 
-from faultquad import actions, gait, robot
+from faultquad import actions, gait, robot, runs
 from faultquad.faults import Fault, FaultSet
 
 OBS_SIZE = 37
@@ -91,7 +91,7 @@ class RewardConfig:
         default=1.0,  # tuned (issue 7): cuts mean |yaw| on every lock, results/README.md
         metadata={
             "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
-            "stored_default": 0.0,  # runs and exports written before the term existed
+            runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
         },
     )
     overspeed: float = field(
