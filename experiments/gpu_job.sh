@@ -12,16 +12,19 @@
 # Steps:
 #   bench                 env throughput table (experiments/bench_env.py) -> $OUT/bench_gpu.md
 #   reference             reference generator table -> $OUT/reference_gait.md
-#   train:METHOD:SECONDS  train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
-#                         -> /tmp/runs/METHOD; its metrics, config and log copied to $OUT
+#   train:METHOD:SECONDS[:NAME]
+#                         train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
+#                         -> /tmp/runs/NAME (default METHOD); its metrics, config and log copied
+#                         to $OUT
 #                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags;
 #                         grbal/rebal use experiments/configs/gpu_<method>.toml; SECONDS 0: no
 #                         limit, their iteration count ends them)
-#   export:METHOD         export the trained policy (small) -> $OUT/export_METHOD, and the other
-#                         GPU_SEEDS trained seeds -> $OUT/export_METHOD_seed<k>
+#   export:NAME           export the trained policy (small) -> $OUT/export_NAME, and the other
+#                         GPU_SEEDS trained seeds -> $OUT/export_NAME_seed<k>
 #   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
-#                         reference) on EVAL_LOCKS (default none,all8), 3 seeds x EVAL_EPISODES
-#                         (default 16) -> $OUT/eval
+#                         reference) on EVAL_LOCKS (default none,all8), EVAL_SEEDS (default
+#                         GPU_SEEDS, at least 3) seeds x EVAL_EPISODES (default 32) -> $OUT/eval
+#                         (EVAL_NAMES=a,b: the sources' names in the tables)
 #   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
 #
 # The device returns at most 8 files from $OUT, so the steps write into a staging folder that is
@@ -54,18 +57,19 @@ for step in "$@"; do
     reference)
       python3 experiments/reference_gait.py --episodes 32 --seed 0 --out "$OUT/reference_gait.md" ;;
     train:*)
-      IFS=: read -r _ method seconds <<<"$step"
-      mkdir -p "$OUT/run_$method"
+      IFS=: read -r _ method seconds name <<<"$step"
+      name=${name:-$method}
+      mkdir -p "$OUT/run_$name"
       if [[ $method == grbal || $method == rebal ]]; then  # their own trainer and config
         python3 -m faultquad.train --config "experiments/configs/gpu_$method.toml" \
-          --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" ${TRAIN_FLAGS:-} 2>&1 \
-          | tee "$OUT/train_$method.log"
+          --time-limit-s "$seconds" --run-root /tmp/runs --name "$name" ${TRAIN_FLAGS:-} 2>&1 \
+          | tee "$OUT/train_$name.log"
       else  # the PEARL/SAC methods: the GPU sizes of gpu_ref_metarl.toml, --method METHOD
         python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
-          --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$method" \
-          --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$method.log"
+          --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$name" \
+          --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$name.log"
       fi
-      cp /tmp/runs/$method/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$method/" ;;
+      cp /tmp/runs/$name/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$name/" ;;
     export:*)  # every trained seed: export_METHOD (seed 0), export_METHOD_seed1, ...
       method=${step#export:}
       python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method"
@@ -84,8 +88,10 @@ for step in "$@"; do
       fi
       curves=()  # reward curves need a trained run among the sources
       for src in "${sources[@]}"; do [[ $src == reference ]] || curves=(--reward-curves); done
-      python3 -m faultquad.evaluate "${sources[@]}" --locks "${EVAL_LOCKS:-none,all8}" --seeds 3 \
-        --episodes "${EVAL_EPISODES:-16}" "${curves[@]}" --out "$OUT/eval" 2>&1 \
+      seeds=${EVAL_SEEDS:-$(( ${GPU_SEEDS:-1} > 3 ? ${GPU_SEEDS:-1} : 3 ))}
+      names=(); [[ -n ${EVAL_NAMES:-} ]] && names=(--names "$EVAL_NAMES")
+      python3 -m faultquad.evaluate "${sources[@]}" "${names[@]}" --locks "${EVAL_LOCKS:-none,all8}" \
+        --seeds "$seeds" --episodes "${EVAL_EPISODES:-32}" "${curves[@]}" --out "$OUT/eval" 2>&1 \
         | tee "$OUT/eval.log" ;;
     mpc)
       python3 experiments/bench_mpc.py --out "$OUT/bench_mpc.md" ;;

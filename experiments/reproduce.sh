@@ -11,23 +11,33 @@
 #   python experiments/merge_results.py results/jobs --out results --paper docs/paper_table3.csv
 #
 # Jobs:
-#   ref_metarl ref_sac noref_sac noref_metarl   3 vmapped seeds x 2048 envs, TRAIN_S seconds of
-#                                               training (default 350, compilation included),
+#   ref_metarl ref_sac noref_sac noref_metarl   SEEDS vmapped seeds (default 5 for ref_metarl
+#                                               and ref_sac, else 3) x 2048 envs, TRAIN_S seconds
+#                                               of training (default 300, compilation included),
 #                                               export of every seed, eval (extra TRAIN_FLAGS
 #                                               pass through, e.g. --env.reward.heading 0: the
 #                                               paper's six reward terms only)
+#   ref_sac_train                               Ref+SAC trained on the front-leg locks only (the
+#                                               training set of ref_metarl): what the context adds
 #   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml,
 #                                               MB_TRAIN_S seconds each, default 90), eval,
 #                                               planning cost (bench_mpc.py)
 #   reference                                   the generator alone: eval + reference table
 set -euo pipefail
 cd "$(dirname "$0")/.."
-job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac noref_sac noref_metarl mb reference)}
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference)}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
-    GPU_SEEDS=3 TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 ${TRAIN_FLAGS:-}" \
+    default_seeds=3; [[ $job == ref_metarl || $job == ref_sac ]] && default_seeds=5
+    GPU_SEEDS=${SEEDS:-$default_seeds} \
+      TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 ${TRAIN_FLAGS:-}" \
       bash experiments/gpu_job.sh \
-      "train:$job:${TRAIN_S:-350}" "export:$job" "eval:$job" ;;
+      "train:$job:${TRAIN_S:-300}" "export:$job" "eval:$job" ;;
+  ref_sac_train)
+    GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=ref_sac_train \
+      TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 --train-locks train ${TRAIN_FLAGS:-}" \
+      bash experiments/gpu_job.sh \
+      "train:ref_sac:${TRAIN_S:-300}:ref_sac_train" "export:ref_sac_train" "eval:ref_sac_train" ;;
   mb)
     bash experiments/gpu_job.sh "train:grbal:${MB_TRAIN_S:-90}" "train:rebal:${MB_TRAIN_S:-90}" \
       eval:grbal,rebal mpc ;;

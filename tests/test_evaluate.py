@@ -207,6 +207,11 @@ def test_sweep_writes_outputs(sweep: Path) -> None:
     assert table.count("| run |") == 5 and "HR_knee" in table
     csv = (sweep / "results.csv").read_text().splitlines()
     assert csv[0] == "method,lock,criterion,mean,std,n_seeds" and len(csv) == 1 + 3 * 2 * 5
+    with np.load(sweep / "latents.npz") as z:  # context methods only: (seeds, episodes, L)
+        assert sorted(z.files) == sorted(
+            f"{m}/{lk}" for m in ("export", "run") for lk in ("HR_knee", "none")
+        )
+        assert z["run/HR_knee"].shape[:2] == (2, 2) and np.all(np.isfinite(z["run/none"]))
 
 
 @pytest.mark.slow

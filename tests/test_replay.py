@@ -6,12 +6,15 @@ import numpy as np
 
 from faultquad.replay import (
     Transition,
+    Window,
     replay_init,
     replay_insert,
     replay_sample,
     replay_sample_recent,
     sample_recent_context,
+    sample_window_context,
     transition_to_context,
+    windows_init,
 )
 
 OBS, ACT = 3, 2
@@ -155,3 +158,31 @@ def test_transition_to_context_layout():
         jnp.ones((2, 3)), jnp.full((2, 2), 2.0), jnp.full((2,), 3.0), jnp.full((2, 3), 4.0)
     )
     np.testing.assert_array_equal(c[0], [1, 1, 1, 2, 2, 3, 4, 4, 4])
+
+
+def test_window_buffer_stores_whole_windows_and_samples_them_with_their_mask():
+    """Windows are items of a per-task ring (inserted like transitions); a sampled context is
+    one stored window of its task with the mask of its valid length; a task with no window
+    gives an all-False mask (the prior)."""
+    W = 3
+    buf = windows_init(num_tasks=3, capacity=2, window_steps=W, obs_size=OBS, action_size=ACT)
+    ids = jnp.arange(4 * W, dtype=jnp.float32).reshape(4, W) + 1.0  # window e: rows e*W+1..
+    tr = jax.vmap(_transitions)(ids)
+    windows = Window(transitions=tr, length=jnp.asarray([3, 1, 2, 3], jnp.int32))
+    # env 0 -> task 0, env 1 -> task 0, env 2 -> task 1 (not valid), env 3 -> task 1
+    buf = _insert(buf, jnp.asarray([0, 0, 1, 1]), windows, jnp.asarray([True, True, False, True]))
+    assert np.asarray(buf.size).tolist() == [2, 1, 0]
+    seen = {0: set(), 1: set()}
+    for k in range(40):
+        ctx, mask = sample_window_context(buf, jax.random.PRNGKey(k), jnp.arange(3), True)
+        assert ctx.shape == (3, W, 2 * OBS + ACT + 1)
+        assert not np.asarray(mask[2]).any()  # empty task: prior
+        for t in (0, 1):
+            first = int(ctx[t, 0, 0])  # the window's first row id
+            e = (first - 1) // W
+            seen[t].add(e)
+            np.testing.assert_array_equal(
+                ctx[t], transition_to_context(tr.obs[e], tr.action[e], tr.reward[e], tr.next_obs[e])
+            )
+            assert np.asarray(mask[t]).tolist() == [i < int(windows.length[e]) for i in range(W)]
+    assert seen == {0: {0, 1}, 1: {3}}

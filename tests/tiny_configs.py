@@ -26,6 +26,8 @@ def tiny_train_config(run_root: Any, **overrides: Any) -> train.TrainConfig:
         grad_steps_per_iteration=2,
         warmup_iterations=1,
         replay_capacity=64,
+        explore_steps=3,
+        context_windows=4,
         checkpoint_every=1,
         keep_checkpoints=3,
         run_root=str(run_root),

@@ -16,11 +16,11 @@ Functional API in the style of Brax / MuJoCo Playground:
 * Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
   base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
   (12, rad/s), foot contacts (4, 0/1) — docs/architecture.md.
-* Reward: the paper's six named terms (§III-A) plus our ``heading`` term (-yaw^2; the paper's
-  Table III scores mean |yaw|, which none of the six rewards) and ``overspeed`` term (off by
-  default: -(max(v_x - v_d, 0) / v_d)^2), each a small function below,
-  weighted by :class:`RewardConfig` and logged as ``metrics["reward/<term>"]`` (weighted
-  values; they sum to the reward).
+* Reward: the paper's six terms (§III-A; (1) and (3) in a tracking form by default, the first
+  capped forms kept for stored runs), our ``heading`` (-yaw^2) and ``overspeed`` (off by
+  default) terms, each a small function below, weighted by :class:`RewardConfig` and logged as
+  ``metrics["reward/<term>"]`` (weighted values; they sum to the reward). The forms and weights
+  are in docs/architecture.md.
 * An environment whose state turns non-finite or explodes is reset on that step and flagged
   (``info["nan_reset"] = 1``); no NaN leaves ``step``.
 """
@@ -53,8 +53,10 @@ OBS_SLICES: dict[str, slice] = {
     "foot_contact": slice(33, 37),
 }
 REWARD_TERMS: tuple[str, ...] = (
+    "velocity_tracking",
     "forward_velocity",
     "roll_pitch",
+    "foot_forward",
     "foot_direction",
     "motor_cost",
     "body_contact",
@@ -66,17 +68,37 @@ REWARD_TERMS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Weights of the reward terms: the paper's six (§III-A), ``heading`` and ``overspeed`` (ours);
-    each term's unit is in its docstring."""
+    """Weights of the reward terms (docs/architecture.md, "Reward"): the paper's six (§III-A),
+    terms (1) and (3) each in two forms (the tracking forms are the default), and ``heading`` and
+    ``overspeed`` (ours); each term's unit is in its docstring. A field added after runs were
+    stored carries the weight those runs had in its ``stored_default`` metadata."""
 
+    velocity_tracking: float = field(
+        default=1.0,
+        metadata={
+            "help": "term (1), tracking form: weight of exp(-((v_x - v_d)^2 + v_y^2) / "
+            "tracking_sigma^2), world frame",
+            runs.STORED_DEFAULT: 0.0,  # runs written before the tracking form existed
+        },
+    )
     forward_velocity: float = field(
-        default=1.0, metadata={"help": "weight of (min(v_x, v_d) - |v_y|) / v_d, world frame"}
+        default=0.0,
+        metadata={"help": "term (1), capped form: weight of (min(v_x, v_d) - |v_y|) / v_d"},
     )
     roll_pitch: float = field(
         default=1.0, metadata={"help": "weight of -(roll^2 + pitch^2), rad^2"}
     )
+    foot_forward: float = field(
+        default=0.1,
+        metadata={
+            "help": "term (3), capped at v_d: weight of the mean over feet of "
+            "clip(v_foot_x / v_d, -1, 1)",
+            runs.STORED_DEFAULT: 0.0,
+        },
+    )
     foot_direction: float = field(
-        default=0.1, metadata={"help": "weight of the mean foot forward velocity / v_d (clipped)"}
+        default=0.0,
+        metadata={"help": "term (3), first form: mean of clip(v_foot_x / v_d, -2, 2)"},
     )
     motor_cost: float = field(
         default=0.001, metadata={"help": "weight of -sum |tau * qd| (mechanical power, W)"}
@@ -88,7 +110,7 @@ class RewardConfig:
         default=0.1, metadata={"help": "weight of the fraction of feet in contact"}
     )
     heading: float = field(
-        default=1.0,  # tuned (issue 7): cuts mean |yaw| on every lock, results/README.md
+        default=1.0,  # tuned: cuts mean |yaw| on every lock, results/README.md
         metadata={
             "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
             runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
@@ -112,6 +134,9 @@ class EnvConfig:
     )
     target_velocity: float = field(
         default=0.5, metadata={"help": "commanded forward speed v_d (m/s)"}
+    )
+    tracking_sigma: float = field(
+        default=0.25, metadata={"help": "width (m/s) of the velocity_tracking kernel"}
     )
     fall_height: float = field(
         default=0.14, metadata={"help": "torso height (m) below which the robot has fallen"}
@@ -147,7 +172,11 @@ class EnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
-        for name in ("ctrl_dt", "episode_length_s", "target_velocity", "fall_height", "fall_tilt"):
+        positive = (
+            "ctrl_dt", "episode_length_s", "target_velocity", "tracking_sigma", "fall_height",
+            "fall_tilt",
+        )  # fmt: skip
+        for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)}")
 
@@ -191,8 +220,18 @@ def quat_to_mat(quat: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- reward terms
 
 
+def reward_velocity_tracking(
+    base_vel_world: jax.Array, target_velocity: float, sigma: float
+) -> jax.Array:
+    """Term (1), tracking form: exp(-((v_x - v_d)^2 + v_y^2) / sigma^2), in (0, 1]. Its mean
+    over a stride peaks where the mean speed is v_d: running faster than commanded earns less."""
+    err2 = (base_vel_world[0] - target_velocity) ** 2 + base_vel_world[1] ** 2
+    return jnp.exp(-err2 / sigma**2)
+
+
 def reward_forward_velocity(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
-    """Term (1): velocity along the commanded direction +x, capped at v_d, minus lateral speed."""
+    """Term (1), capped form: velocity along +x capped at v_d, minus lateral speed, over v_d.
+    With the speed oscillating inside a stride its mean keeps rising above v_d."""
     vx, vy = base_vel_world[0], base_vel_world[1]
     return (jnp.minimum(vx, target_velocity) - jnp.abs(vy)) / target_velocity
 
@@ -202,8 +241,14 @@ def reward_roll_pitch(rpy: jax.Array) -> jax.Array:
     return -(rpy[0] ** 2 + rpy[1] ** 2)
 
 
+def reward_foot_forward(foot_vel_x: jax.Array, target_velocity: float) -> jax.Array:
+    """Term (3): mean over the 4 feet of the forward foot velocity (world x) in units of v_d,
+    clipped to [-1, 1]: a foot faster than v_d earns no more."""
+    return jnp.mean(jnp.clip(foot_vel_x / target_velocity, -1.0, 1.0))
+
+
 def reward_foot_direction(foot_vel_x: jax.Array, target_velocity: float) -> jax.Array:
-    """Term (3): mean forward foot velocity (world x) over the 4 feet in units of v_d, clipped."""
+    """Term (3), first form: as :func:`reward_foot_forward` but clipped to [-2, 2]."""
     return jnp.mean(jnp.clip(foot_vel_x / target_velocity, -2.0, 2.0))
 
 
@@ -237,9 +282,9 @@ def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.A
 def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
     """The part of the reward that is a function of the observation alone (for MPC baselines).
 
-    Terms (1), (2), (6), ``heading`` and ``overspeed`` with the env's weights; the world-frame
-    velocity is the base-frame velocity turned by yaw (roll and pitch ignored). Terms (3)-(5)
-    need simulator state that the observation does not hold and are left out.
+    Terms (1) (both forms), (2), (6), ``heading`` and ``overspeed`` with the env's weights; the
+    world-frame velocity is the base-frame velocity turned by yaw (roll and pitch ignored).
+    Terms (3)-(5) need simulator state that the observation does not hold and are left out.
     """
     del obs
     v_b = next_obs[OBS_SLICES["base_lin_vel"]]
@@ -248,7 +293,9 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
     v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1]])
     w = cfg.reward
     return (
-        w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
+        w.velocity_tracking
+        * reward_velocity_tracking(v_w, cfg.target_velocity, cfg.tracking_sigma)
+        + w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
         + w.roll_pitch * reward_roll_pitch(rpy)
         + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
         + w.heading * reward_heading(rpy[2])
@@ -454,9 +501,12 @@ class FaultQuadEnv:
         heights = data.site_xpos[self._body_point_ids, 2]
         w = cfg.reward
         terms = {
+            "velocity_tracking": w.velocity_tracking
+            * reward_velocity_tracking(data.qvel[0:3], cfg.target_velocity, cfg.tracking_sigma),
             "forward_velocity": w.forward_velocity
             * reward_forward_velocity(data.qvel[0:3], cfg.target_velocity),
             "roll_pitch": w.roll_pitch * reward_roll_pitch(rpy),
+            "foot_forward": w.foot_forward * reward_foot_forward(foot_vel_x, cfg.target_velocity),
             "foot_direction": w.foot_direction
             * reward_foot_direction(foot_vel_x, cfg.target_velocity),
             "motor_cost": w.motor_cost * reward_motor_cost(power),

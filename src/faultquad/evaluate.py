@@ -75,8 +75,10 @@ one-device sweep. Multi-host: only process 0 writes ``--out``.
 Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol), ``results.csv``,
 ``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
-``method/lock/criterion``, arrays (seeds, episodes)), ``trajectories.npz`` (base xy paths, keys
-``method/lock``, (seeds x episodes, points, 2), every 5th control step and the last),
+``method/lock/criterion``, arrays (seeds, episodes)), ``latents.npz`` (context methods: the z of
+every scored episode, keys ``method/lock``, (seeds, episodes, latent)), ``trajectories.npz``
+(base xy paths, keys ``method/lock``, (seeds x episodes, points, 2), every 5th control step and
+the last),
 ``fig2_trajectories.png``; with
 ``--reward-curves`` ``fig3_rewards.png`` (run directories' ``metrics.jsonl``), with
 ``--snapshots`` ``fig4_snapshots.png`` (one rendered episode per method, needs a headless GL
@@ -988,6 +990,15 @@ def write_outputs(
     }
     paths["episodes"] = out_dir / "episodes.npz"
     np.savez(paths["episodes"], **arrays)
+    latents = {
+        f"{name}/{lock}": res.records["z"][i]
+        for name, res in results.items()
+        if "z" in res.records
+        for i, lock in enumerate(res.locks)
+    }
+    if latents:  # context methods: the z each scored episode acted with, (seeds, episodes, L)
+        paths["latents"] = out_dir / "latents.npz"
+        np.savez(paths["latents"], **latents)
     trajs = {
         name: {
             lock: res.records["xy"][i].reshape((-1,) + res.records["xy"].shape[-2:])

@@ -6,13 +6,18 @@ is pure and jittable with static shapes (capacity and sizes come from array shap
 Slot layout: each task writes slots 0, 1, 2, ... in order and wraps at ``capacity``; the filled
 part is always ``[0, size)`` and the newest transition sits at ``(insert_pos - 1) % capacity``.
 
-S_c (the encoder's context sampler): PEARL keeps a separate per-task encoder buffer that is
-cleared before each new collection for that task. Here the same effect comes from drawing the
-context only from the ``recent_window`` newest transitions of each task's ring buffer; set
-``recent_window`` to (about) the number of transitions one collection adds per task.
+S_c (the encoder's context sampler), two forms:
+
+* windows (the default collection): a second per-task ring buffer whose items are whole
+  :class:`Window` s, the first transitions of one environment's episode collected with a prior z
+  (the shape of the context at test time); the encoder's context is one such window.
+* recent: the context is drawn from the ``recent_window`` newest transitions of each task's ring
+  buffer (many environments, prior- and posterior-z data mixed).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +42,22 @@ class Transition:
 
 
 @struct.dataclass
-class ReplayBuffer:
-    """Per-task ring buffers. ``data`` fields are ``(num_tasks, capacity, ...)``;
-    ``insert_pos`` and ``size`` are ``(num_tasks,)`` int32."""
+class Window:
+    """The first ``W`` transitions of one environment's episode: an encoder context.
+    ``transitions`` fields ``(..., W, ...)``; ``length`` ``(...)`` int32, the number of valid
+    leading transitions (an episode that ended early fills fewer)."""
 
-    data: Transition
+    transitions: Transition
+    length: Array
+
+
+@struct.dataclass
+class ReplayBuffer:
+    """Per-task ring buffers. ``data`` (a :class:`Transition`, or a :class:`Window` per item)
+    has leaves ``(num_tasks, capacity, ...)``; ``insert_pos`` and ``size`` are ``(num_tasks,)``
+    int32."""
+
+    data: Transition | Window
     insert_pos: Array
     size: Array
 
@@ -51,7 +67,7 @@ class ReplayBuffer:
 
     @property
     def capacity(self) -> int:
-        return self.data.reward.shape[1]
+        return jax.tree_util.tree_leaves(self.data)[0].shape[1]
 
 
 def replay_init(
@@ -66,22 +82,48 @@ def replay_init(
     ):
         if int(value) <= 0:
             raise ValueError(f"replay_init: {name} must be a positive int, got {value!r}")
-    t, c = num_tasks, capacity
-    data = Transition(
-        obs=jnp.zeros((t, c, obs_size), dtype),
-        action=jnp.zeros((t, c, action_size), dtype),
-        reward=jnp.zeros((t, c), dtype),
-        next_obs=jnp.zeros((t, c, obs_size), dtype),
-        terminated=jnp.zeros((t, c), dtype),
+    data = empty_transitions((num_tasks, capacity), obs_size, action_size, dtype)
+    zeros = jnp.zeros((num_tasks,), jnp.int32)
+    return ReplayBuffer(data=data, insert_pos=zeros, size=zeros)
+
+
+def empty_transitions(
+    lead: tuple[int, ...], obs_size: int, action_size: int, dtype: jnp.dtype = jnp.float32
+) -> Transition:
+    """All-zero transitions with leading shape ``lead``."""
+    return Transition(
+        obs=jnp.zeros(lead + (obs_size,), dtype),
+        action=jnp.zeros(lead + (action_size,), dtype),
+        reward=jnp.zeros(lead, dtype),
+        next_obs=jnp.zeros(lead + (obs_size,), dtype),
+        terminated=jnp.zeros(lead, dtype),
     )
-    zeros = jnp.zeros((t,), jnp.int32)
+
+
+def windows_init(
+    num_tasks: int, capacity: int, window_steps: int, obs_size: int, action_size: int
+) -> ReplayBuffer:
+    """Empty per-task ring buffers of ``capacity`` windows of ``window_steps`` transitions."""
+    for name, value in (("num_tasks", num_tasks), ("capacity", capacity)):
+        if int(value) <= 0:
+            raise ValueError(f"windows_init: {name} must be a positive int, got {value!r}")
+    if int(window_steps) < 0:
+        raise ValueError(f"windows_init: window_steps must be >= 0, got {window_steps!r}")
+    data = Window(
+        transitions=empty_transitions(
+            (num_tasks, capacity, window_steps), obs_size, action_size
+        ),
+        length=jnp.zeros((num_tasks, capacity), jnp.int32),
+    )
+    zeros = jnp.zeros((num_tasks,), jnp.int32)
     return ReplayBuffer(data=data, insert_pos=zeros, size=zeros)
 
 
 def replay_insert(
-    buffer: ReplayBuffer, task_id: Array, transitions: Transition, valid: Array
+    buffer: ReplayBuffer, task_id: Array, transitions: Transition | Window, valid: Array
 ) -> ReplayBuffer:
-    """Insert E transitions from E parallel envs, env e into task ``task_id[e]``'s ring buffer.
+    """Insert E items (transitions, or windows into a window buffer) from E parallel envs, env e
+    into task ``task_id[e]``'s ring buffer.
 
     Several envs may write to the same task in one call: env e's slot is the task's insert
     pointer plus the number of *valid* envs before e with the same task (an exclusive
@@ -90,7 +132,7 @@ def replay_insert(
     advance the pointer. If more than ``capacity`` envs hit one task in one call, only the last
     ``capacity`` of them are kept (what sequential insertion would leave).
 
-    task_id ``(E,)`` int; transitions fields ``(E, ...)``; valid ``(E,)`` bool.
+    task_id ``(E,)`` int; transitions leaves ``(E, ...)``; valid ``(E,)`` bool.
     """
     num_tasks, capacity = buffer.num_tasks, buffer.capacity
     task_id = task_id.astype(jnp.int32)
@@ -116,8 +158,8 @@ def replay_insert(
     )
 
 
-def _gather(buffer: ReplayBuffer, task_ids: Array, slots: Array) -> Transition:
-    """slots ``(T', B)`` of tasks ``task_ids (T',)`` -> Transition with fields ``(T', B, ...)``."""
+def _gather(buffer: ReplayBuffer, task_ids: Array, slots: Array) -> Any:
+    """slots ``(T', B)`` of tasks ``task_ids (T',)`` -> items with leaves ``(T', B, ...)``."""
     rows = task_ids[:, None]
     return jax.tree_util.tree_map(lambda x: x[rows, slots], buffer.data)
 
@@ -142,6 +184,26 @@ def replay_sample_recent(
     age = jax.random.randint(rng, (task_ids.shape[0], num), 0, window[:, None])  # 0 = newest
     slots = (buffer.insert_pos[task_ids][:, None] - 1 - age) % buffer.capacity
     return _gather(buffer, task_ids, slots)
+
+
+def sample_window_context(
+    buffer: ReplayBuffer, rng: Array, task_ids: Array, use_next_obs: bool = True
+) -> tuple[Array, Array]:
+    """One stored :class:`Window` per listed task, drawn uniformly from that task's filled part,
+    as encoder input: context ``(T', W, context_dim)`` and its validity mask ``(T', W)`` (all
+    False for a task with no window yet, i.e. the prior)."""
+    task_ids = task_ids.astype(jnp.int32)
+    size = buffer.size[task_ids]
+    slots = jax.random.randint(rng, (task_ids.shape[0], 1), 0, jnp.maximum(size, 1)[:, None])
+    window: Window = _gather(buffer, task_ids, slots)
+    tr = jax.tree_util.tree_map(lambda x: x[:, 0], window.transitions)
+    steps = tr.reward.shape[-1]
+    length = jnp.where(size > 0, window.length[:, 0], 0)
+    mask = jnp.arange(steps)[None, :] < length[:, None]
+    context = transition_to_context(
+        tr.obs, tr.action, tr.reward, tr.next_obs if use_next_obs else None
+    )
+    return context, mask
 
 
 def transition_to_context(

@@ -58,13 +58,20 @@ from faultquad.agents.pearl import networks as nets
 from faultquad.replay import (
     ReplayBuffer,
     Transition,
+    Window,
+    empty_transitions,
     replay_init,
     replay_insert,
     replay_sample,
     sample_recent_context,
+    sample_window_context,
+    transition_to_context,
+    windows_init,
 )
 
 Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
+Collection = Literal["explore", "episode", "iteration"]
+COLLECTIONS: tuple[str, ...] = ("explore", "episode", "iteration")
 METHODS: tuple[str, ...] = ("ref_metarl", "ref_sac", "noref_sac", "noref_metarl")
 
 
@@ -102,15 +109,41 @@ class TrainConfig:
         metadata={"help": "first iterations collect with uniform random actions, no updates"},
     )
     replay_capacity: int = field(default=50_000, metadata={"help": "transitions kept per task"})
+    collection: Collection = field(
+        default="explore",
+        metadata={
+            "help": "how z is chosen while collecting and where the encoder's context comes from: "
+            "explore (each episode: prior z for explore_steps, then the posterior of the env's "
+            "own first explore_steps transitions, held; contexts = those windows), episode (z "
+            "drawn at reset from the prior or the task posterior, held; contexts from the "
+            "task's recent transitions), iteration (z redrawn every iteration; recent contexts)",
+            runs.STORED_DEFAULT: "iteration",  # runs stored before the other modes existed
+        },
+    )
+    explore_steps: int = field(
+        default=50,
+        metadata={
+            "help": "collection=explore: control steps of every episode collected with a prior "
+            "z, whose transitions form the encoder's context (the test exploration length)"
+        },
+    )
+    context_windows: int = field(
+        default=64,
+        metadata={"help": "collection=explore: newest context windows kept per task"},
+    )
     context_window: int = field(
         default=0,
         metadata={
-            "help": "S_c draws contexts from each task's newest N transitions "
-            "(0: one iteration's worth)"
+            "help": "collection=episode|iteration: S_c draws contexts from each task's newest N "
+            "transitions (0: one iteration's worth)"
         },
     )
     collect_prior_fraction: float = field(
-        default=0.5, metadata={"help": "fraction of envs collecting with z from the prior"}
+        default=0.5,
+        metadata={
+            "help": "collection=episode|iteration: fraction of envs collecting with z from the "
+            "prior"
+        },
     )
     meta_batch: int = field(
         default=0, metadata={"help": "tasks per gradient step (0: all training tasks)"}
@@ -150,6 +183,20 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.collection not in COLLECTIONS:
+            raise ValueError(
+                f"TrainConfig.collection={self.collection!r}; allowed: {', '.join(COLLECTIONS)}"
+            )
+        episode_steps = round(self.env.episode_length_s / self.env.ctrl_dt)
+        if not 1 <= self.explore_steps < episode_steps:
+            raise ValueError(
+                f"TrainConfig.explore_steps={self.explore_steps} must lie in [1, "
+                f"{episode_steps}) (the episode's control steps)"
+            )
+        if self.context_windows < 1:
+            raise ValueError(
+                f"TrainConfig.context_windows must be >= 1, got {self.context_windows}"
+            )
         if self.num_devices < 0:
             raise ValueError(f"TrainConfig.num_devices must be >= 0, got {self.num_devices}")
         if self.num_devices > 0:
@@ -175,6 +222,7 @@ class TrainConfig:
         for what, value in (
             ("TrainConfig.num_envs", self.num_envs),
             ("TrainConfig.replay_capacity", self.replay_capacity),
+            ("TrainConfig.context_windows", self.context_windows),
             ("TrainConfig.agent.batch_size", self.agent.batch_size),
         ):
             distributed.check_divisible(what, value, num_devices)
@@ -215,11 +263,25 @@ def normalize_obs(obs: jax.Array) -> jax.Array:
 
 
 @struct.dataclass
+class EnvLatents:
+    """What each env collects with (leading env axis): its latent z, held as the collection mode
+    says, and (collection=explore) its episode's exploration window with the running sums of
+    the posterior's product of Gaussians (eq. 11) over it."""
+
+    z: jax.Array  # (E, L)
+    window: Transition  # (E, W, ...) W = explore_steps (explore mode), else 0
+    precision: jax.Array  # (E, L) sum of 1 / var_n over the window so far
+    weighted_mu: jax.Array  # (E, L) sum of mu_n / var_n over the window so far
+
+
+@struct.dataclass
 class TrainState:
     """The whole training state of one seed (a leading seed axis when several run)."""
 
     env_state: fq_env.State
     replay: ReplayBuffer
+    windows: ReplayBuffer  # per-task context windows (explore mode; one empty slot otherwise)
+    latents: EnvLatents
     agent: losses.TrainingState
     rng: jax.Array
     episode_return: jax.Array  # (num_envs,) running return of the current episodes
@@ -288,6 +350,12 @@ class Trainer:
                 insert_pos=envs,
                 size=envs,
             ),
+            windows=ReplayBuffer(
+                data=jax.tree.map(lambda _: cap, abstract.windows.data),
+                insert_pos=envs,
+                size=envs,
+            ),
+            latents=jax.tree.map(lambda _: envs, abstract.latents),
             agent=jax.tree.map(lambda _: rep, abstract.agent),
             rng=rep,
             episode_return=envs,
@@ -307,15 +375,36 @@ class Trainer:
         return ts if sh is None else distributed.place(ts, sh)
 
     # -- init ----------------------------------------------------------------------------
+    @property
+    def window_steps(self) -> int:
+        """Length of the per-episode context window (0 unless collection=explore)."""
+        explore = self.config.collection == "explore" and self.networks.latent_size > 0
+        return self.config.explore_steps if explore else 0
+
     def init_one(self, rng: jax.Array) -> TrainState:
-        k_env, k_agent, k_run = jax.random.split(rng, 3)
+        """A fresh state of one seed. The envs' first episodes are staggered (each starts at a
+        random step count, so the episodes end at different iterations); an env whose count
+        would fall inside the exploration window starts at 0 instead."""
+        k_env, k_agent, k_run, k_z, k_offset = jax.random.split(rng, 5)
         cfg = self.config
-        replay = replay_init(
-            self.num_tasks, cfg.replay_capacity, self.env.observation_size, self.env.action_size
+        obs_size, act_size = self.env.observation_size, self.env.action_size
+        env_state = self.vec.reset(k_env)
+        offset = jax.random.randint(k_offset, (cfg.num_envs,), 0, self.env.episode_steps)
+        offset = jnp.where(offset < self.window_steps, 0, offset).astype(jnp.int32)
+        env_state = env_state.replace(info={**env_state.info, "step": offset})
+        replay = replay_init(self.num_tasks, cfg.replay_capacity, obs_size, act_size)
+        w, latent = self.window_steps, self.networks.latent_size
+        latents = EnvLatents(
+            z=jax.random.normal(k_z, (cfg.num_envs, latent)),
+            window=empty_transitions((cfg.num_envs, w), obs_size, act_size),
+            precision=jnp.zeros((cfg.num_envs, latent)),
+            weighted_mu=jnp.zeros((cfg.num_envs, latent)),
         )
         return TrainState(
-            env_state=self.vec.reset(k_env),
+            env_state=env_state,
             replay=replay,
+            windows=windows_init(self.num_tasks, cfg.context_windows, w, obs_size, act_size),
+            latents=latents,
             agent=losses.init_training_state(self.networks, cfg.agent, k_agent),
             rng=k_run,
             episode_return=jnp.zeros(cfg.num_envs),
@@ -346,10 +435,11 @@ class Trainer:
             if num_devices == 1:
                 return ts
             tile = lambda x: jnp.tile(x, (1, num_devices))  # noqa: E731
-            replay = ts.replay.replace(
-                insert_pos=tile(ts.replay.insert_pos), size=tile(ts.replay.size)
+            replay, windows = (
+                b.replace(insert_pos=tile(b.insert_pos), size=tile(b.size))
+                for b in (ts.replay, ts.windows)
             )
-            return ts.replace(replay=replay)
+            return ts.replace(replay=replay, windows=windows)
 
         return init
 
@@ -375,6 +465,12 @@ class Trainer:
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         """``env_steps_per_iteration`` steps of every env into the replay.
 
+        The z each env acts with follows ``config.collection`` (module docstring); in explore
+        mode an env's exploration window is committed to its task's window buffer when it is
+        full or its episode ends, and the env switches to a z drawn from the posterior of its
+        own window (encoded transition by transition as they arrive, with the parameters of
+        that iteration).
+
         ``axis_name``: under ``shard_map``, ``ts`` is this device's shard (its envs, its replay
         shard); its randomness is folded with the device index and the metrics are reduced
         over the devices."""
@@ -387,26 +483,87 @@ class Trainer:
         k_ctx, k_task_z, k_prior_z, k_use, k_steps = map(
             dkey, (k_ctx, k_task_z, k_prior_z, k_use, k_steps)
         )
-        if latent > 0:
+        mode = cfg.collection if latent > 0 else "none"
+        latents = ts.latents
+        task_z = None
+        if mode in ("episode", "iteration"):
             mu, var = self.task_posteriors(ts, k_ctx, shards)
             task_z = nets.sample_z(k_task_z, mu, var)  # (T, L)
+        if mode == "iteration":
             prior_z = jax.random.normal(k_prior_z, (num_envs, latent))
             use_prior = jax.random.uniform(k_use, (num_envs,)) < cfg.collect_prior_fraction
+            env_task = ts.env_state.info["task_id"]
+            latents = latents.replace(z=jnp.where(use_prior[:, None], prior_z, task_z[env_task]))
         params = ts.agent.params
+        w = self.window_steps
+        rows = jnp.arange(num_envs)
+
+        def next_latents(
+            lat: EnvLatents,
+            k: jax.Array,
+            nxt: fq_env.State,
+            row: Transition,
+            write: jax.Array,
+            windows: ReplayBuffer,
+            task_id: jax.Array,
+            key,
+        ):
+            """The envs' latents after a step (and the window buffer in explore mode)."""
+            done = nxt.done > 0
+            k_prior, k_post, k_use_prior = jax.random.split(key, 3)
+            fresh = jax.random.normal(k_prior, (num_envs, latent))
+            if mode == "episode":  # a new episode draws its z: prior, or its task's posterior
+                draw_prior = jax.random.uniform(k_use_prior, (num_envs,)) < (
+                    cfg.collect_prior_fraction
+                )
+                new_z = jnp.where(draw_prior[:, None], fresh, task_z[nxt.info["task_id"]])
+                return lat.replace(z=jnp.where(done[:, None], new_z, lat.z)), windows
+            if mode != "explore":
+                return lat, windows
+            slot = jnp.where(write, k, w)  # out of range: dropped
+            window = jax.tree.map(
+                lambda x, v: x.at[rows, slot].set(v, mode="drop"), lat.window, row
+            )
+            ctx = transition_to_context(
+                row.obs, row.action, row.reward,
+                row.next_obs if cfg.agent.use_next_obs_in_context else None,
+            )  # fmt: skip
+            mu_n, var_n = self.networks.encoder.apply(params.encoder, ctx)
+            on = write[:, None].astype(mu_n.dtype)
+            precision = lat.precision + on / var_n
+            weighted_mu = lat.weighted_mu + on * mu_n / var_n
+            in_window = k < w
+            length = k + write.astype(jnp.int32)
+            complete = in_window & ((k + 1 == w) | done) & (length > 0)
+            windows = replay_insert(
+                windows, task_id, Window(transitions=window, length=length), complete
+            )
+            has = precision > 0
+            post_var = jnp.where(has, 1.0 / jnp.where(has, precision, 1.0), 1.0)
+            post_z = nets.sample_z(k_post, weighted_mu * post_var, post_var)
+            switch = in_window & (k + 1 == w) & ~done
+            z = jnp.where(done[:, None], fresh, jnp.where(switch[:, None], post_z, lat.z))
+            keep = (~done)[:, None]
+            lat = EnvLatents(
+                z=z,
+                window=window,
+                precision=jnp.where(keep, precision, 0.0),
+                weighted_mu=jnp.where(keep, weighted_mu, 0.0),
+            )
+            return lat, windows
 
         def step(carry, key):
-            env_state, replay, ep_return = carry
+            env_state, replay, windows, lat, ep_return = carry
+            k_act, k_lat = jax.random.split(key)
             obs = normalize_obs(env_state.obs)
             task_id = env_state.info["task_id"]
-            z = None
-            if latent > 0:
-                z = jnp.where(use_prior[:, None], prior_z, task_z[task_id])
+            z = lat.z if latent > 0 else None
             if random_actions:
                 action = jax.random.uniform(
-                    key, (num_envs, self.env.action_size), minval=-1, maxval=1
+                    k_act, (num_envs, self.env.action_size), minval=-1, maxval=1
                 )
             else:
-                action, _ = nets.policy_sample(self.networks, params.actor, obs, z, key)
+                action, _ = nets.policy_sample(self.networks, params.actor, obs, z, k_act)
             nxt = self.vec.step(env_state, action)
             valid = nxt.info["nan_reset"] == 0
             transition = Transition(
@@ -417,6 +574,10 @@ class Trainer:
                 terminated=nxt.info["terminated"],
             )
             replay = replay_insert(replay, task_id, transition, valid)
+            write = valid & (env_state.info["step"] < w)
+            lat, windows = next_latents(
+                lat, env_state.info["step"], nxt, transition, write, windows, task_id, k_lat
+            )
             ep_return = ep_return + nxt.reward
             done = nxt.done > 0
             stats = {
@@ -427,12 +588,11 @@ class Trainer:
                 "reward": jnp.mean(nxt.reward),
                 **{k: jnp.mean(v) for k, v in nxt.metrics.items()},
             }
-            return (nxt, replay, jnp.where(done, 0.0, ep_return)), stats
+            return (nxt, replay, windows, lat, jnp.where(done, 0.0, ep_return)), stats
 
         keys = jax.random.split(k_steps, cfg.env_steps_per_iteration)
-        (env_state, replay, ep_return), stats = jax.lax.scan(
-            step, (ts.env_state, ts.replay, ts.episode_return), keys
-        )
+        carry = (ts.env_state, ts.replay, ts.windows, latents, ts.episode_return)
+        (env_state, replay, windows, latents, ep_return), stats = jax.lax.scan(step, carry, keys)
         total = functools.partial(distributed.axis_sum, axis_name=axis_name)
         mean = functools.partial(distributed.axis_mean, axis_name=axis_name)
         episodes = total(jnp.sum(stats["episodes"]))
@@ -450,6 +610,8 @@ class Trainer:
         new = ts.replace(
             env_state=env_state,
             replay=replay,
+            windows=windows,
+            latents=latents,
             episode_return=ep_return,
             rng=rng,
             env_steps=ts.env_steps + cfg.num_envs * cfg.env_steps_per_iteration,
@@ -482,15 +644,20 @@ class Trainer:
             else:
                 tasks = jax.random.choice(k_tasks, self.num_tasks, (meta_batch,), replace=False)
             batch = replay_sample(replay, k_batch, tasks, batch_size)
-            context = None
-            if self.networks.latent_size > 0:
+            context, mask = None, None
+            if self.window_steps > 0:
+                context, mask = sample_window_context(
+                    ts.windows, k_ctx, tasks, cfg.agent.use_next_obs_in_context
+                )
+            elif self.networks.latent_size > 0:
                 context = sample_recent_context(
                     replay, k_ctx, tasks, cfg.agent.context_size, window,
                     cfg.agent.use_next_obs_in_context,
                 )  # fmt: skip
             return losses.sgd_step(
-                self.networks, cfg.agent, agent, batch, context, k_sgd, axis_name=axis_name
-            )
+                self.networks, cfg.agent, agent, batch, context, k_sgd, context_mask=mask,
+                axis_name=axis_name,
+            )  # fmt: skip
 
         agent, metrics = jax.lax.scan(
             grad_step, ts.agent, jax.random.split(k_steps, cfg.grad_steps_per_iteration)
