@@ -130,3 +130,33 @@ def test_agent_config_validation_names_the_field():
             AgentConfig(**kwargs)
     with pytest.raises(ValueError, match="latent_size"):
         init_training_state(make_networks_from_config(3, 2, AgentConfig()), CONFIG, None)
+
+
+def test_critic_burn_in_keeps_the_actor_and_temperature():
+    """update_actor=False: the critic and value learn, the actor, its Adam state and alpha do
+    not; update_actor=True moves them."""
+    config = AgentConfig(**{**CONFIG.__dict__, "learn_alpha": True, "alpha": 0.1})
+    state = init_training_state(NETWORKS, config, jax.random.PRNGKey(0))
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    batch = Transition(
+        obs=jax.random.normal(k[0], (1, 32, 1)),
+        action=jax.random.uniform(k[1], (1, 32, 1), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (1, 32)),
+        next_obs=jax.random.normal(k[0], (1, 32, 1)),
+        terminated=jnp.zeros((1, 32)),
+    )
+    step = jax.jit(lambda s, u: sgd_step(NETWORKS, config, s, batch, None, k[2], update_actor=u))
+    frozen, _ = step(state, jnp.bool_(False))
+    moved, _ = step(state, jnp.bool_(True))
+
+    def same(a, b):
+        pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+        return all(bool(jnp.array_equal(x, y)) for x, y in pairs)
+
+    assert same(frozen.params.actor, state.params.actor)
+    assert same(frozen.actor_opt_state, state.actor_opt_state)
+    assert float(frozen.log_alpha) == float(state.log_alpha)
+    assert not same(frozen.params.critic, state.params.critic)
+    assert same(frozen.params.critic, moved.params.critic)  # the critic step is the same
+    assert not same(moved.params.actor, state.params.actor)
+    assert float(moved.log_alpha) != float(state.log_alpha)

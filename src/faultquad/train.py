@@ -108,6 +108,13 @@ class TrainConfig:
         default=2,
         metadata={"help": "first iterations collect with uniform random actions, no updates"},
     )
+    critic_warmup_iterations: int = field(
+        default=0,
+        metadata={
+            "help": "iterations after the warm-up in which the critic, value and encoder learn "
+            "but the actor and entropy weight stay fixed (critic burn-in of residual RL)"
+        },
+    )
     replay_capacity: int = field(default=50_000, metadata={"help": "transitions kept per task"})
     collection: Collection = field(
         default="explore",
@@ -178,6 +185,7 @@ class TrainConfig:
         for name in (
             "grad_steps_per_iteration",
             "warmup_iterations",
+            "critic_warmup_iterations",
             "context_window",
             "meta_batch",
         ):
@@ -633,6 +641,8 @@ class Trainer:
         shards = cfg.num_envs // ts.episode_return.shape[0]
         batch_size = cfg.agent.batch_size // shards
         window = self._window(shards)
+        burn_in_end = cfg.warmup_iterations + cfg.critic_warmup_iterations
+        update_actor = ts.iteration >= burn_in_end
 
         def grad_step(agent, key):
             k_tasks, k_batch, k_ctx, k_sgd = jax.random.split(key, 4)
@@ -656,7 +666,7 @@ class Trainer:
                 )  # fmt: skip
             return losses.sgd_step(
                 self.networks, cfg.agent, agent, batch, context, k_sgd, context_mask=mask,
-                axis_name=axis_name,
+                axis_name=axis_name, update_actor=update_actor,
             )  # fmt: skip
 
         agent, metrics = jax.lax.scan(

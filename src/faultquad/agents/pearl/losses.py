@@ -340,6 +340,7 @@ def sgd_step(
     rng: Array,
     context_mask: Array | None = None,
     axis_name: str | None = None,
+    update_actor: Array | bool = True,
 ) -> tuple[TrainingState, Metrics]:
     """One gradient step on all networks (eq. 12-14) + Polyak update of V-bar.
 
@@ -353,6 +354,9 @@ def sgd_step(
     gap of the temperature update and the metrics are ``jax.lax.pmean``-ed over that axis, so
     replicated parameters and optimizer states stay identical on every device. None (default):
     no collective, exactly the single-device step.
+
+    ``update_actor`` (bool or traced scalar): False keeps the actor, its optimizer state and the
+    entropy weight unchanged (a critic burn-in: the critic, value and encoder still learn).
     """
     _check_shapes(networks, batch, context)
     opt = make_optimizers(config)
@@ -404,6 +408,10 @@ def sgd_step(
     critic_p, critic_s = apply("critic", params.critic, g_critic, state.critic_opt_state)
     encoder_p, encoder_s = apply("encoder", params.encoder, g_encoder, state.encoder_opt_state)
     actor_p, actor_s = apply("actor", params.actor, g_actor, state.actor_opt_state)
+    keep = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
+        lambda a, b: jnp.where(update_actor, a, b), new, old
+    )
+    actor_p, actor_s = keep(actor_p, params.actor), keep(actor_s, state.actor_opt_state)
     value_p, value_s = apply("value", params.value, g_value, state.value_opt_state)
     # Entropy weight (SAC with automatic temperature): drive E[-log pi] towards the target.
     log_alpha, alpha_s = state.log_alpha, state.alpha_opt_state
@@ -416,8 +424,9 @@ def sgd_step(
             mean_log_prob = jax.lax.pmean(mean_log_prob, axis_name)
         entropy_gap = jax.lax.stop_gradient(mean_log_prob + target)
         g_alpha = -entropy_gap  # d/d log_alpha of -log_alpha * (log pi + target)
-        updates, alpha_s = opt["alpha"].update(g_alpha, alpha_s, log_alpha)
-        log_alpha = optax.apply_updates(log_alpha, updates)
+        updates, new_alpha_s = opt["alpha"].update(g_alpha, alpha_s, log_alpha)
+        log_alpha = keep(optax.apply_updates(log_alpha, updates), log_alpha)
+        alpha_s = keep(new_alpha_s, alpha_s)
     target_p = jax.tree_util.tree_map(
         lambda t, v: (1.0 - config.tau) * t + config.tau * v, params.target_value, value_p
     )
