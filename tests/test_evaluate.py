@@ -181,7 +181,7 @@ def test_inference_normalization_from_manifest(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_sweep_writes_outputs(sweep: Path) -> None:
-    names = ["fig2_trajectories.png", "fig3_rewards.png"]
+    names = ["fig2_trajectories.png", "fig3_rewards.png", "fig_latents.png"]
     if _has_gl():
         names.append("fig4_snapshots.png")
     for name in names:

@@ -135,3 +135,24 @@ def test_render_video_without_imageio(tmp_path: Path, monkeypatch: pytest.Monkey
     with pytest.warns(UserWarning, match="imageio is not installed"):
         out = figures.render_video(model, np.zeros((2, model.nq)), tmp_path / "v.mp4")
     assert out is None and not (tmp_path / "v.mp4").exists()
+
+
+def test_latent_pca_recovers_a_planar_cloud_and_plots(tmp_path: Path) -> None:
+    """Points on a 2-D plane inside 5-D: the 2-D PCA keeps all their variance and preserves
+    pairwise distances; the figure is written with one panel per method."""
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.normal(size=(5, 2)))[0].T  # (2, 5) orthonormal rows
+    coef = rng.normal(size=(40, 2)) * [3.0, 1.0]
+    z = coef @ basis + 0.5
+    xy, frac = figures.latent_pca(z)
+    assert frac.sum() == pytest.approx(1.0) and frac[0] > frac[1]
+    d = lambda a: np.linalg.norm(a[:, None] - a[None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(d(xy), d(z), atol=1e-9)
+    # fitted on a subset: the other rows are projected with the subset's axes and mean
+    xy_sub, _ = figures.latent_pca(z, np.arange(40) < 20)
+    np.testing.assert_allclose(d(xy_sub), d(z), atol=1e-9)
+    lat = {"a": {"FL_hip": z[:20, None], "HR_hip": z[20:, None], "none": z[:3]},
+           "b": {"FL_hip": z[:10]}}  # fmt: skip
+    out = figures.plot_latents(lat, tmp_path / "z.png", train_locks=("FL_hip",))
+    img = mpimg.imread(out)
+    assert img.shape[1] > img.shape[0] * 1.5  # two panels side by side

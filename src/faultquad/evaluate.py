@@ -76,7 +76,8 @@ Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol),
 ``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
 ``method/lock/criterion``, arrays (seeds, episodes)), ``latents.npz`` (context methods: the z of
-every scored episode, keys ``method/lock``, (seeds, episodes, latent)), ``trajectories.npz``
+every scored episode, keys ``method/lock``, (seeds, episodes, latent)) and ``fig_latents.png``
+(their PCA, front-leg training locks against the others), ``trajectories.npz``
 (base xy paths, keys ``method/lock``, (seeds x episodes, points, 2), every 5th control step and
 the last),
 ``fig2_trajectories.png``; with
@@ -999,6 +1000,13 @@ def write_outputs(
     if latents:  # context methods: the z each scored episode acted with, (seeds, episodes, L)
         paths["latents"] = out_dir / "latents.npz"
         np.savez(paths["latents"], **latents)
+        by_method: dict[str, dict[str, np.ndarray]] = {}
+        for key, z in latents.items():
+            method, lock = key.rsplit("/", 1)
+            by_method.setdefault(method, {})[lock] = z
+        paths["fig_latents"] = figures.plot_latents(
+            by_method, out_dir / "fig_latents.png", faults.parse_fault_set("train").names
+        )
     trajs = {
         name: {
             lock: res.records["xy"][i].reshape((-1,) + res.records["xy"].shape[-2:])

@@ -1,5 +1,6 @@
-"""Figures of the paper (method.md §6): reward curves (Fig. 3), top-view base trajectories
-(Fig. 2), rendered snapshots (Fig. 4) and an optional video. PNG output, matplotlib Agg.
+"""Figures of the paper: reward curves (Fig. 3), top-view base trajectories (Fig. 2), rendered
+snapshots (Fig. 4), an optional video, and ours: the inferred latents of every lock (PCA).
+PNG output, matplotlib Agg.
 
 Headless rendering uses ``mujoco.Renderer`` with an off-screen OpenGL backend. The backend is
 chosen by :func:`gl_backend`: ``MUJOCO_GL`` if set, else EGL then OSMesa. Each candidate is
@@ -186,6 +187,70 @@ def plot_trajectories(
         fontsize=8,
         frameon=False,
     )  # above the panels; savefig's tight bbox keeps it
+    return _savefig(fig, path)
+
+
+def latent_pca(z: np.ndarray, fit_rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """2-D PCA of latents ``z (N, L)``, fitted on ``z[fit_rows]`` (all rows by default): returns
+    the projected points ``(N, 2)`` and the explained-variance fractions of the two axes."""
+    z = np.asarray(z, float)
+    fit = z if fit_rows is None else z[fit_rows]
+    mean = fit.mean(axis=0)
+    _, sv, vt = np.linalg.svd(fit - mean, full_matrices=False)
+    var = sv**2
+    frac = var[:2] / max(float(var.sum()), 1e-12)
+    axes = vt[:2]
+    if axes.shape[0] < 2:  # latent size 1: a zero second axis
+        axes = np.vstack([axes, np.zeros_like(axes)])
+        frac = np.append(frac, 0.0)
+    return (z - mean) @ axes.T, frac
+
+
+def plot_latents(
+    latents: Mapping[str, Mapping[str, Any]],
+    path: str | os.PathLike[str],
+    train_locks: Sequence[str],
+) -> Path:
+    """The inferred posterior z of every lock, one panel per method: PCA to 2-D fitted on the
+    training locks' z, one point per episode; training locks in blues, the others in reds
+    (``none`` in black).
+
+    ``latents``: ``{method: {lock: (..., L) z}}`` (e.g. (seeds, episodes, L))."""
+    methods = list(latents)
+    fig, axes = plt.subplots(1, max(len(methods), 1), figsize=(4.6 * len(methods), 4.2),
+                             squeeze=False)  # fmt: skip
+    blues, reds = plt.get_cmap("Blues"), plt.get_cmap("Reds")
+    for ax, method in zip(axes[0], methods, strict=False):
+        by_lock = {k: np.asarray(v, float).reshape(-1, np.shape(v)[-1])
+                   for k, v in latents[method].items()}  # fmt: skip
+        locks = list(by_lock)
+        rows = np.concatenate([by_lock[k] for k in locks])
+        is_train = np.concatenate([np.full(len(by_lock[k]), k in train_locks) for k in locks])
+        xy, frac = latent_pca(rows, is_train if is_train.any() else None)
+        start = 0
+        n_train = sum(k in train_locks for k in locks)
+        n_test = len(locks) - n_train - ("none" in locks)
+        i_train = i_test = 0
+        for lock in locks:
+            n = len(by_lock[lock])
+            pts = xy[start : start + n]
+            start += n
+            if lock == "none":
+                color, marker = "black", "x"
+            elif lock in train_locks:
+                color, marker = blues(0.45 + 0.5 * i_train / max(n_train - 1, 1)), "o"
+                i_train += 1
+            else:
+                color, marker = reds(0.45 + 0.5 * i_test / max(n_test - 1, 1)), "^"
+                i_test += 1
+            ax.scatter(pts[:, 0], pts[:, 1], s=10, color=color, marker=marker, alpha=0.7,
+                       label=lock)  # fmt: skip
+        ax.set_title(method, fontsize=10)
+        ax.set_xlabel(f"PC 1 ({frac[0]:.0%} of training-lock variance)")
+        ax.set_ylabel(f"PC 2 ({frac[1]:.0%})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, markerscale=1.5, loc="best")
+    fig.tight_layout()
     return _savefig(fig, path)
 
 
