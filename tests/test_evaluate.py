@@ -212,6 +212,8 @@ def test_sweep_writes_outputs(sweep: Path) -> None:
             f"{m}/{lk}" for m in ("export", "run") for lk in ("HR_knee", "none")
         )
         assert z["run/HR_knee"].shape[:2] == (2, 2) and np.all(np.isfinite(z["run/none"]))
+    # fewer than 2 training locks in this sweep: the separation table has its header only
+    assert (sweep / "latents.md").read_text().count("\n| ") == 2
 
 
 @pytest.mark.slow

@@ -151,8 +151,22 @@ def test_latent_pca_recovers_a_planar_cloud_and_plots(tmp_path: Path) -> None:
     # fitted on a subset: the other rows are projected with the subset's axes and mean
     xy_sub, _ = figures.latent_pca(z, np.arange(40) < 20)
     np.testing.assert_allclose(d(xy_sub), d(z), atol=1e-9)
-    lat = {"a": {"FL_hip": z[:20, None], "HR_hip": z[20:, None], "none": z[:3]},
-           "b": {"FL_hip": z[:10]}}  # fmt: skip
+    lat = {"a": {"FL_hip": z[:20].reshape(2, 10, 5), "HR_hip": z[20:].reshape(2, 10, 5),
+                 "none": z[:4].reshape(2, 2, 5)},
+           "b": {"FL_hip": z[:10].reshape(1, 10, 5)}}  # fmt: skip
     out = figures.plot_latents(lat, tmp_path / "z.png", train_locks=("FL_hip",))
     img = mpimg.imread(out)
-    assert img.shape[1] > img.shape[0] * 1.5  # two panels side by side
+    assert 0.7 < img.shape[1] / img.shape[0] < 1.5  # 2 methods x 2 seeds
+
+
+def test_latent_separation_in_units_of_the_training_spread() -> None:
+    """Training locks' means at (0, 0) and (2, 0): unit 2; a lock centred at (0, 3) is 1.5
+    units from the nearest, and its episodes at (+-1, 3) spread by 0.5 units."""
+    a = np.array([[-0.1, 0.0], [0.1, 0.0]])
+    by_lock = {"A": a, "B": a + [2.0, 0.0], "T": np.array([[-1.0, 3.0], [1.0, 3.0]])}
+    sep = figures.latent_separation(by_lock, train_locks=("A", "B"))
+    assert sep["T"]["nearest"] == pytest.approx(1.5)
+    assert sep["T"]["spread"] == pytest.approx(0.5)
+    assert sep["A"]["nearest"] == pytest.approx(1.0)  # to B, not to itself
+    with pytest.raises(ValueError, match="2 training locks"):
+        figures.latent_separation(by_lock, train_locks=("A",))

@@ -77,7 +77,8 @@ Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol),
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
 ``method/lock/criterion``, arrays (seeds, episodes)), ``latents.npz`` (context methods: the z of
 every scored episode, keys ``method/lock``, (seeds, episodes, latent)) and ``fig_latents.png``
-(their PCA, front-leg training locks against the others), ``trajectories.npz``
+(their PCA, front-leg training locks against the others) with ``latents.md`` (how far each
+lock's z lies from the training locks'), ``trajectories.npz``
 (base xy paths, keys ``method/lock``, (seeds x episodes, points, 2), every 5th control step and
 the last),
 ``fig2_trajectories.png``; with
@@ -952,6 +953,38 @@ def _subsample_path(xy: np.ndarray) -> np.ndarray:
     return np.asarray(xy)[:, idx]
 
 
+def latent_table(latents: dict[str, dict[str, np.ndarray]], train_locks: Sequence[str]) -> str:
+    """Markdown: per method and lock, how far the lock's mean z lies from the nearest training
+    lock's and how widely its episodes spread (:func:`faultquad.figures.latent_separation`,
+    per seed, then mean and range over seeds)."""
+    from faultquad import figures
+
+    lines = [
+        "# Inferred z per lock (units: mean distance between the training locks' mean z)",
+        "",
+        "nearest: distance of the lock's mean z to the nearest training lock's; spread: RMS "
+        "distance of its episodes' z to their mean. Mean over seeds [min, max].",
+        "",
+        "| method | lock | nearest | spread |",
+        "| --- | --- | --- | --- |",
+    ]
+    for method, by_lock in latents.items():
+        if sum(k in train_locks for k in by_lock) < 2:
+            continue
+        seeds = min(np.shape(v)[0] for v in by_lock.values())
+        per_seed = [
+            figures.latent_separation({k: v[s] for k, v in by_lock.items()}, train_locks)
+            for s in range(seeds)
+        ]
+        for lock in by_lock:
+            cells = []
+            for key in ("nearest", "spread"):
+                vals = np.array([p[lock][key] for p in per_seed])
+                cells.append(f"{vals.mean():.2f} [{vals.min():.2f}, {vals.max():.2f}]")
+            lines.append(f"| {method} | {lock} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(
     results: dict[str, SweepResult],
     out_dir: Path,
@@ -1004,9 +1037,10 @@ def write_outputs(
         for key, z in latents.items():
             method, lock = key.rsplit("/", 1)
             by_method.setdefault(method, {})[lock] = z
-        paths["fig_latents"] = figures.plot_latents(
-            by_method, out_dir / "fig_latents.png", faults.parse_fault_set("train").names
-        )
+        front = faults.parse_fault_set("train").names
+        paths["fig_latents"] = figures.plot_latents(by_method, out_dir / "fig_latents.png", front)
+        paths["latents_table"] = out_dir / "latents.md"
+        paths["latents_table"].write_text(latent_table(by_method, front), encoding="utf-8")
     trajs = {
         name: {
             lock: res.records["xy"][i].reshape((-1,) + res.records["xy"].shape[-2:])

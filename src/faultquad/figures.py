@@ -206,50 +206,86 @@ def latent_pca(z: np.ndarray, fit_rows: np.ndarray | None = None) -> tuple[np.nd
     return (z - mean) @ axes.T, frac
 
 
+def latent_separation(
+    by_lock: Mapping[str, Any], train_locks: Sequence[str]
+) -> dict[str, dict[str, float]]:
+    """How far each lock's mean z lies from the training locks' means, for one trained seed.
+
+    ``by_lock``: ``{lock: (episodes, L) z}``. Per lock: ``nearest`` (distance of its mean to the
+    nearest training lock's mean other than itself) and ``spread`` (RMS distance of its
+    episodes to its own mean), both in units of the mean pairwise distance between the
+    training locks' means (scale-free: each trained seed has its own latent space)."""
+    means = {
+        k: np.asarray(v, float).reshape(-1, np.shape(v)[-1]).mean(0) for k, v in by_lock.items()
+    }
+    train = [k for k in train_locks if k in means]
+    if len(train) < 2:
+        raise ValueError(f"latent_separation needs >= 2 training locks, got {train}")
+    pair = [
+        np.linalg.norm(means[a] - means[b]) for i, a in enumerate(train) for b in train[i + 1 :]
+    ]
+    unit = max(float(np.mean(pair)), 1e-12)
+    out = {}
+    for lock, v in by_lock.items():
+        z = np.asarray(v, float).reshape(-1, np.shape(v)[-1])
+        others = [means[t] for t in train if t != lock]
+        nearest = min(float(np.linalg.norm(means[lock] - m)) for m in others)
+        spread = float(np.sqrt(np.mean(np.sum((z - means[lock]) ** 2, axis=-1))))
+        out[lock] = {"nearest": nearest / unit, "spread": spread / unit}
+    return out
+
+
 def plot_latents(
     latents: Mapping[str, Mapping[str, Any]],
     path: str | os.PathLike[str],
     train_locks: Sequence[str],
+    max_seeds: int = 5,
 ) -> Path:
-    """The inferred posterior z of every lock, one panel per method: PCA to 2-D fitted on the
-    training locks' z, one point per episode; training locks in blues, the others in reds
-    (``none`` in black).
+    """The inferred posterior z of every lock: one row per method, one panel per trained seed
+    (each seed has its own latent space), PCA to 2-D fitted on that seed's training-lock z, one
+    point per episode; training locks in blues, the others in reds (``none`` in black).
 
-    ``latents``: ``{method: {lock: (..., L) z}}`` (e.g. (seeds, episodes, L))."""
+    ``latents``: ``{method: {lock: (seeds, episodes, L) z}}``."""
     methods = list(latents)
-    fig, axes = plt.subplots(1, max(len(methods), 1), figsize=(4.6 * len(methods), 4.2),
+    seeds = {m: min(max(np.shape(v)[0] for v in latents[m].values()), max_seeds) for m in methods}
+    ncols = max([*seeds.values(), 1])
+    fig, axes = plt.subplots(len(methods), ncols, figsize=(3.6 * ncols, 3.4 * len(methods)),
                              squeeze=False)  # fmt: skip
     blues, reds = plt.get_cmap("Blues"), plt.get_cmap("Reds")
-    for ax, method in zip(axes[0], methods, strict=False):
-        by_lock = {k: np.asarray(v, float).reshape(-1, np.shape(v)[-1])
-                   for k, v in latents[method].items()}  # fmt: skip
-        locks = list(by_lock)
-        rows = np.concatenate([by_lock[k] for k in locks])
-        is_train = np.concatenate([np.full(len(by_lock[k]), k in train_locks) for k in locks])
-        xy, frac = latent_pca(rows, is_train if is_train.any() else None)
-        start = 0
+    for row, method in enumerate(methods):
+        locks = list(latents[method])
         n_train = sum(k in train_locks for k in locks)
         n_test = len(locks) - n_train - ("none" in locks)
-        i_train = i_test = 0
-        for lock in locks:
-            n = len(by_lock[lock])
-            pts = xy[start : start + n]
-            start += n
-            if lock == "none":
-                color, marker = "black", "x"
-            elif lock in train_locks:
-                color, marker = blues(0.45 + 0.5 * i_train / max(n_train - 1, 1)), "o"
-                i_train += 1
-            else:
-                color, marker = reds(0.45 + 0.5 * i_test / max(n_test - 1, 1)), "^"
-                i_test += 1
-            ax.scatter(pts[:, 0], pts[:, 1], s=10, color=color, marker=marker, alpha=0.7,
-                       label=lock)  # fmt: skip
-        ax.set_title(method, fontsize=10)
-        ax.set_xlabel(f"PC 1 ({frac[0]:.0%} of training-lock variance)")
-        ax.set_ylabel(f"PC 2 ({frac[1]:.0%})")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, markerscale=1.5, loc="best")
+        for col, ax in enumerate(axes[row]):
+            if col >= seeds[method]:
+                ax.set_visible(False)
+                continue
+            by_lock = {k: np.asarray(latents[method][k], float)[col] for k in locks}
+            by_lock = {k: v.reshape(-1, v.shape[-1]) for k, v in by_lock.items()}
+            pts_all = np.concatenate([by_lock[k] for k in locks])
+            is_train = np.concatenate([np.full(len(by_lock[k]), k in train_locks) for k in locks])
+            xy, frac = latent_pca(pts_all, is_train if is_train.any() else None)
+            start = i_train = i_test = 0
+            for lock in locks:
+                n = len(by_lock[lock])
+                pts = xy[start : start + n]
+                start += n
+                if lock == "none":
+                    color, marker = "black", "x"
+                elif lock in train_locks:
+                    color, marker = blues(0.45 + 0.5 * i_train / max(n_train - 1, 1)), "o"
+                    i_train += 1
+                else:
+                    color, marker = reds(0.45 + 0.5 * i_test / max(n_test - 1, 1)), "^"
+                    i_test += 1
+                ax.scatter(pts[:, 0], pts[:, 1], s=9, color=color, marker=marker, alpha=0.7,
+                           label=lock)  # fmt: skip
+            ax.set_title(f"{method}, seed {col}", fontsize=9)
+            ax.set_xlabel(f"PC 1 ({frac[0]:.0%} of training-lock var.)", fontsize=8)
+            ax.set_ylabel(f"PC 2 ({frac[1]:.0%})", fontsize=8)
+            ax.grid(alpha=0.3)
+            if col == 0:
+                ax.legend(fontsize=6, markerscale=1.3, loc="best")
     fig.tight_layout()
     return _savefig(fig, path)
 
