@@ -1,4 +1,4 @@
-"""Env throughput: bare ``mjx.step`` scan vs the full faultquad step, in the same run (issue 2).
+"""Env throughput: bare ``mjx.step`` scan vs the full faultquad step, in the same run.
 
 For each ``num_envs``:
   (a) bare: ``jax.vmap`` of a ``lax.scan`` over control steps of ``n_substeps`` ``mjx.step`` calls

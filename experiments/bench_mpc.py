@@ -1,4 +1,4 @@
-"""Planning cost per control step of the GrBAL / ReBAL MPC controllers vs ``num_envs`` (issue 6).
+"""Planning cost per control step of the GrBAL / ReBAL MPC controllers vs ``num_envs``.
 
 For each method and ``num_envs``, times one jitted batched ``controller.act`` (the adaptation —
 GrBAL: one SGD step from the prior on the last M transitions per env; ReBAL: re-reading the

@@ -1,4 +1,4 @@
-"""Multi-device scaling of training (issue 8): env steps/s and gradient steps/s on 1 and N devices.
+"""Multi-device scaling of training: env steps/s and gradient steps/s on 1 and N devices.
 
 Weak scaling, in one job: the same per-device work on 1 device and on N devices — ``num_envs``,
 ``agent.batch_size`` and ``replay_capacity`` are per-device sizes times the device count. For

@@ -1,4 +1,4 @@
-"""Merge the sweeps of several GPU jobs into one results directory (issue 7).
+"""Merge the sweeps of several GPU jobs into one results directory.
 
 Each GPU job (``experiments/reproduce.sh``) evaluates what it trained into its own folder
 (``results/jobs/<job>/eval``: ``results.json`` with ``_meta``, ``trajectories.npz``) and brings
@@ -6,7 +6,7 @@ its runs' training curves back (``results/jobs/<job>/run_<method>/metrics.jsonl`
 puts them together:
 
     python experiments/merge_results.py results/jobs --out results \
-        --paper ../shared/paper_table3.csv
+        --paper docs/paper_table3.csv
 
 writes ``table.md`` (ours, Table III layout), ``comparison.md`` (ours next to the paper's),
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),

@@ -15,7 +15,7 @@ metrics. The trajectory includes the reset pose as its first point. Episode e us
 
     python experiments/reference_gait.py --episodes 8 --seed 0 --out results/reference_gait.md
 
-Bar (issue 3), healthy robot: x-distance >= 1.5 m over 5 s at v_d = 0.5 m/s (ideal 2.5 m),
+Bar, healthy robot: x-distance >= 1.5 m over 5 s at v_d = 0.5 m/s (ideal 2.5 m),
 cos θ >= 0.95, no fall.
 """
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The method's experiments (method.md §6, issue 7) as GPU jobs of at most 10 minutes each.
+# The method's experiments (docs/training.md) as GPU jobs of at most 10 minutes each.
 #
 # Each JOB is one GPU call (carry .whl, see experiments/gpu_job.sh); it trains what it names,
 # evaluates it with the common sweep (none + the 8 single locks, 3 seeds x 16 episodes, the

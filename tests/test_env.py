@@ -438,7 +438,7 @@ def test_overspeed_term_closed_form_and_off_by_default():
 
 
 def test_heading_term_closed_form_and_weight():
-    """Our heading term is -(wrapped yaw)^2 (rad^2), weight 1 by default (tuned, issue 7; 0 gives
+    """Our heading term is -(wrapped yaw)^2 (rad^2), weight 1 by default (tuned; 0 gives
     the paper's six terms); reward_from_obs (the MPC baselines' reward) includes it with the
     env's weight."""
     yaw = jnp.asarray([0.0, 0.3, -0.3, 2 * np.pi + 0.1, np.pi - 0.05])

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_exports import random_params
 
 from faultquad import export, inference, robot
 from faultquad.agents.pearl import networks as pn
@@ -24,25 +25,11 @@ MANIFEST = {
 }
 
 
-def _random_params(module, *example: jax.Array, seed: int = 0) -> dict:
-    """Random parameters in the module's own flax tree (structure via ``jax.eval_shape``, no
-    compile): kernels N(0, 1/fan_in), biases N(0, 0.1^2), so outputs are O(1) (the real init's
-    3e-3 output layer would make any parity check trivially pass)."""
-    shapes = jax.eval_shape(module.init, jax.random.PRNGKey(seed), *example)
-    rng = np.random.default_rng(seed)
-
-    def draw(x: jax.ShapeDtypeStruct) -> np.ndarray:
-        scale = 1.0 / np.sqrt(x.shape[0]) if len(x.shape) == 2 else 0.1
-        return rng.normal(0.0, scale, x.shape).astype(np.float32)
-
-    return jax.tree_util.tree_map(draw, shapes)
-
-
 @pytest.fixture(scope="module")
 def nets_and_params() -> tuple[pn.PearlNetworks, types.SimpleNamespace]:
     nets = pn.make_networks(OBS, ACT, latent_size=LATENT)
-    actor = _random_params(nets.actor, jnp.zeros((1, OBS)), jnp.zeros((1, LATENT)))
-    encoder = _random_params(nets.encoder, jnp.zeros((1, nets.context_dim)), seed=1)
+    actor = random_params(nets.actor, jnp.zeros((1, OBS)), jnp.zeros((1, LATENT)))
+    encoder = random_params(nets.encoder, jnp.zeros((1, nets.context_dim)), seed=1)
     return nets, types.SimpleNamespace(actor=actor, encoder=encoder)
 
 
@@ -134,7 +121,7 @@ def test_joint_targets(exported: Path) -> None:
 
 def test_sac_absolute_export(tmp_path: Path) -> None:
     nets = pn.make_networks(OBS, ACT, latent_size=0, actor_hidden=(32, 32))
-    actor = _random_params(nets.actor, jnp.zeros((1, OBS)), seed=2)
+    actor = random_params(nets.actor, jnp.zeros((1, OBS)), seed=2)
     out = export.export_policy(
         tmp_path / "sac", actor, None, {"action": {"mode": "absolute", "bound": [0.2, 0.7, 0.7]}}
     )

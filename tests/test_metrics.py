@@ -225,3 +225,19 @@ def test_load_paper_table3_real() -> None:
     md = metrics.table3_markdown(merged)
     assert "Ref+MetaRL (paper)" in md and "2.1608 ± 0.0954" in md
     assert md.strip().splitlines()[0].count("|") == 2 + 8 + 1
+
+
+def test_confidence_interval95_against_the_t_quantile() -> None:
+    """Half-width = t_{0.975, n-1} s / sqrt(n): 2.776 for 5 seeds (df 4), 12.706 for 2; the
+    t table's tail (df > 30) is the normal's 1.96; per-episode input is averaged per seed."""
+    v = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    mean, half = metrics.confidence_interval95(v)
+    assert mean == 3.0 and half == pytest.approx(2.776 * np.std(v, ddof=1) / np.sqrt(5))
+    assert metrics.confidence_interval95([0.0, 2.0])[1] == pytest.approx(12.706)
+    big = np.arange(100.0)
+    assert metrics.confidence_interval95(big)[1] == pytest.approx(1.96 * big.std(ddof=1) / 10)
+    per_ep = np.stack([v, v + 2.0], axis=1)  # seed means v + 1
+    assert metrics.confidence_interval95(per_ep) == pytest.approx((4.0, half))
+    assert math.isnan(metrics.confidence_interval95([1.0])[1])
+    with pytest.raises(ValueError, match="expected"):
+        metrics.confidence_interval95(np.zeros((2, 2, 2)))

@@ -1,4 +1,4 @@
-"""Action modes: policy action (12,) in [-1, 1] -> desired joint angles (rad) (method.md §6).
+"""Action modes: policy action (12,) in [-1, 1] -> desired joint angles (rad) (docs/method.md §6).
 
 - ``residual`` (Ref+SAC, Ref+MetaRL; eq. 2): ``q = q_ref + residual_bound * clip(a, -1, 1)``
   with ``q_ref = pi_G(s)`` from :func:`faultquad.gait.reference_targets`.

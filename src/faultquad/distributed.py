@@ -24,7 +24,7 @@ of process 0), ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` (and optionally
 ``mpirun``), for which JAX detects the cluster itself. Only process 0 (:func:`is_main_process`)
 logs, checkpoints and writes results.
 
-Launch (see the README text of issue 8)::
+Launch (README, "Several devices")::
 
     # one host, all its GPUs
     python -m faultquad.train --method ref_metarl --num-devices 0 --num-envs 1024

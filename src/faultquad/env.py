@@ -1,4 +1,4 @@
-"""The MJX quadruped environment with per-environment motor locks (method.md §1-3).
+"""The MJX quadruped environment with per-environment motor locks (docs/method.md §1-3).
 
 Functional API in the style of Brax / MuJoCo Playground:
 
@@ -110,7 +110,7 @@ class RewardConfig:
         default=0.1, metadata={"help": "weight of the fraction of feet in contact"}
     )
     heading: float = field(
-        default=1.0,  # tuned: cuts mean |yaw| on every lock, results/README.md
+        default=1.0,  # tuned: cuts mean |yaw| on every lock (docs/training.md)
         metadata={
             "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
             runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
@@ -293,13 +293,69 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
     v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1]])
     w = cfg.reward
     return (
-        w.velocity_tracking
-        * reward_velocity_tracking(v_w, cfg.target_velocity, cfg.tracking_sigma)
+        w.velocity_tracking * reward_velocity_tracking(v_w, cfg.target_velocity, cfg.tracking_sigma)
         + w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
         + w.roll_pitch * reward_roll_pitch(rpy)
         + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
         + w.heading * reward_heading(rpy[2])
         + w.overspeed * reward_overspeed(v_w, cfg.target_velocity)
+    )
+
+
+@struct.dataclass
+class StepQuantities:
+    """What the reward terms read after a control step."""
+
+    base_vel_world: jax.Array  # (3,) m/s, free joint qvel[0:3]
+    rpy: jax.Array  # (3,) rad
+    foot_vel_x: jax.Array  # (4,) m/s, world x, over the control step
+    power: jax.Array  # () W, mean over the physics steps of sum |tau qd|
+    point_heights: jax.Array  # (8,) m, torso corners and knees
+    foot_contact: jax.Array  # (4,) 0/1
+
+
+def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
+    """The weighted reward terms ``{term: value}`` (in :data:`REWARD_TERMS` order); they sum
+    to the reward. The one place where each term meets its weight."""
+    w, v_d = cfg.reward, cfg.target_velocity
+    unweighted = {
+        "velocity_tracking": reward_velocity_tracking(q.base_vel_world, v_d, cfg.tracking_sigma),
+        "forward_velocity": reward_forward_velocity(q.base_vel_world, v_d),
+        "roll_pitch": reward_roll_pitch(q.rpy),
+        "foot_forward": reward_foot_forward(q.foot_vel_x, v_d),
+        "foot_direction": reward_foot_direction(q.foot_vel_x, v_d),
+        "motor_cost": reward_motor_cost(q.power),
+        "body_contact": reward_body_contact(q.point_heights, cfg.body_contact_height),
+        "foot_contact": reward_foot_contact(q.foot_contact),
+        "heading": reward_heading(q.rpy[2]),
+        "overspeed": reward_overspeed(q.base_vel_world, v_d),
+    }
+    return {k: getattr(w, k) * unweighted[k] for k in REWARD_TERMS}
+
+
+def observe(qpos: jax.Array, qvel: jax.Array, foot_contact: jax.Array) -> jax.Array:
+    """The (37,) float32 observation (:data:`OBS_SLICES`) of a full qpos (19,), qvel (18,)
+    and the foot contacts (4,)."""
+    quat = qpos[3:7]
+    obs = jnp.concatenate(
+        [
+            quat_to_mat(quat).T @ qvel[0:3],
+            quat_to_rpy(quat),
+            qvel[3:6],
+            qpos[7:],
+            qvel[6:],
+            foot_contact,
+        ]
+    )
+    return obs.astype(jnp.float32)
+
+
+def has_fallen(cfg: EnvConfig, base_height: jax.Array, rpy: jax.Array) -> jax.Array:
+    """The fall test: torso below ``fall_height``, or roll or pitch beyond ``fall_tilt`` (rad)."""
+    return (
+        (base_height < cfg.fall_height)
+        | (jnp.abs(rpy[0]) > cfg.fall_tilt)
+        | (jnp.abs(rpy[1]) > cfg.fall_tilt)
     )
 
 
@@ -368,21 +424,6 @@ class FaultQuadEnv:
             [mjx_support.contact_force(self.mjx_model, data, i)[0] for i in range(robot.NUM_LEGS)]
         )
 
-    def _observe(self, data: mjx.Data, foot_contact: jax.Array) -> jax.Array:
-        quat = data.qpos[3:7]
-        rot = quat_to_mat(quat)
-        obs = jnp.concatenate(
-            [
-                rot.T @ data.qvel[0:3],
-                quat_to_rpy(quat),
-                data.qvel[3:6],
-                data.qpos[7:],
-                data.qvel[6:],
-                foot_contact,
-            ]
-        )
-        return obs.astype(jnp.float32)
-
     def pd_torque(
         self, q_target: jax.Array, q: jax.Array, qd: jax.Array, locked: jax.Array
     ) -> jax.Array:
@@ -443,7 +484,7 @@ class FaultQuadEnv:
         foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
         gait_state = gait.init_gait_state(locked0, 0.0)
         _, q_ref = gait.reference_targets(gait_state, jnp.float32(0.0), foot_force, cfg.gait)
-        obs = self._observe(data, foot_contact)
+        obs = observe(data.qpos, data.qvel, foot_contact)
         zero = jnp.float32(0.0)
         info = {
             "rng": rng,
@@ -494,35 +535,26 @@ class FaultQuadEnv:
 
         foot_force = self.foot_force_z(data)
         foot_contact = (foot_force > cfg.contact_force_threshold).astype(jnp.float32)
-        obs = self._observe(data, foot_contact)
+        obs = observe(data.qpos, data.qvel, foot_contact)
         rpy = obs[OBS_SLICES["rpy"]]
         feet_after = feet_world_positions(data.qpos)
         foot_vel_x = (feet_after[:, 0] - feet_before[:, 0]) / cfg.ctrl_dt
         heights = data.site_xpos[self._body_point_ids, 2]
-        w = cfg.reward
-        terms = {
-            "velocity_tracking": w.velocity_tracking
-            * reward_velocity_tracking(data.qvel[0:3], cfg.target_velocity, cfg.tracking_sigma),
-            "forward_velocity": w.forward_velocity
-            * reward_forward_velocity(data.qvel[0:3], cfg.target_velocity),
-            "roll_pitch": w.roll_pitch * reward_roll_pitch(rpy),
-            "foot_forward": w.foot_forward * reward_foot_forward(foot_vel_x, cfg.target_velocity),
-            "foot_direction": w.foot_direction
-            * reward_foot_direction(foot_vel_x, cfg.target_velocity),
-            "motor_cost": w.motor_cost * reward_motor_cost(power),
-            "body_contact": w.body_contact * reward_body_contact(heights, cfg.body_contact_height),
-            "foot_contact": w.foot_contact * reward_foot_contact(foot_contact),
-            "heading": w.heading * reward_heading(rpy[2]),
-            "overspeed": w.overspeed * reward_overspeed(data.qvel[0:3], cfg.target_velocity),
-        }
+        terms = reward_terms(
+            cfg,
+            StepQuantities(
+                base_vel_world=data.qvel[0:3],
+                rpy=rpy,
+                foot_vel_x=foot_vel_x,
+                power=power,
+                point_heights=heights,
+                foot_contact=foot_contact,
+            ),
+        )
         reward = sum(terms.values())
 
         step_count = info["step"] + 1
-        fallen = (
-            (data.qpos[2] < cfg.fall_height)
-            | (jnp.abs(rpy[0]) > cfg.fall_tilt)
-            | (jnp.abs(rpy[1]) > cfg.fall_tilt)
-        )
+        fallen = has_fallen(cfg, data.qpos[2], rpy)
         truncated = step_count >= self.episode_steps
         exploded = (
             ~jnp.all(jnp.isfinite(data.qpos))

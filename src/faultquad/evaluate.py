@@ -1,4 +1,4 @@
-"""``python -m faultquad.evaluate``: batched Table III sweeps of trained policies (method.md §5-6).
+"""``python -m faultquad.evaluate``: batched Table III sweeps of trained policies (docs/method.md).
 
     python -m faultquad.evaluate SOURCE [SOURCE ...] --locks test --seeds 3 --episodes 64 --out DIR
 
@@ -33,7 +33,7 @@ Episode ``e`` of seed slot ``s`` uses the key ``fold_in(fold_in(PRNGKey(--seed),
 every lock and every source (common random numbers), so a run directory and its export give
 identical numbers.
 
-Adaptation (context methods, latent size > 0; paper §II-C, method.md §5):
+Adaptation (context methods, latent size > 0; paper §II-C, docs/method.md §5):
 
 * ``--protocol explore`` (default): an exploration rollout of ``--explore-steps`` control steps
   (default 50 = 1 s) from its own reset under the same lock, with z = the prior mean (or a draw

@@ -1,4 +1,4 @@
-"""Motor-lock faults as per-environment data (method.md §3).
+"""Motor-lock faults as per-environment data (docs/method.md §3).
 
 A :class:`Fault` says, per motor (12, in :data:`faultquad.robot.JOINT_NAMES` order), whether it
 is locked, at which angle (rad) and from which time in the episode (s). It is a pytree of fixed

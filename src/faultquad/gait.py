@@ -1,6 +1,11 @@
-"""Trot reference action generator pi_G (paper §II-B, eq. 3-10; method.md §4).
+"""Trot reference action generator pi_G (paper §II-B, eq. 3-10; docs/method.md §4), JAX API.
 
-Pipeline, all pure JAX (jit- and vmap-safe, no Python control flow on traced values):
+The maths is written once, against an array namespace, in :mod:`faultquad.gaitcore` (which
+numpy-only code such as :mod:`faultquad.inference` runs with numpy); the functions here are its
+``jax.numpy`` form with a :class:`GaitState` pytree. Pure JAX, jit- and vmap-safe, no Python
+control flow on traced values.
+
+Pipeline:
 
 1. :func:`update_clock` — the reference leg's clock ``t_elapse`` (s) since its last accepted
    touch-down event, saturating at ``T_stride`` (eq. 3-4).
@@ -18,7 +23,7 @@ reference leg (dS = 0) is at stance start ``S = 1`` and a leg with dS = 0.5 is (
 at swing start ``S = 0``. Stance moves the foot from ``x = +L_span`` to ``-L_span`` (the body
 moves forward at ``v_d``); swing brings it back from ``-L_span`` to ``+L_span``.
 
-Touch-down event (method.md §4). The paper's eq. 4 (``t_TD = t while TD = 1``) would freeze the
+Touch-down event (docs/method.md §4). The paper's eq. 4 (``t_TD = t while TD = 1``) would freeze the
 clock during stance. We use the rising edge of the reference foot's contact (vertical force
 above ``contact_threshold``), accepted only once ``t_elapse > T_st + td_accept_frac * T_sw``
 (i.e. while the reference leg is in swing). A rising edge earlier in the cycle is ignored, and
@@ -29,132 +34,17 @@ reference foot is already in contact (it never left the ground, so no rising edg
 
 from __future__ import annotations
 
-import dataclasses
-from functools import cached_property
-
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
+from faultquad import gaitcore as core
 from faultquad import robot
-
-# Trot phase offsets dS (fraction of T_stride) per leg FL, FR, HL, HR.
-TROT_OFFSETS_FL_REF = np.array([0.0, 0.5, 0.5, 0.0])  # eq. 6
-TROT_OFFSETS_FR_REF = np.array([0.5, 0.0, 0.0, 0.5])  # eq. 7
-_TROT_OFFSETS = np.stack([TROT_OFFSETS_FL_REF, TROT_OFFSETS_FR_REF])  # (2, 4), by ref_leg
-_TIME_EPS = 1e-5  # s
-
-
-@dataclasses.dataclass(frozen=True)
-class GaitConfig:
-    """Static parameters of the reference generator (hashable: usable as a jit static arg).
-
-    Attributes:
-        T_sw: swing duration (s), the paper's empirical 0.2 s.
-        v_d: desired forward speed (m/s), 0.5 in the paper.
-        L_span: half stride length (m). Not given by the paper; 0.05 m makes T_st = T_sw
-            (duty 0.5, a clean trot).
-        stance_depth: sigma of eq. 9 (m). The stance curve is ``p_z = -sigma cos(pi p_x /
-            (2 L_span))``: the foot is pushed *below* the nominal height by sigma at mid-stance
-            (we flip the paper's sign so that stance presses into the ground, not lifts).
-        swing_height: apex of the swing curve above the nominal foot height (m), at S = 0.5.
-            0.06 m: the low end of the usual 0.06-0.10 m foot lift (method.md §4); a lower lift
-            means smaller swing-leg accelerations and reaction moments on the torso.
-        bezier_overshoot: how far (fraction of L_span) the swing's middle control points reach
-            beyond +-L_span (Hyun et al. / Minitaur-style retraction before lift-off and
-            extension before touch-down). The curve itself stays inside +-(1 + overshoot) L_span.
-        nominal_pose_leg: joint angles (abd, hip, knee) (rad) whose foot position is the
-            nominal foot (the J_init standing pose).
-        foot_shift: (x, y, z) shift (m), in the torso frame, of all four feet's stance/swing
-            curves relative to ``nominal_feet`` (which stays the FK of ``nominal_pose_leg``).
-            Default (-0.05, 0, 0): the whole-robot COM sits 2.7 cm behind the torso centre (legs
-            fold backwards in the J_init pose) while the J_init feet are centred 0.8 cm in front
-            of it, so unshifted feet leave the COM ~3.5 cm behind the middle of each trot
-            diagonal; every diagonal stance then pitches the nose up and overloads the hind legs
-            (the front feet lift together, the robot yaws and falls). Moving the feet back puts
-            the support diagonals through the COM; -0.045 .. -0.055 m all walk straight in plain
-            MuJoCo (the extra cm over the static offset compensates the hind knees' larger sag).
-        contact_threshold: vertical foot force (N) above which the foot counts as in contact.
-        td_accept_frac: a rising contact edge is accepted once
-            ``t_elapse > T_st + td_accept_frac * T_sw`` (0 = anywhere in the swing).
-        restart_on_saturated_contact: restart the cycle when the clock is saturated at
-            T_stride and the reference foot is in contact (no rising edge possible).
-        clip_ik: clip the IK joint targets to the joint ranges in :func:`reference_targets`.
-    """
-
-    T_sw: float = 0.2
-    v_d: float = 0.5
-    L_span: float = 0.05
-    stance_depth: float = 0.01
-    swing_height: float = 0.06
-    bezier_overshoot: float = 0.5
-    nominal_pose_leg: tuple[float, float, float] = (0.0, -0.9, 1.8)
-    foot_shift: tuple[float, float, float] = (-0.05, 0.0, 0.0)
-    contact_threshold: float = 5.0
-    td_accept_frac: float = 0.0
-    restart_on_saturated_contact: bool = True
-    clip_ik: bool = True
-
-    def __post_init__(self) -> None:
-        if self.T_sw <= 0 or self.v_d <= 0 or self.L_span <= 0:
-            raise ValueError("GaitConfig: T_sw, v_d and L_span must be positive")
-        if not 0.0 <= self.td_accept_frac < 1.0:
-            raise ValueError("GaitConfig: td_accept_frac must lie in [0, 1)")
-        if self.swing_height <= 0 or self.stance_depth < 0 or self.bezier_overshoot < 0:
-            raise ValueError("GaitConfig: swing_height > 0, stance_depth >= 0, overshoot >= 0")
-
-    @property
-    def T_st(self) -> float:  # noqa: N802 (paper symbol)
-        """Stance duration (s): 2 L_span / v_d."""
-        return 2.0 * self.L_span / self.v_d
-
-    @property
-    def T_stride(self) -> float:  # noqa: N802 (paper symbol)
-        """Stride period (s): T_sw + T_st."""
-        return self.T_sw + self.T_st
-
-    @property
-    def td_accept_after(self) -> float:
-        """Minimum t_elapse (s) for a touch-down event to be accepted."""
-        return self.T_st + self.td_accept_frac * self.T_sw
-
-    @cached_property
-    def nominal_feet(self) -> np.ndarray:
-        """(4, 3) nominal foot positions (m) in the torso frame (FK of ``nominal_pose_leg``)."""
-        q = np.asarray(self.nominal_pose_leg, dtype=np.float64)
-        return np.stack([robot.leg_foot_position(leg, q) for leg in range(robot.NUM_LEGS)])
-
-    @cached_property
-    def swing_control_points(self) -> np.ndarray:
-        """(12, 2) Bezier control points (x, z) (m) of the swing curve, eq. 9.
-
-        Symmetric about x = 0 (so S = 0.5 is the apex, at x = 0), from (-L_span, 0) to
-        (+L_span, 0). The second and second-to-last points are set so that the swing's start
-        and end velocities equal the stance curve's (C1 junctions in x and z); the z profile
-        ``0, e, a, a, a, b, b, a, a, a, e, 0`` (b = 1.3 a) is unimodal so the apex is the maximum,
-        and a is solved so that z(0.5) = swing_height exactly.
-        """
-        n = 11  # degree
-        L, o = self.L_span, self.bezier_overshoot
-        ratio = self.T_sw / self.T_st  # swing time / stance time
-        d = 2.0 * L * ratio / n  # x step matching the stance velocity -2 L / T_st
-        e = np.pi * self.stance_depth * ratio / n  # z step matching the stance curve's dz/dt
-        xs = np.array([-L, -L - d, -(1 + o) * L, -(1 + o) * L, -(1 + o) * L, 0.0])
-        xs = np.concatenate([xs, -xs[::-1]])
-        b0 = _bernstein_np(n, 0.5)
-        unit = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 1.3, 1.3, 1.0, 1.0, 1.0, 0.0, 0.0])
-        edge = np.zeros(12)
-        edge[[1, 10]] = e
-        a = (self.swing_height - edge @ b0) / (unit @ b0)
-        zs = edge + a * unit
-        return np.stack([xs, zs], -1)
-
-
-def _bernstein_np(n: int, t: float) -> np.ndarray:
-    from math import comb
-
-    return np.array([comb(n, k) * t**k * (1 - t) ** (n - k) for k in range(n + 1)])
+from faultquad.gaitcore import (  # noqa: F401 (re-exported: part of this module's API)
+    TROT_OFFSETS_FL_REF,
+    TROT_OFFSETS_FR_REF,
+    GaitConfig,
+)
 
 
 @struct.dataclass
@@ -171,15 +61,17 @@ class GaitState:
     prev_contact: jax.Array
     ref_leg: jax.Array
 
+    def as_tuple(self) -> core.ClockState:
+        """``(t_touchdown, prev_contact, ref_leg)``, the state form of :mod:`faultquad.gaitcore`."""
+        return self.t_touchdown, self.prev_contact, self.ref_leg
+
 
 def reference_leg(lock_mask: jax.Array) -> jax.Array:
     """Reference leg (int32): FL (0) unless any FL motor is locked, then FR (1) (§II-B).
 
-    ``lock_mask`` is the (12,) bool motor-lock mask in the package's joint order. (A lock on
-    both front legs is outside the paper's single-lock setting; FR is then still used.)
+    ``lock_mask`` is the (12,) bool motor-lock mask in the package's joint order.
     """
-    fl_locked = jnp.any(jnp.asarray(lock_mask)[..., 0:3].astype(bool), axis=-1)
-    return fl_locked.astype(jnp.int32)
+    return core.reference_leg(lock_mask, xp=jnp)
 
 
 def init_gait_state(
@@ -190,212 +82,100 @@ def init_gait_state(
     ``prev_contact=True`` (standing start) means a foot already on the ground is not a
     rising edge.
     """
-    ref = reference_leg(lock_mask)
-    return GaitState(
-        t_touchdown=jnp.asarray(time, dtype=jnp.float32) * jnp.ones_like(ref, jnp.float32),
-        prev_contact=jnp.full(ref.shape, prev_contact, dtype=bool),
-        ref_leg=ref,
-    )
+    return GaitState(*core.init_state(lock_mask, time, prev_contact, xp=jnp))
 
 
 def clock(state: GaitState, time: jax.Array | float, cfg: GaitConfig) -> jax.Array:
     """Eq. 3 without an event: t_elapse = clip(t - t_TD, 0, T_stride) (s)."""
-    return jnp.clip(time - state.t_touchdown, 0.0, cfg.T_stride)
+    return core.clock(state.t_touchdown, time, cfg, xp=jnp)
 
 
 def update_clock(
     state: GaitState, time: jax.Array | float, foot_force_z: jax.Array, cfg: GaitConfig
 ) -> tuple[GaitState, jax.Array]:
-    """Eq. 3-5 clock update with the touch-down *event* (method.md §4).
+    """Eq. 3-5 clock update with the touch-down event: ``(new_state, t_elapse)``, t_elapse (s)
+    in ``[0, T_stride]``, 0 on the step a touch-down is accepted (:func:`gaitcore.update_clock`).
 
-    Args:
-        state: previous :class:`GaitState`.
-        time: current simulation time (s), non-decreasing within an episode.
-        foot_force_z: (4,) vertical contact force per foot (N), FL FR HL HR.
-        cfg: static :class:`GaitConfig`.
-
-    Returns:
-        ``(new_state, t_elapse)`` with ``t_elapse`` (s) in ``[0, T_stride]``; it is 0 on the
-        step a touch-down is accepted.
+    ``time`` (s) is the current simulation time, ``foot_force_z`` the (4,) vertical foot forces
+    (N), FL FR HL HR.
     """
-    t_elapse = clock(state, time, cfg)
-    contact = jnp.take(foot_force_z, state.ref_leg, axis=-1) > cfg.contact_threshold
-    rising = contact & ~state.prev_contact
-    late = t_elapse > cfg.td_accept_after
-    accept = rising & late
-    if cfg.restart_on_saturated_contact:
-        # (a small tolerance: float32 times n * dt may land just below T_stride)
-        accept = accept | (contact & (t_elapse >= cfg.T_stride - _TIME_EPS))
-    new_td = jnp.where(accept, time, state.t_touchdown).astype(state.t_touchdown.dtype)
-    t_elapse = jnp.where(accept, 0.0, t_elapse)
-    return state.replace(t_touchdown=new_td, prev_contact=contact), t_elapse
+    new, t_elapse = core.update_clock(state.as_tuple(), time, foot_force_z, cfg, xp=jnp)
+    return GaitState(*new), t_elapse
 
 
 def set_reference_leg(
     state: GaitState, lock_mask: jax.Array, time: jax.Array | float, cfg: GaitConfig
 ) -> GaitState:
-    """Re-pick the reference leg after a fault onset, keeping every leg's phase continuous.
-
-    Switching FL <-> FR shifts dS by half a stride, so ``t_TD`` is moved by ``T_stride / 2``
-    (modulo ``T_stride``) and the leg clocks t_i are unchanged (mod T_stride). ``prev_contact``
-    is set to True (conservative: no spurious rising edge on the new reference foot).
-    """
-    new_ref = reference_leg(lock_mask)
-    changed = new_ref != state.ref_leg
-    t_e = clock(state, time, cfg)
-    t_e_new = jnp.mod(t_e - 0.5 * cfg.T_stride, cfg.T_stride)
-    return GaitState(
-        t_touchdown=jnp.where(changed, time - t_e_new, state.t_touchdown).astype(
-            state.t_touchdown.dtype
-        ),
-        prev_contact=jnp.where(changed, True, state.prev_contact),
-        ref_leg=new_ref,
-    )
+    """Re-pick the reference leg after a fault onset, keeping every leg's phase continuous
+    (``t_TD`` moves by half a stride on a switch; :func:`gaitcore.set_reference_leg`)."""
+    return GaitState(*core.set_reference_leg(state.as_tuple(), lock_mask, time, cfg, xp=jnp))
 
 
 def leg_clocks(t_elapse: jax.Array, ref_leg: jax.Array, cfg: GaitConfig) -> jax.Array:
-    """Eq. 5: (4,) leg clocks t_i = t_elapse - dS_i T_stride (s), dS from eq. 6 / eq. 7.
-
-    t_i may be negative (down to -T_stride/2); :func:`normalized_phase` wraps it as eq. 8 does.
-    """
-    offsets = jnp.asarray(_TROT_OFFSETS, jnp.float32)[ref_leg]
-    return jnp.asarray(t_elapse)[..., None] - offsets * cfg.T_stride
+    """Eq. 5: (4,) leg clocks t_i = t_elapse - dS_i T_stride (s), dS from eq. 6 / eq. 7."""
+    return core.leg_clocks(t_elapse, ref_leg, cfg, xp=jnp)
 
 
 def normalized_phase(t_i: jax.Array, cfg: GaitConfig) -> jax.Array:
-    """Eq. 8: leg clock t_i (s) -> normalised phase S: swing in [0, 1), stance in [1, 2).
-
-    t_i is first wrapped into ``tau in [0, T_stride)`` (eq. 8's two negative-t cases are the
-    same as adding T_stride); ``tau < T_st`` is stance (``S = 1 + tau / T_st``, S = 1 at
-    touch-down), the rest is swing (``S = (tau - T_st) / T_sw``).
-    """
-    tau = jnp.mod(t_i, cfg.T_stride)
-    stance = tau < cfg.T_st
-    return jnp.where(stance, 1.0 + tau / cfg.T_st, (tau - cfg.T_st) / cfg.T_sw)
-
-
-def _bernstein(n: int, t: jax.Array) -> jax.Array:
-    """(..., n + 1) Bernstein basis B_k^n(t)."""
-    from math import comb
-
-    k = np.arange(n + 1)
-    coef = jnp.asarray([comb(n, int(i)) for i in k], jnp.float32)
-    t = jnp.asarray(t)[..., None]
-    return coef * t**k * (1.0 - t) ** (n - k)
+    """Eq. 8: leg clock t_i (s) -> normalised phase S: swing in [0, 1), stance in [1, 2)."""
+    return core.normalized_phase(t_i, cfg, xp=jnp)
 
 
 def swing_curve(frac: jax.Array, cfg: GaitConfig) -> tuple[jax.Array, jax.Array]:
-    """Eq. 9 swing: Bezier curve sum_k c_k B_k^n(frac), frac = S in [0, 1].
-
-    Returns offsets ``(x, z)`` (m) from the nominal foot: from (-L_span, 0) to (+L_span, 0),
-    apex z = swing_height at frac = 0.5.
-    """
-    cp = cfg.swing_control_points
-    frac = jnp.clip(frac, 0.0, 1.0)
-    basis = _bernstein(cp.shape[0] - 1, frac)
-    cp = jnp.asarray(cp, basis.dtype)
-    return basis @ cp[:, 0], basis @ cp[:, 1]
+    """Eq. 9 swing (Bezier), frac = S in [0, 1]: offsets ``(x, z)`` (m) from the nominal foot."""
+    return core.swing_curve(frac, cfg, xp=jnp)
 
 
 def stance_curve(frac: jax.Array, cfg: GaitConfig) -> tuple[jax.Array, jax.Array]:
-    """Eq. 9 stance, frac = S - 1 in [0, 1]: offsets ``(x, z)`` (m) from the nominal foot.
-
-    ``x = L_span (1 - 2 frac)`` (from +L_span to -L_span), ``z = -sigma cos(pi x / (2 L_span))``
-    (sign flipped vs. the paper: the foot presses sigma below nominal height at mid-stance).
-    """
-    frac = jnp.clip(frac, 0.0, 1.0)
-    x = cfg.L_span * (1.0 - 2.0 * frac)
-    z = -cfg.stance_depth * jnp.cos(jnp.pi * x / (2.0 * cfg.L_span))
-    return x, z
+    """Eq. 9 stance, frac = S - 1 in [0, 1]: offsets ``(x, z)`` (m) from the nominal foot."""
+    return core.stance_curve(frac, cfg, xp=jnp)
 
 
 def foot_offsets(S: jax.Array, cfg: GaitConfig) -> jax.Array:
     """(..., 3) foot offsets (m) from the nominal foot for normalised phases S (eq. 9)."""
-    sx, sz = swing_curve(S, cfg)
-    tx, tz = stance_curve(S - 1.0, cfg)
-    swing = S < 1.0
-    x = jnp.where(swing, sx, tx)
-    z = jnp.where(swing, sz, tz)
-    return jnp.stack([x, jnp.zeros_like(x), z], -1)
+    return core.foot_offsets(S, cfg, xp=jnp)
 
 
 def foot_targets(S: jax.Array, cfg: GaitConfig) -> jax.Array:
     """(4, 3) foot targets (m) in the torso frame: nominal foot + ``foot_shift`` + eq. 9 offsets."""
-    base = cfg.nominal_feet + np.asarray(cfg.foot_shift, np.float64)
-    return jnp.asarray(base, jnp.float32) + foot_offsets(S, cfg)
-
-
-# --- Kinematics (robot.py geometry and sign convention) ------------------------------------
-
-
-def _leg_consts(leg: jax.Array | int, dtype) -> tuple[jax.Array, jax.Array]:
-    hip = jnp.asarray(robot.HIP_POSITIONS, dtype)[leg]
-    y_off = jnp.asarray(robot.LEG_SIGN_Y * robot.THIGH_OFFSET_Y, dtype)[leg]
-    return hip, y_off
+    return core.foot_targets(S, cfg, xp=jnp)
 
 
 def leg_fk(leg: jax.Array | int, q_leg: jax.Array) -> jax.Array:
     """Foot centre (3,) in the torso frame (m) for (abd, hip, knee) (rad); JAX twin of
     :func:`faultquad.robot.leg_foot_position`."""
-    q_leg = jnp.asarray(q_leg)
-    dtype = q_leg.dtype if jnp.issubdtype(q_leg.dtype, jnp.floating) else jnp.float32
-    hip_pos, y = _leg_consts(leg, dtype)
-    abd, hip, knee = q_leg[0], q_leg[1], q_leg[2]
-    l1, l2 = robot.THIGH_LENGTH, robot.SHANK_LENGTH
-    x = l1 * jnp.sin(hip) + l2 * jnp.sin(hip + knee)
-    z = -l1 * jnp.cos(hip) - l2 * jnp.cos(hip + knee)
-    c, s = jnp.cos(abd), jnp.sin(abd)
-    return hip_pos + jnp.stack([x, c * y - s * z, s * y + c * z])
+    return core.leg_fk(leg, q_leg, xp=jnp)
 
 
 def leg_ik_unclipped(leg: jax.Array | int, p: jax.Array) -> jax.Array:
-    """Closed-form IK (3,) (abd, hip, knee) (rad) for a torso-frame foot position p (3,) (m).
-
-    Abduction: the leg-plane point (y_off, z_l) rotated about +x must hit the hip-relative
-    (r_y, r_z); we take the foot-below-hip solution z_l = -sqrt(r_y^2 + r_z^2 - y_off^2).
-    Then the planar 2-link chain about -y with the knee-backward branch (knee > 0, as J_init).
-    Unreachable targets are projected (clamped cosines), never NaN. No joint-range clipping.
-    """
-    p = jnp.asarray(p)
-    hip_pos, y_off = _leg_consts(leg, p.dtype)
-    r = p - hip_pos
-    ry, rz = r[1], r[2]
-    zl = -jnp.sqrt(jnp.maximum(ry * ry + rz * rz - y_off * y_off, 0.0))
-    abd = jnp.arctan2(rz, ry) - jnp.arctan2(zl, y_off)
-    abd = jnp.arctan2(jnp.sin(abd), jnp.cos(abd))  # wrap to (-pi, pi]
-    x = r[0]
-    l1, l2 = robot.THIGH_LENGTH, robot.SHANK_LENGTH
-    d2 = x * x + zl * zl
-    cos_k = jnp.clip((d2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2), -1.0, 1.0)
-    knee = jnp.arccos(cos_k)
-    hip = jnp.arctan2(x, -zl) - jnp.arctan2(l2 * jnp.sin(knee), l1 + l2 * jnp.cos(knee))
-    return jnp.stack([abd, hip, knee])
+    """Closed-form IK (3,) (abd, hip, knee) (rad) for a torso-frame foot position p (3,) (m);
+    unreachable targets are projected, never NaN; no joint-range clipping."""
+    return core.leg_ik_unclipped(leg, p, xp=jnp)
 
 
 def clip_to_joint_range(q: jax.Array) -> jax.Array:
     """Clip (..., 12) joint angles (rad) to robot.JOINT_RANGE."""
-    lo = jnp.asarray(robot.JOINT_RANGE[:, 0], q.dtype)
-    hi = jnp.asarray(robot.JOINT_RANGE[:, 1], q.dtype)
-    return jnp.clip(q, lo, hi)
+    return core.clip_to_joint_range(q, xp=jnp)
 
 
 def leg_ik(leg: jax.Array | int, p: jax.Array, clip: bool = True) -> jax.Array:
     """IK for one leg (3,) (rad), optionally clipped to that leg's joint ranges."""
-    q = leg_ik_unclipped(leg, p)
-    if clip:
-        rng = jnp.asarray(robot.JOINT_RANGE_BY_KIND, q.dtype)
-        q = jnp.clip(q, rng[:, 0], rng[:, 1])
-    return q
+    return core.leg_ik(leg, p, clip, xp=jnp)
 
 
 def legs_fk(q: jax.Array) -> jax.Array:
-    """(12,) joint angles (rad) -> (4, 3) torso-frame foot positions (m)."""
+    """(12,) joint angles (rad) -> (4, 3) torso-frame foot positions (m).
+
+    (A vmap over the legs, where :func:`gaitcore.legs_fk` broadcasts: the same numbers, and the
+    program this module has always traced.)
+    """
     q = jnp.asarray(q).reshape(robot.NUM_LEGS, 3)
     return jax.vmap(leg_fk)(jnp.arange(robot.NUM_LEGS), q)
 
 
 def legs_ik(p: jax.Array, clip: bool = False) -> jax.Array:
-    """(4, 3) torso-frame foot positions (m) -> (12,) joint angles (rad), eq. 10."""
+    """(4, 3) torso-frame foot positions (m) -> (12,) joint angles (rad), eq. 10 (a vmap over the
+    legs, as :func:`legs_fk`)."""
     q = jax.vmap(leg_ik_unclipped)(jnp.arange(robot.NUM_LEGS), jnp.asarray(p))
     q = q.reshape(robot.NUM_JOINTS)
     return clip_to_joint_range(q) if clip else q
@@ -403,7 +183,7 @@ def legs_ik(p: jax.Array, clip: bool = False) -> jax.Array:
 
 def reference_phases(t_elapse: jax.Array, ref_leg: jax.Array, cfg: GaitConfig) -> jax.Array:
     """(4,) normalised phases S for the reference clock t_elapse (s) (eq. 5-8)."""
-    return normalized_phase(leg_clocks(t_elapse, ref_leg, cfg), cfg)
+    return core.reference_phases(t_elapse, ref_leg, cfg, xp=jnp)
 
 
 def reference_targets(

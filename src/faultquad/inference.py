@@ -1,8 +1,11 @@
 """numpy-only inference for exported policies (see :mod:`faultquad.export`).
 
-This module imports nothing but the standard library and numpy — no jax, flax or mujoco, and
-no other faultquad module — so it can be copied next to an export and used on a robot's
-computer as a standalone file.
+This module imports nothing but the standard library and numpy — no jax, flax or mujoco — so
+:class:`Policy` can be copied next to an export and used on a robot's computer as a standalone
+file. :class:`Controller` (generator + policy + adaptation) also needs the trot generator's
+maths, :mod:`faultquad.gaitcore` (numpy-only too, with :mod:`faultquad.robot`'s constants),
+which it imports when it is built; so it wants the faultquad package installed, not its JAX
+dependencies at run time.
 
 An export is a directory with ``params.npz`` (flattened parameter arrays, keys like
 ``actor/params/mlp/hidden_0/kernel``) and ``manifest.json`` (observation layout, joint order,
@@ -10,7 +13,7 @@ action mode and bounds, network layer lists, latent size; see ``faultquad.export
 GrBAL / ReBAL exports (``format`` ``faultquad-dynamics-model``) hold a dynamics model for MPC,
 not a policy: :class:`Policy` refuses them (``faultquad.evaluate`` runs them).
 
-Maths (method.md §5): the actor is an MLP with ReLU hidden layers on ``concat(obs, z)``; its
+Maths (docs/method.md §5): the actor is an MLP with ReLU hidden layers on ``concat(obs, z)``; its
 output splits into (mean, log_std) of a tanh-Gaussian and the deterministic action is
 ``tanh(mean)``. The context encoder maps each transition ``c_n`` to ``(mu_n, var_n)`` with
 ``var_n = softplus(raw) + min_var``; the posterior is the product of Gaussians (eq. 11),
@@ -26,6 +29,11 @@ Usage::
     z = policy.infer_latent(ctx)             # (N, context_dim) -> (latent_size,)
     a = policy.act(obs, z)                   # raw (37,) or (B, 37) -> in [-1, 1]
     q_des = policy.joint_targets(a, q_ref)   # rad, per the manifest's action mode
+
+    ctl = Controller.load("export_dir", protocol="explore")  # or "online"
+    ctl.reset(lock_hint="HR_knee")           # None when healthy / unknown
+    q_des = ctl.step(obs, foot_force)        # every control step; from the second one on pass
+    q_des = ctl.step(obs, foot_force, reward=r)  # r: the previous step's reward
 """
 
 from __future__ import annotations
@@ -145,6 +153,22 @@ def _normalization(manifest: Mapping[str, Any], obs_size: int) -> tuple[np.ndarr
     if formula.replace(" ", "") != "(obs-offset)*scale":
         raise ExportFormatError(f"manifest: unsupported observation_normalization {formula!r}")
     return offset, scale
+
+
+def product_of_gaussians(
+    mu: np.ndarray, var: np.ndarray, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 11: ``(mu, var)`` ``(..., L)`` of the product of the Gaussians ``(..., N, L)``;
+    masked-out entries (mask ``(..., N)`` False) are ignored, none left gives the prior N(0, I)."""
+    prec = 1.0 / np.asarray(var, np.float64)
+    if mask is not None:
+        prec = prec * np.asarray(mask, np.float64)[..., None]
+    total = prec.sum(axis=-2)
+    has = total > 0
+    safe = np.where(has, total, 1.0)
+    post_var = np.where(has, 1.0 / safe, 1.0)
+    post_mu = np.where(has, (prec * np.asarray(mu, np.float64)).sum(axis=-2) / safe, 0.0)
+    return post_mu, post_var
 
 
 class Policy:
@@ -273,18 +297,19 @@ class Policy:
         c = np.asarray(context, np.float64)
         if c.ndim < 2 or c.shape[-1] != self.context_dim:
             raise ValueError(f"context must be (..., N, {self.context_dim}), got {c.shape}")
+        return product_of_gaussians(*self.encode(c), mask)
+
+    def encode(self, context: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-transition ``(mu_n, var_n)``, each ``(..., latent_size)``, of encoder input rows
+        ``(..., context_dim)`` (no posterior yet: :func:`product_of_gaussians` combines them)."""
+        if self.encoder is None:
+            raise ValueError("this policy has no context encoder (latent_size 0)")
+        c = np.asarray(context, np.float64)
+        if c.shape[-1:] != (self.context_dim,):
+            raise ValueError(f"context must be (..., {self.context_dim}), got {c.shape}")
         out = self.encoder(c)
         mu_n, raw = out[..., : self.latent_size], out[..., self.latent_size :]
-        var_n = _softplus(raw) + self.min_var
-        prec = 1.0 / var_n
-        if mask is not None:
-            prec = prec * np.asarray(mask, np.float64)[..., None]
-        total = prec.sum(axis=-2)
-        has = total > 0
-        safe = np.where(has, total, 1.0)
-        var = np.where(has, 1.0 / safe, 1.0)
-        mu = np.where(has, (prec * mu_n).sum(axis=-2) / safe, 0.0)
-        return mu, var
+        return mu_n, _softplus(raw) + self.min_var
 
     def infer_latent(self, context: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """Posterior mean z for context ``(N, context_dim)`` (or batched ``(..., N, dim)``)."""
@@ -359,3 +384,252 @@ class Policy:
         else:
             raise ExportFormatError(f"unknown action mode {self.action_mode!r}")
         return np.clip(q, self.joint_range[:, 0], self.joint_range[:, 1]).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Controller: generator + encoder + actor + adaptation protocol
+
+PROTOCOLS: tuple[str, ...] = ("explore", "online")
+DEFAULT_CONTEXT_SIZE = 100  # online buffer when the manifest has no networks.encoder.context_size
+
+
+def _gaitcore() -> Any:
+    """:mod:`faultquad.gaitcore`, the trot generator's maths (numpy-only; imported here, not at
+    the top, so that :class:`Policy` alone still works from a copy of this file)."""
+    try:
+        from faultquad import gaitcore
+    except ImportError as e:
+        raise ImportError(
+            "Controller needs the faultquad package (faultquad.gaitcore: the trot reference "
+            f"generator, numpy-only); install it or put it on sys.path ({e})"
+        ) from e
+    return gaitcore
+
+
+def _per_joint_gain(values: Any, n: int, what: str) -> np.ndarray:
+    v = np.asarray(values, np.float64).ravel()
+    if v.size == 3:
+        v = np.tile(v, n // 3)
+    if v.shape != (n,):
+        raise ExportFormatError(f"manifest: env.{what} must have 3 (per kind) or {n} values")
+    return v
+
+
+class Controller:
+    """An exported policy as a robot controller: ``step(obs, foot_force, reward) -> q_des``.
+
+    One object holds the trot reference generator pi_G (:mod:`faultquad.gaitcore`, stepped as
+    :mod:`faultquad.env` steps it), the context encoder, the actor and the adaptation protocol:
+
+    * ``"explore"`` (the paper's explore-then-act): the first ``explore_steps`` control steps act
+      with z = the prior mean and the deterministic policy while their transitions
+      ``(obs, action, reward, next_obs)`` are collected; from then on z is the posterior mean of
+      those transitions, held.
+    * ``"online"``: before every step z is the posterior mean of the episode's newest
+      ``online_context`` transitions (the prior at the first step).
+
+    Policies without an encoder (latent size 0) just act. The reward of a transition is known
+    only after it, so ``step`` takes the reward of the *previous* control step (the one that led
+    to ``obs``), from the caller (the env's reward, whatever its terms); it is needed only while
+    transitions are collected (every step but the first under ``online``, steps 1 ..
+    ``explore_steps`` under ``explore``) and ignored otherwise.
+
+    ``reset(lock_hint)`` starts an episode; ``lock_hint`` names the locked motors as far as they
+    are known (``None`` = healthy, ``"FL_knee"``, ``"FL_hip+HR_knee"``, a list of names or a
+    (12,) bool mask). Only the generator uses it: a lock on a FL motor makes FR its reference
+    leg (as in training, where the env tells pi_G the locks in force); :meth:`set_lock_hint`
+    changes it mid-episode (a lock that strikes later). Time is ``steps * ctrl_dt``, accumulated
+    in float32 as the env does, so the gait clock's events land on the same steps.
+
+    Attributes from the manifest: ``ctrl_dt`` (s), ``kp`` (N·m/rad) and ``kd`` (N·m·s/rad) per
+    joint of the PD law the policy was trained with (``tau = kp (q_des - q) - kd qd``),
+    ``joint_names`` (the order of obs joints and of q_des) and ``joint_range`` (rad, q_des is
+    clipped to it).
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        protocol: str = "explore",
+        explore_steps: int = 50,
+        online_context: int | None = None,
+    ) -> None:
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+        if explore_steps < 1:
+            raise ValueError(f"explore_steps must be >= 1, got {explore_steps}")
+        core = _gaitcore()
+        m = policy.manifest
+        env = m.get("env") or {}
+        gen = m.get("generator") if m.get("generator") is not None else env.get("gait")
+        missing = [f"env.{k}" for k in ("ctrl_dt", "pd_kp", "pd_kd") if k not in env]
+        if gen is None:
+            missing.insert(0, "generator")
+        if missing:
+            raise ExportFormatError(
+                "manifest: the controller needs the generator's parameters and the env's "
+                f"ctrl_dt, pd_kp and pd_kd; missing: {', '.join(missing)} (the exports of "
+                "training runs have them)"
+            )
+        try:
+            self.gait_config = core.config_from_dict(gen)
+        except (TypeError, ValueError) as e:
+            raise ExportFormatError(f"manifest: bad generator parameters ({e})") from e
+        if policy.joint_names != core.robot.JOINT_NAMES:
+            raise ExportFormatError(
+                f"manifest: joint order {policy.joint_names} differs from the generator's "
+                f"{core.robot.JOINT_NAMES}"
+            )
+        self.policy = policy
+        self.protocol = protocol
+        self.explore_steps = int(explore_steps)
+        enc = dict(m["networks"].get("encoder") or {})
+        self.online_context = int(online_context or enc.get("context_size", DEFAULT_CONTEXT_SIZE))
+        if self.online_context < 1:
+            raise ValueError(f"online_context must be >= 1, got {self.online_context}")
+        self.ctrl_dt = float(env["ctrl_dt"])
+        n = policy.action_size
+        self.kp = _per_joint_gain(env["pd_kp"], n, "pd_kp")
+        self.kd = _per_joint_gain(env["pd_kd"], n, "pd_kd")
+        self.joint_names = policy.joint_names
+        self.joint_range = policy.joint_range
+        self.generator = core.ReferenceGenerator(self.gait_config)
+        self.reset()
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        protocol: str = "explore",
+        explore_steps: int = 50,
+        online_context: int | None = None,
+    ) -> Controller:
+        """The controller of an export directory (or its manifest.json / params.npz)."""
+        return cls(Policy.load(path), protocol, explore_steps, online_context)
+
+    # -- episode ----------------------------------------------------------------------------
+
+    def lock_mask(self, lock_hint: Any) -> np.ndarray:
+        """(12,) bool mask of a lock hint (see the class docstring); ValueError if malformed."""
+        names = self.joint_names
+        if lock_hint is None:
+            return np.zeros(len(names), bool)
+        if isinstance(lock_hint, str):
+            text = lock_hint.strip()
+            parts = [] if text == "none" else [p.strip() for p in text.split("+")]
+        else:
+            arr = np.asarray(lock_hint)
+            if arr.dtype == bool:
+                if arr.shape != (len(names),):
+                    raise ValueError(f"a lock mask must be ({len(names)},) bool, got {arr.shape}")
+                return arr.copy()
+            parts = [str(p) for p in lock_hint]
+        unknown = [p for p in parts if p not in names]
+        if unknown:
+            raise ValueError(
+                f"lock hint {lock_hint!r}: unknown motor(s) {unknown}; give motor names joined "
+                f"by '+' (angles and onsets are not needed), from {', '.join(names)}"
+            )
+        return np.isin(np.asarray(names), parts)
+
+    def reset(self, lock_hint: Any = None) -> None:
+        """Start an episode (step 0, time 0, z = the prior mean, no context) with the locks
+        named by ``lock_hint`` in force."""
+        self._lock = self.lock_mask(lock_hint)
+        self.generator.reset(self._lock)
+        self.steps = 0
+        self.time = np.float32(0.0)
+        latent = self.policy.latent_size
+        cap = self.online_context if self.protocol == "online" else self.explore_steps
+        self._mu = np.zeros((cap, latent))
+        self._var = np.ones((cap, latent))
+        self._valid = np.zeros(cap, bool)
+        self._ptr = 0
+        self._held: np.ndarray | None = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self.z: np.ndarray | None = self.policy.prior_z() if latent > 0 else None
+        self.q_ref: np.ndarray | None = None
+        self.action: np.ndarray | None = None
+
+    def set_lock_hint(self, lock_hint: Any) -> None:
+        """The locks in force from the next step on (e.g. a lock that struck mid-episode)."""
+        self._lock = self.lock_mask(lock_hint)
+
+    @property
+    def locks(self) -> np.ndarray:
+        """(12,) bool: the locks the generator takes as in force (a copy)."""
+        return self._lock.copy()
+
+    @property
+    def phase(self) -> str:
+        """``"explore"`` (prior z, collecting), ``"act"`` (held posterior z), ``"online"`` or
+        ``"none"`` (no encoder)."""
+        if self.policy.latent_size == 0:
+            return "none"
+        if self.protocol == "online":
+            return "online"
+        return "explore" if self.steps < self.explore_steps else "act"
+
+    def _collecting(self) -> bool:
+        """Whether the transition that ended at this step goes into the context."""
+        if self.policy.latent_size == 0 or self._prev is None:
+            return False
+        return self.protocol == "online" or self.steps <= self.explore_steps
+
+    def _add_transition(self, obs: np.ndarray, reward: float | None) -> None:
+        if reward is None:
+            raise ValueError(
+                f"step {self.steps} ({self.protocol} protocol) needs reward=: the reward of the "
+                "previous control step's transition, for the context"
+            )
+        prev_obs, prev_action = self._prev  # type: ignore[misc]
+        row = self.policy.context(prev_obs, prev_action, np.float64(reward), obs)
+        mu, var = self.policy.encode(row)
+        self._mu[self._ptr], self._var[self._ptr], self._valid[self._ptr] = mu, var, True
+        self._ptr = (self._ptr + 1) % len(self._valid)
+
+    def _latent(self) -> np.ndarray | None:
+        if self.policy.latent_size == 0:
+            return None
+        if self.phase == "explore":
+            return self.policy.prior_z()
+        if self.phase == "act" and self._held is not None:
+            return self._held
+        mu, _ = product_of_gaussians(self._mu, self._var, self._valid)
+        z = mu.astype(np.float32)
+        if self.phase == "act":
+            self._held = z
+        return z
+
+    def step(
+        self, obs: np.ndarray, foot_force: np.ndarray, reward: float | None = None
+    ) -> np.ndarray:
+        """Desired joint angles q_des (12,) float32 (rad, ``joint_names`` order) for this
+        control step.
+
+        Args:
+            obs: the raw (37,) observation (docs/architecture.md layout).
+            foot_force: (4,) vertical foot contact forces (N), FL FR HL HR, measured with obs.
+            reward: the reward of the previous control step's transition (see the class
+                docstring); ignored when no transition is being collected.
+        """
+        o = np.asarray(obs, np.float32)
+        if o.shape != (self.policy.obs_size,):
+            raise ValueError(f"obs must be ({self.policy.obs_size},), got {o.shape}")
+        force = np.asarray(foot_force, np.float32)
+        if force.shape != (4,):
+            raise ValueError(f"foot_force must be (4,) N (FL FR HL HR), got {force.shape}")
+        for what, v in (("obs", o), ("foot_force", force)):
+            if not np.all(np.isfinite(v)):
+                bad = np.flatnonzero(~np.isfinite(v)).tolist()
+                raise ValueError(f"{what} has non-finite entries at {bad}; no target is sent")
+        if self._collecting():
+            self._add_transition(o, reward)
+        self.z = self._latent()
+        self.q_ref = self.generator.step(self.time, force, self._lock)
+        self.action = self.policy.act(o, self.z)
+        q_des = self.policy.joint_targets(self.action, self.q_ref)
+        self._prev = (o, self.action)
+        self.steps += 1
+        self.time = np.float32(self.time + np.float32(self.ctrl_dt))
+        return q_des

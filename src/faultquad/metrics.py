@@ -1,4 +1,4 @@
-"""Table III metrics (paper §III-C; method.md §6) and result tables.
+"""Table III metrics (paper §III-C; docs/method.md §6) and result tables.
 
 Per-episode metrics are pure functions of batched trajectories. They accept numpy or JAX
 arrays, return the same kind, and are jittable (inside ``jax.jit`` the inputs are tracers,
@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 V_D = 0.5  # m/s, commanded forward speed
-EPISODE_DURATION = 5.0  # s, evaluation episode length (method.md §6)
+EPISODE_DURATION = 5.0  # s, evaluation episode length (docs/method.md §6)
 
 # The paper's lock order in Table III.
 PAPER_LOCKS: tuple[str, ...] = (
@@ -178,6 +178,30 @@ def summarize_values(values: Array, ddof: int = 0) -> Stat:
         raise ValueError("no seeds to summarize")
     std = float(v.std(ddof=ddof)) if v.size > ddof else float("nan")
     return Stat(float(v.mean()), std, int(v.size))
+
+
+# Two-sided 95 % quantiles of Student's t for 1..30 degrees of freedom (beyond: the normal's).
+_T975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+    2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+    2.052, 2.048, 2.045, 2.042,
+)  # fmt: skip
+
+
+def confidence_interval95(values: Array) -> tuple[float, float]:
+    """(mean, half-width) of the 95 % Student-t confidence interval of the mean of per-seed
+    values ``(S,)`` (or ``(S, E)`` per-episode values, averaged per seed first); the half-width
+    is NaN for a single seed."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim == 2:
+        v = v.mean(axis=1)
+    if v.ndim != 1 or v.size == 0:
+        raise ValueError(f"expected (seeds,) or (seeds, episodes) values, got shape {v.shape}")
+    n = v.size
+    if n == 1:
+        return float(v[0]), float("nan")
+    t = _T975[n - 2] if n - 1 <= len(_T975) else 1.960
+    return float(v.mean()), float(t * v.std(ddof=1) / np.sqrt(n))
 
 
 def summarize(

@@ -1,4 +1,4 @@
-"""On-device replay buffers keyed by task, and the recent-context sampler S_c (method.md §5).
+"""On-device replay buffers keyed by task, and the recent-context sampler S_c (docs/method.md §5).
 
 One ring buffer per task, stored as arrays shaped ``(num_tasks, capacity, ...)``. Every function
 is pure and jittable with static shapes (capacity and sizes come from array shapes).

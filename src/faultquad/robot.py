@@ -1,4 +1,4 @@
-"""Robot constants of the Lite3-class quadruped (method.md §1) and the MJCF loader.
+"""Robot constants of the Lite3-class quadruped (docs/method.md §1) and the MJCF loader.
 
 Everything here is a plain constant or a pure function of constants: the joint order, the
 joint ranges (rad), torque limits (N·m), speed limits (rad/s), the leg geometry (m) used by the
@@ -10,14 +10,21 @@ Joint order everywhere: legs FL, FR, HL, HR; inside a leg (abd, hip, knee). A jo
 Sign convention (the paper's, J_init = (0, -0.9, 1.8) per leg): abduction turns about +x
 (positive moves the foot to +y); hip and knee turn about -y, so a negative hip angle swings the
 thigh backwards-down and a positive knee angle swings the shank forwards: the knee points back.
+
+Only numpy is imported at import time (``load_model`` imports mujoco when called), so numpy-only
+code — :mod:`faultquad.gaitcore`, the controller of :mod:`faultquad.inference` — can use these
+constants without MuJoCo or JAX.
 """
 
 from __future__ import annotations
 
 import importlib.resources
+from typing import TYPE_CHECKING
 
-import mujoco
 import numpy as np
+
+if TYPE_CHECKING:
+    import mujoco
 
 LEG_NAMES: tuple[str, ...] = ("FL", "FR", "HL", "HR")
 JOINT_KINDS: tuple[str, ...] = ("abd", "hip", "knee")
@@ -37,7 +44,7 @@ SPEED_LIMIT = np.tile(SPEED_LIMIT_BY_KIND, NUM_LEGS)  # (12,) rad/s
 STAND_POSE_LEG = np.array([0.0, -0.9, 1.8])  # rad, the paper's J_init for one leg
 J_INIT = np.tile(STAND_POSE_LEG, NUM_LEGS)  # (12,) rad
 
-# PD law tau = kp (q_des - q) - kd qd, clipped to TORQUE_LIMIT (method.md §2).
+# PD law tau = kp (q_des - q) - kd qd, clipped to TORQUE_LIMIT (docs/method.md §2).
 # Tuned on the default scene (tests/test_env.py::test_stands_still): kp = 80 keeps the standing
 # sag under 0.09 rad and the explicit PD stable at dt = 0.004 s with the 0.01 kg·m² armature.
 PD_KP = np.tile(np.array([80.0, 80.0, 80.0]), NUM_LEGS)  # N·m/rad
@@ -56,7 +63,7 @@ LEG_SIGN_X = np.array([1.0, 1.0, -1.0, -1.0])
 LEG_SIGN_Y = np.array([1.0, -1.0, 1.0, -1.0])
 HIP_POSITIONS = np.stack([LEG_SIGN_X * HIP_OFFSET_X, LEG_SIGN_Y * HIP_OFFSET_Y, np.zeros(4)], -1)
 
-# Masses (kg), method.md §1.
+# Masses (kg), docs/method.md §1.
 TORSO_MASS = 5.61
 HIP_MASS = 0.55
 THIGH_MASS = 0.86
@@ -96,4 +103,6 @@ def mjcf_path(name: str = "scene.xml") -> str:
 
 def load_model(name: str = "scene.xml") -> mujoco.MjModel:
     """Load a packaged MJCF scene as a MuJoCo model."""
+    import mujoco  # here, not at the top: the constants are numpy-only (faultquad.gaitcore)
+
     return mujoco.MjModel.from_xml_path(mjcf_path(name))

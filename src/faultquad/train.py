@@ -5,7 +5,7 @@ them into the per-task replay, then take ``grad_steps_per_iteration`` gradient s
 — is a single jitted function built from ``lax.scan`` (PureJaxRL style). Several seeds run in one
 program: the whole training state carries a leading seed axis and the iteration is vmapped.
 
-Methods (presets of :class:`TrainConfig`, method.md §6):
+Methods (presets of :class:`TrainConfig`, docs/method.md §6):
 
 ==============  =============  ============  =========================================
 method          action mode    latent size   training locks

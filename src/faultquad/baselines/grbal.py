@@ -34,7 +34,7 @@ Array = jax.Array
 
 @dataclasses.dataclass(frozen=True)
 class GrBALConfig:
-    """GrBAL hyper-parameters (defaults: Nagabandi et al. 2019 / method.md §6)."""
+    """GrBAL hyper-parameters (defaults: Nagabandi et al. 2019 / docs/method.md §6)."""
 
     hidden: tuple[int, ...] = (512, 512)
     inner_lr: float = 0.01

@@ -1,6 +1,6 @@
 """``python -m faultquad.baselines.train_mb``: GrBAL / ReBAL training (Nagabandi et al. 2019).
 
-Model-based loop (method.md §6), one iteration =
+Model-based loop (docs/method.md §6), one iteration =
 
 1. **collect** ``steps_per_iteration`` control steps in each of ``num_envs`` auto-resetting envs
    (:class:`faultquad.env.VecEnv`, faults drawn from ``train_locks``) with the current MPC
@@ -20,7 +20,7 @@ task, nothing is thrown away). ``valid = 0`` marks transitions that must not be 
 ring rows. ``next_obs`` is always the pre-reset observation ``info["next_obs"]``.
 
 Action space. The paper's baselines act in joint space like NoRef, so the default env action
-mode is ``absolute`` (joint targets ``J_init + bound * a``, ``a`` in ``[-1, 1]^12``, method.md
+mode is ``absolute`` (joint targets ``J_init + bound * a``, ``a`` in ``[-1, 1]^12``, docs/method.md
 §6); MPC samples ``a`` uniformly in ``[mpc.action_low, mpc.action_high]``. ``--env.action.mode``
 may change it (the run's manifest records the mode; evaluation must use the same).
 

@@ -1,4 +1,4 @@
-<!-- faultquad Lite3-class quadruped, written from the published figures (method.md §1).
+<!-- faultquad Lite3-class quadruped, written from the published figures (docs/method.md §1).
      Primitive geoms only; only the four feet collide (explicit floor pairs, see scene.xml).
      Joint order: FL, FR, HL, HR x (abd, hip, knee). qpos = 0 is the straight-down leg; the
      standing pose J_init = (0, -0.9, 1.8) per leg is the "home" keyframe of scene.xml.

@@ -1,5 +1,5 @@
 <!-- faultquad default scene: the Lite3-class robot on a flat floor.
-     MJX-oriented solver settings (method.md §1): physics dt = 0.004 s, Newton with few
+     MJX-oriented solver settings (docs/method.md §1): physics dt = 0.004 s, Newton with few
      iterations, Euler integration with eulerdamp disabled (joint damping is small and the
      PD damping is applied as an explicit torque). -->
 <mujoco model="faultquad_scene">

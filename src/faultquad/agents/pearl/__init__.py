@@ -1,4 +1,4 @@
-"""PEARL-style context-encoder SAC (paper §II-C, eq. 11-14; method.md §5).
+"""PEARL-style context-encoder SAC (paper §II-C, eq. 11-14; docs/method.md §5).
 
 ``networks``: flax modules, posterior maths (eq. 11), tanh-Gaussian policy.
 ``losses``: critic / value / actor / encoder losses (eq. 12-14) and a jittable ``sgd_step``.

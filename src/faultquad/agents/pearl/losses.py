@@ -1,4 +1,4 @@
-"""PEARL's SAC variant (paper eq. 12-14; method.md §5): losses and a jittable ``sgd_step``.
+"""PEARL's SAC variant (paper eq. 12-14; docs/method.md §5): losses and a jittable ``sgd_step``.
 
 Per gradient step, for T tasks (meta-batch):
 

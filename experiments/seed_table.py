@@ -1,0 +1,96 @@
+"""Per-seed statistics of evaluation sweeps: mean ± 95 % CI over trained seeds, every seed's
+numbers, and the walking bar checked per seed.
+
+    python experiments/seed_table.py DIR/jobs/ref_metarl/eval DIR/jobs/ref_sac_train/eval \
+        --out DIR/seeds.md
+
+Reads each folder's ``episodes.npz`` (``faultquad.evaluate``: keys ``method/lock/criterion``,
+arrays (seeds, episodes)). The bar (one trained seed, one lock, means over its episodes):
+x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from faultquad import metrics
+
+CRITERIA = ("x_distance", "cos_theta", "yaw", "fall_rate", "distance_ratio")
+HEADS = {"x_distance": "x (m)", "cos_theta": "cos θ", "yaw": "yaw (rad)",
+         "fall_rate": "falls", "distance_ratio": "ratio"}  # fmt: skip
+DECIMALS = {"x_distance": 2, "cos_theta": 4, "yaw": 3, "fall_rate": 2, "distance_ratio": 2}
+
+
+def meets_bar(seed: dict[str, float]) -> bool:
+    """The bar on one seed's means: x in [2.2, 2.75] m, cos ≥ 0.995, yaw ≤ 0.08 rad, no fall."""
+    return (
+        2.2 <= seed["x_distance"] <= 2.75
+        and seed["cos_theta"] >= 0.995
+        and seed["yaw"] <= 0.08
+        and seed["fall_rate"] == 0.0
+    )
+
+
+def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """``{method: {lock: {criterion: (seeds, episodes)}}}`` from the folders' episodes.npz."""
+    out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for d in eval_dirs:
+        with np.load(d / "episodes.npz") as ep:
+            for key in ep.files:
+                method, lock, crit = key.rsplit("/", 2)
+                if method in out and lock in out[method] and crit in out[method][lock]:
+                    raise SystemExit(f"{key} appears in two folders")
+                out.setdefault(method, {}).setdefault(lock, {})[crit] = np.asarray(ep[key])
+    return out
+
+
+def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
+    lines = [
+        "# Per trained seed: mean ± 95 % CI (Student t over seeds), the bar per seed",
+        "",
+        "Bar (one seed's means over its episodes): x 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ "
+        "0.08 rad, no falls.",
+        "",
+        "| method | lock | " + " | ".join(HEADS[c] for c in CRITERIA) + " | seeds at bar |",
+        "| --- | --- | " + " | ".join("---" for _ in CRITERIA) + " | --- |",
+    ]
+    per_seed_lines = ["", "## Every seed", "",
+                      "| method | lock | seed | " + " | ".join(HEADS[c] for c in CRITERIA)
+                      + " | bar |", "| --- | --- | --- | " + " | ".join("---" for _ in CRITERIA)
+                      + " | --- |"]  # fmt: skip
+    for method, by_lock in data.items():
+        for lock, crits in by_lock.items():
+            cells = []
+            for c in CRITERIA:
+                mean, half = metrics.confidence_interval95(crits[c])
+                cells.append(f"{mean:.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}")
+            seeds = crits["x_distance"].shape[0]
+            means = [{c: float(crits[c][s].mean()) for c in CRITERIA} for s in range(seeds)]
+            ok = [meets_bar(m) for m in means]
+            lines.append(f"| {method} | {lock} | " + " | ".join(cells) + f" | {sum(ok)}/{seeds} |")
+            for s, m in enumerate(means):
+                vals = " | ".join(f"{m[c]:.{DECIMALS[c]}f}" for c in CRITERIA)
+                per_seed_lines.append(
+                    f"| {method} | {lock} | {s} | {vals} | {'met' if ok[s] else 'no'} |"
+                )
+    return "\n".join(lines + per_seed_lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
+    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    args = p.parse_args(argv)
+    text = markdown(load(args.eval_dirs))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
