@@ -20,21 +20,27 @@ from faultquad.replay import transition_to_context
 W = 3
 
 
-@pytest.fixture(scope="module")
-def history(tmp_path_factory):
-    """States after each of 12 warm-up iterations (4 steps each, 4 envs, 10-step episodes)."""
+def _history(tmp_path, collection: str, iterations: int = 12):
+    """States after each of ``iterations`` warm-up iterations (4 steps each, 4 envs, 10-step
+    episodes)."""
     cfg = tiny_train_config(
-        tmp_path_factory.mktemp("runs"),
+        tmp_path,
         env=fq_env.EnvConfig(episode_length_s=0.2),
         explore_steps=W,
         context_windows=8,
+        collection=collection,
     )
     trainer = train.Trainer.build(cfg)
     fn = trainer.iteration_fn(warmup=True)
     states = [trainer.init()]
-    for _ in range(12):
+    for _ in range(iterations):
         states.append(fn(states[-1])[0])
     return trainer, [jax.tree.map(lambda x: np.asarray(x[0]), s) for s in states]
+
+
+@pytest.fixture(scope="module")
+def history(tmp_path_factory):
+    return _history(tmp_path_factory.mktemp("runs"), "explore")
 
 
 def _rows(tr, n=None):
@@ -100,6 +106,25 @@ def test_learning_iteration_trains_the_encoder_on_windows(history):
     after = jax.tree.leaves(new.agent.params.encoder)
     assert any(not np.array_equal(x, y) for x, y in zip(before, after, strict=True))
     assert np.isfinite(float(metrics["kl"][0])) and float(metrics["kl"][0]) > 0
+
+
+def test_episode_collection_holds_z_between_resets(tmp_path):
+    """collection=episode: z changes only where an episode ended (a new draw at the reset),
+    never inside an episode; no windows are kept."""
+    _, states = _history(tmp_path, "episode", iterations=8)
+    inside = across = 0
+    for a, b in zip(states[:-1], states[1:], strict=True):
+        ka, kb = a.env_state.info["step"], b.env_state.info["step"]
+        for e in range(len(ka)):
+            changed = not np.array_equal(a.latents.z[e], b.latents.z[e])
+            if kb[e] == ka[e] + 4:
+                assert not changed
+                inside += 1
+            else:  # the episode ended inside this iteration
+                assert changed
+                across += 1
+    assert inside >= 4 and across >= 4
+    assert states[-1].windows.size.sum() == 0
 
 
 def test_stored_runs_keep_the_per_iteration_collection():

@@ -223,3 +223,26 @@ def test_controller_runs_without_jax(exported: Path):
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+
+
+def test_keep_latent_holds_the_explored_z_from_the_first_step(exported: Path):
+    """The paper's protocol in one object: explore, then reset(keep_latent=True) acts with the
+    posterior mean of the exploration from step 0 and collects nothing more."""
+    ctl = inference.Controller.load(exported, "explore", explore_steps=3)
+    obs, force, rew = _random_inputs(8, seed=3)
+    ctl.reset()
+    for k in range(4):  # 3 transitions collected; step 3 computes z from them
+        ctl.step(obs[k], force[k], rew[k - 1] if k else None)
+    z = ctl.z.copy()
+    assert ctl.phase == "act" and np.any(z != 0)
+    ctl.reset("HR_knee", keep_latent=True)
+    assert ctl.phase == "act" and ctl.steps == 0
+    for k in range(4, 8):
+        ctl.step(obs[k], force[k])  # no reward needed: nothing is collected
+        np.testing.assert_array_equal(ctl.z, z)
+    np.testing.assert_array_equal(ctl.posterior_mean(), z)
+    ctl.reset()  # a plain reset forgets it
+    assert ctl.phase == "explore" and not ctl.z.any()
+    online = inference.Controller.load(exported, "online")
+    with pytest.raises(ValueError, match="explore protocol only"):
+        online.reset(keep_latent=True)

@@ -239,3 +239,11 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
     assert seen == [0, 0, 1]
     assert export.main([str(run), str(run / "inside")]) == 2  # OUT inside RUN_DIR
     assert "outside the run directory" in capsys.readouterr().err
+
+
+def test_numpy_log_std_bounds_default_to_the_trained_actors() -> None:
+    """An export whose manifest names no log-std bounds is clipped like the trained actor."""
+    from faultquad.agents.pearl.losses import AgentConfig
+
+    cfg = AgentConfig()
+    assert (cfg.log_std_min, cfg.log_std_max) == inference.LOG_STD_BOUNDS

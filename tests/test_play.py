@@ -163,17 +163,19 @@ def test_play_steps_like_the_mjx_env(exported: Path):
     assert np.ptp(res.rewards) > 0.05 and force.max() > 20.0 and (force < 5.0).any()
 
 
-def test_numpy_controller_in_mujoco_matches_jax_policy_in_mjx(exported: Path):
-    """Closed loop, 2 s under a lock that strikes at 0.5 s, online adaptation: the export's numpy
-    controller in MuJoCo C and its JAX policy in MJX (evaluate's sweep) walk the same way."""
+@pytest.mark.parametrize("lock", ["none", LOCK, "HR_knee"])  # healthy, a training lock, a test lock
+def test_numpy_controller_in_mujoco_matches_jax_policy_in_mjx(exported: Path, lock: str):
+    """Closed loop, 2 s, online adaptation: the export's numpy controller in MuJoCo C and its
+    JAX policy in MJX (evaluate's sweep) walk the same way, healthy, under a training lock that
+    strikes at 0.5 s and under a test lock."""
     seconds = 2.0
     src = evaluate.load_export_source(exported)
     sweep = evaluate.evaluate_source(
-        src, faults.parse_fault_set(LOCK), seeds=1, episodes=1,
+        src, faults.parse_fault_set(lock), seeds=1, episodes=1,
         protocol=evaluate.Protocol("online"), episode_length=seconds,
     )  # fmt: skip
-    mjx = {k: float(v[0, 0]) for k, v in sweep.per_episode[LOCK].items()}
-    res, c = play.play(exported, lock=LOCK, seconds=seconds, protocol="online")
+    mjx = {k: float(v[0, 0]) for k, v in sweep.per_episode[lock].items()}
+    res, c = play.play(exported, lock=lock, seconds=seconds, protocol="online")
     assert mjx["x_distance"] > 0.3 and mjx["fall_rate"] == c["fall_rate"] == 0.0
     assert abs(c["x_distance"] - mjx["x_distance"]) < X_TOLERANCE
     assert abs(c["yaw"] - mjx["yaw"]) < X_TOLERANCE

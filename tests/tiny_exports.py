@@ -57,6 +57,15 @@ def tiny_policy_export(
     return export.export_policy(out, actor, encoder, manifest), nets, actor, encoder
 
 
+def tiny_sac_export(out: Path, seed: int = 2) -> tuple[Path, pn.PearlNetworks, Any]:
+    """A latent-0 (ref_sac) export of a 16-unit random actor with the manifest a training run
+    writes (observation normalisation included). Returns (export dir, networks, actor)."""
+    nets = pn.make_networks(OBS, ACT, latent_size=0, actor_hidden=TINY_AGENT.actor_hidden)
+    actor = random_params(nets.actor, jnp.zeros((1, OBS)), seed=seed)
+    manifest = {**train.manifest_for(train.TrainConfig(agent=TINY_AGENT)), "method": "ref_sac"}
+    return export.export_policy(out, actor, None, manifest), nets, actor
+
+
 class RecordingController(inference.Controller):
     """A controller that logs every step: its inputs (obs, force, reward), the locks it assumed,
     and what it computed (q, q_ref, z, action)."""

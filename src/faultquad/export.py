@@ -7,12 +7,12 @@ the joint order, the action mode and its per-joint bounds (plus J_init and the j
 the targets are clipped to), the reference generator's parameters, the latent size, the
 package version, and each network's ordered layer list with activations.
 
-CLI (``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite]``): loads seed K
-of the run with ``faultquad.train.load_run_policy(run_dir, seed_index) -> (actor_params,
-encoder_params | None, manifest)`` (FileNotFoundError when the run has no checkpoint; the
-manifest carries ``observation_normalization``), adds the run's encoder / actor settings from
-its ``config.json`` (``min_var``, ``context_size``, ``use_next_obs_in_context``, log-std
-bounds) under ``networks`` and writes the export.
+CLI (``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
+npz|onnx]``): loads seed K of the run with ``faultquad.train.load_run_policy(run_dir,
+seed_index) -> (actor_params, encoder_params | None, manifest)`` (FileNotFoundError when the
+run has no checkpoint; the manifest carries ``observation_normalization``), adds the run's
+encoder / actor settings from its ``config.json`` (``min_var``, ``context_size``,
+``use_next_obs_in_context``, log-std bounds) under ``networks`` and writes the export.
 
 GrBAL / ReBAL runs (:mod:`faultquad.baselines.train_mb`) have no policy: the CLI writes a
 **dynamics-model export** instead (:func:`export_mb_model`; manifest ``format``
@@ -22,6 +22,19 @@ under ``norm/`` (``norm/obs_mean`` ... ``norm/delta_std``); ``manifest.json`` th
 model architecture (layer lists, every array's shape), the normaliser's formulas, the MPC and
 method settings, the env / action config, the checkpoint iteration and the versions.
 :func:`load_mb_model` reads it back and ``faultquad.evaluate`` evaluates it like the run.
+
+ONNX (``--format onnx``, :func:`export_onnx`; needs ``pip install "faultquad[deploy]"``): the
+export also gets ``actor.onnx`` (inputs ``obs`` (batch, 37) raw and, for latent > 0, ``z``
+(batch, latent); the graph normalises obs as the manifest says, concatenates z and outputs
+``action`` = tanh(mean), ``mean`` and ``log_std`` clipped to the actor's log-std bounds, as the
+trained network does) and, with an encoder, ``encoder.onnx`` (input ``context`` (batch,
+context_dim): rows exactly as :meth:`faultquad.inference.Policy.context` builds them, so the
+observations in them are already normalised; outputs the per-transition ``mu`` and ``var``, as
+:meth:`~faultquad.inference.Policy.encode`; the product of Gaussians stays with the caller). The
+graphs are float32 with a dynamic batch dimension, built from the arrays with onnx's helper
+API; manifest ``onnx`` records the opset and each file's inputs and outputs. ``RUN_DIR`` may
+also be an existing policy export: ``--format onnx`` writes a copy of it with the graphs added.
+GrBAL / ReBAL models are not converted (their actions come from sampling MPC, not a network).
 """
 
 from __future__ import annotations
@@ -49,6 +62,7 @@ from faultquad.inference import (
     MB_FORMAT_VERSION,
     PARAMS_NAME,
     ExportFormatError,
+    Policy,
     resolve_export_dir,
 )
 
@@ -267,13 +281,16 @@ def export_policy(
     encoder_params: Any | None,
     manifest: Mapping[str, Any],
     overwrite: bool = False,
+    export_format: str = "npz",
 ) -> Path:
     """Write ``params.npz`` and ``manifest.json`` into ``out_dir``; returns its path.
 
     ``out_dir`` must not be an existing non-empty directory unless ``overwrite``; it is written
     to a temporary sibling directory first and renamed into place, so a failed export leaves
     nothing half-written. ``encoder_params`` is None (or empty) for plain SAC (latent size 0).
+    ``export_format="onnx"`` adds the ONNX graphs (:func:`onnx_graphs`) and manifest ``onnx``.
     """
+    _check_format(export_format)
     out = _check_out_dir(out_dir, overwrite)
     actor_flat = flatten_params(_unwrap(actor_params))
     encoder_flat = flatten_params(_unwrap(encoder_params)) if encoder_params else None
@@ -281,7 +298,11 @@ def export_policy(
     arrays = {f"actor/{k}": v for k, v in actor_flat.items()}
     if encoder_flat:
         arrays.update({f"encoder/{k}": v for k, v in encoder_flat.items()})
-    return _write_export_dir(out, arrays, full)
+    full.pop("onnx", None)  # a manifest read back from an export names its graphs
+    files: dict[str, bytes] = {}
+    if export_format == "onnx":
+        files, full["onnx"] = onnx_graphs(full, arrays)
+    return _write_export_dir(out, arrays, full, files)
 
 
 def _check_out_dir(out_dir: str | os.PathLike[str], overwrite: bool) -> Path:
@@ -293,14 +314,22 @@ def _check_out_dir(out_dir: str | os.PathLike[str], overwrite: bool) -> Path:
     return out
 
 
-def _write_export_dir(out: Path, arrays: Mapping[str, np.ndarray], manifest: Any) -> Path:
-    """``params.npz`` + ``manifest.json`` into a temporary sibling, then renamed into place."""
+def _write_export_dir(
+    out: Path,
+    arrays: Mapping[str, np.ndarray],
+    manifest: Any,
+    files: Mapping[str, bytes] | None = None,
+) -> Path:
+    """``params.npz`` + ``manifest.json`` (+ ``files``: name -> contents) into a temporary
+    sibling, then renamed into place."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         with (tmp / PARAMS_NAME).open("wb") as f:
             np.savez(f, **arrays)
-        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+        (tmp / MANIFEST_NAME).write_text(_manifest_text(manifest), encoding="utf-8")
+        for name, data in (files or {}).items():
+            (tmp / name).write_bytes(data)
         old = None
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
@@ -312,6 +341,235 @@ def _write_export_dir(out: Path, arrays: Mapping[str, np.ndarray], manifest: Any
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _manifest_text(manifest: Any) -> str:
+    return json.dumps(manifest, indent=2) + "\n"
+
+
+# --------------------------------------------------------------------------- ONNX
+
+FORMATS = ("npz", "onnx")
+ONNX_OPSET = 17  # Split takes its sizes as an input (13+); loads in onnxruntime >= 1.13
+ONNX_FILES = {"actor": "actor.onnx", "encoder": "encoder.onnx"}
+BATCH_DIM = "batch"
+DEPLOY_INSTALL = 'pip install "faultquad[deploy]"'
+_ONNX_ACTIVATIONS = {"relu": "Relu", "tanh": "Tanh", "linear": None}
+_MB_NOT_ONNX = (
+    "a GrBAL/ReBAL dynamics model (format {fmt!r}) has no policy network to convert to ONNX: "
+    "its actions come from sampling MPC on the learned model; evaluate it with python -m "
+    "faultquad.evaluate (ONNX export is for policy exports)"
+)
+
+
+def _check_format(export_format: str) -> None:
+    if export_format not in FORMATS:
+        raise ValueError(f"export format must be one of {FORMATS}, got {export_format!r}")
+
+
+def _import_onnx() -> Any:
+    """The ``onnx`` package, or an ImportError that says how to install it."""
+    try:
+        import onnx
+    except ImportError as e:
+        raise ImportError(
+            f"ONNX export needs the onnx package, which is not installed: {DEPLOY_INSTALL} ({e})"
+        ) from e
+    return onnx
+
+
+class _Graph:
+    """The nodes and float32 initializers of an ONNX graph being built."""
+
+    def __init__(self, onnx: Any) -> None:
+        self.onnx = onnx
+        self.nodes: list[Any] = []
+        self.initializers: list[Any] = []
+
+    def const(self, name: str, value: Any, dtype: Any = np.float32) -> str:
+        arr = np.asarray(value, dtype)
+        self.initializers.append(self.onnx.numpy_helper.from_array(arr, name))
+        return name
+
+    def op(
+        self, op_type: str, inputs: Sequence[str], outputs: Sequence[str] = (), **attrs: Any
+    ) -> list[str]:
+        """Append a node; unnamed outputs get a fresh name. Returns the output names."""
+        i = len(self.nodes)
+        outs = list(outputs) or [f"{op_type.lower()}_{i}"]
+        node = self.onnx.helper.make_node(op_type, list(inputs), outs, f"{op_type}_{i}", **attrs)
+        self.nodes.append(node)
+        return outs
+
+    def mlp(self, spec: Mapping[str, Any], weights: Sequence[tuple[Any, Any]], x: str) -> str:
+        """Gemm (+ activation) per layer of a manifest network ``spec`` with ``weights``."""
+        prefix = spec.get("prefix", "net")
+        for layer, (w, b) in zip(spec["layers"], weights, strict=True):
+            act = layer.get("activation", "linear")
+            if act not in _ONNX_ACTIVATIONS:
+                raise ExportFormatError(f"{prefix} layer {layer['name']}: no ONNX op for {act!r}")
+            name = f"{prefix}/{layer['name']}"
+            (x,) = self.op(
+                "Gemm", [x, self.const(f"{name}/kernel", w), self.const(f"{name}/bias", b)]
+            )
+            if _ONNX_ACTIVATIONS[act]:
+                (x,) = self.op(_ONNX_ACTIVATIONS[act], [x])
+        return x
+
+    def split_halves(self, x: str, half: int, names: Sequence[str]) -> list[str]:
+        """Split the last axis of ``x`` (batch, 2 * half) into two (batch, half) tensors."""
+        sizes = self.const(f"{x}_split_sizes", [half, half], np.int64)
+        return self.op("Split", [x, sizes], names, axis=1)
+
+    def model(
+        self,
+        name: str,
+        inputs: Sequence[tuple[str, int]],
+        outputs: Sequence[tuple[str, int]],
+        doc: str,
+    ) -> bytes:
+        """The checked, serialised model of this graph (float32 io, dynamic batch)."""
+        helper, fl = self.onnx.helper, self.onnx.TensorProto.FLOAT
+
+        def io(specs: Sequence[tuple[str, int]]) -> list[Any]:
+            return [helper.make_tensor_value_info(n, fl, [BATCH_DIM, size]) for n, size in specs]
+
+        graph = helper.make_graph(
+            self.nodes, name, io(inputs), io(outputs), self.initializers, doc_string=doc
+        )
+        opsets = [helper.make_opsetid("", ONNX_OPSET)]
+        model = helper.make_model(
+            graph,
+            opset_imports=opsets,
+            ir_version=helper.find_min_ir_version_for(opsets),
+            producer_name="faultquad",
+            producer_version=__version__,
+            doc_string=doc,
+        )
+        self.onnx.checker.check_model(model, full_check=True)
+        return model.SerializeToString()
+
+
+def _io_entry(specs: Sequence[tuple[str, int]]) -> list[dict[str, Any]]:
+    return [{"name": n, "shape": [BATCH_DIM, size], "dtype": "float32"} for n, size in specs]
+
+
+def onnx_graphs(
+    manifest: Mapping[str, Any], arrays: Mapping[str, np.ndarray]
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """ONNX models of a policy export (its manifest and ``params.npz`` arrays): ``({file name:
+    serialised model}, the manifest's ``onnx`` entry)``.
+
+    The manifest and arrays are validated as :class:`~faultquad.inference.Policy` reads them,
+    so the graphs compute what it computes (float32): the actor ``action = tanh(mean)``,
+    ``mean`` and ``log_std`` (clipped to ``networks.actor.log_std_min/max``, default -20 / 2)
+    of raw ``obs`` and ``z``; the encoder :meth:`~faultquad.inference.Policy.encode`'s
+    ``(mu, var)`` of ``context`` rows. ExportFormatError for a dynamics-model export.
+    """
+    onnx = _import_onnx()
+    if manifest.get("format") == MB_FORMAT_NAME:
+        raise ExportFormatError(_MB_NOT_ONNX.format(fmt=MB_FORMAT_NAME))
+    policy = Policy(manifest, arrays)
+    nets = manifest["networks"]
+    obs_n, act_n, latent = policy.obs_size, policy.action_size, policy.latent_size
+    lo, hi = policy.log_std_bounds
+
+    g = _Graph(onnx)
+    inputs = [("obs", obs_n)] + ([("z", latent)] if latent else [])
+    outputs = [("action", act_n), ("mean", act_n), ("log_std", act_n)]
+    (x,) = g.op("Sub", ["obs", g.const("obs_offset", policy.obs_offset)])
+    (x,) = g.op("Mul", [x, g.const("obs_scale", policy.obs_scale)])
+    if latent:
+        (x,) = g.op("Concat", [x, "z"], axis=1)
+    out = g.mlp(nets["actor"], policy.actor.weights, x)
+    mean, raw = g.split_halves(out, act_n, ["mean", "raw_log_std"])
+    g.op("Clip", [raw, g.const("log_std_min", lo), g.const("log_std_max", hi)], ["log_std"])
+    g.op("Tanh", [mean], ["action"])
+    computes = (
+        "action = tanh(mean); mean, log_std = split(mlp(concat((obs - offset) * scale"
+        f"{', z' if latent else ''}))); log_std clipped to [log_std_min, log_std_max]"
+    )
+    files = {ONNX_FILES["actor"]: g.model("faultquad_actor", inputs, outputs, computes)}
+    entry: dict[str, Any] = {
+        "opset": ONNX_OPSET,
+        "dtype": "float32",
+        "actor": {
+            "file": ONNX_FILES["actor"],
+            "inputs": _io_entry(inputs),
+            "outputs": _io_entry(outputs),
+            "computes": computes,
+            "observation": "raw; normalised inside the graph (observation_normalization)",
+            "log_std_min": lo,
+            "log_std_max": hi,
+        },
+    }
+    if policy.encoder is not None:
+        g = _Graph(onnx)
+        inputs, outputs = [("context", policy.context_dim)], [("mu", latent), ("var", latent)]
+        out = g.mlp(nets["encoder"], policy.encoder.weights, "context")
+        _, raw = g.split_halves(out, latent, ["mu", "raw_var"])
+        (sp,) = g.op("Softplus", [raw])
+        g.op("Add", [sp, g.const("min_var", policy.min_var)], ["var"])
+        computes = (
+            "per-transition Gaussian: mu, raw = split(mlp(context)); var = softplus(raw) + "
+            "min_var; combine transitions with the product of Gaussians outside the graph"
+        )
+        files[ONNX_FILES["encoder"]] = g.model("faultquad_encoder", inputs, outputs, computes)
+        entry["encoder"] = {
+            "file": ONNX_FILES["encoder"],
+            "inputs": _io_entry(inputs),
+            "outputs": _io_entry(outputs),
+            "computes": computes,
+            "context": "rows as faultquad.inference.Policy.context builds them, concat(norm(s), "
+            "a, r[, norm(s')]): observations normalised before the graph, not inside it",
+            "min_var": policy.min_var,
+        }
+    return files, entry
+
+
+def _read_export(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    """(directory, manifest, arrays) of an export directory (or its manifest / params file)."""
+    d = resolve_export_dir(path)
+    try:
+        manifest = json.loads((d / MANIFEST_NAME).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ExportFormatError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
+    with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    return d, manifest, arrays
+
+
+def _replace_file(path: Path, data: bytes) -> None:
+    """Write ``path`` through a temporary sibling, so it is never half-written."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def export_onnx(
+    export_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Add ONNX graphs (:func:`onnx_graphs`) to an existing policy export; returns the export.
+
+    ``out_dir`` None: in place (the ``.onnx`` files first, then ``manifest.json`` with its
+    ``onnx`` entry; params.npz is untouched). Otherwise a new export directory, written as
+    :func:`export_policy` writes one (``overwrite`` as there).
+    """
+    d, manifest, arrays = _read_export(export_dir)
+    files, manifest["onnx"] = onnx_graphs(manifest, arrays)
+    if out_dir is not None:
+        return _write_export_dir(_check_out_dir(out_dir, overwrite), arrays, manifest, files)
+    for name, data in files.items():
+        _replace_file(d / name, data)
+    _replace_file(d / MANIFEST_NAME, _manifest_text(manifest).encode("utf-8"))
+    return d
 
 
 # --------------------------------------------------------------------------- GrBAL / ReBAL
@@ -396,11 +654,7 @@ def load_mb_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Any]:
     from faultquad.baselines.dynamics import Normalizer
     from faultquad.baselines.train_mb import MBParams
 
-    d = resolve_export_dir(path)
-    try:
-        manifest = json.loads((d / MANIFEST_NAME).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ExportFormatError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
+    d, manifest, arrays = _read_export(path)
     if manifest.get("format") != MB_FORMAT_NAME:
         raise ExportFormatError(
             f"{d}: manifest format is {manifest.get('format')!r}, not a dynamics-model export "
@@ -411,8 +665,6 @@ def load_mb_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Any]:
             f"{d}: format_version {manifest.get('format_version')} is newer than this reader "
             f"({MB_FORMAT_VERSION})"
         )
-    with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
     missing = [f"norm/{f}" for f in NORMALIZER_FIELDS if f"norm/{f}" not in arrays]
     model = unflatten_params(arrays, "model")
     if missing or not model:
@@ -421,15 +673,24 @@ def load_mb_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Any]:
     return manifest, MBParams(model=model, norm=norm)
 
 
+def _one_model(args: argparse.Namespace, what: str) -> bool:
+    """Whether ``--seed-index`` is 0, as it must be for a source of one model (else says so)."""
+    if args.seed_index != 0:
+        print(
+            f"error: {what} has one model; --seed-index {args.seed_index} must be 0",
+            file=sys.stderr,
+        )
+    return args.seed_index == 0
+
+
 def _main_mb(args: argparse.Namespace) -> int:
     """The CLI for a GrBAL/ReBAL run: a dynamics-model export of its newest checkpoint."""
     from faultquad.baselines import train_mb
 
-    if args.seed_index != 0:
-        print(
-            f"error: a GrBAL/ReBAL run has one model; --seed-index {args.seed_index} must be 0",
-            file=sys.stderr,
-        )
+    if args.export_format == "onnx":
+        print(f"error: {_MB_NOT_ONNX.format(fmt=MB_FORMAT_NAME)}", file=sys.stderr)
+        return 2
+    if not _one_model(args, "a GrBAL/ReBAL run"):
         return 2
     try:
         _, params, manifest = train_mb.load_mb_controller(args.run_dir)
@@ -465,30 +726,88 @@ def _training_extras(run_dir: Path) -> dict[str, Any]:
     return {"networks": {"encoder": enc, "actor": actor}}
 
 
+def _is_export_dir(path: Path) -> bool:
+    """An export directory, not a run (the test ``faultquad.evaluate`` uses for a source)."""
+    return (
+        not (path / "config.json").is_file()
+        and (path / MANIFEST_NAME).is_file()
+        and (path / PARAMS_NAME).is_file()
+    )
+
+
+def _main_convert(args: argparse.Namespace) -> int:
+    """The CLI for an existing export: a copy of it with the ONNX graphs added."""
+    if args.export_format != "onnx":
+        print(
+            f"error: {args.run_dir} is already an export; pass --format onnx to write a copy "
+            "with ONNX graphs, or give a training run directory",
+            file=sys.stderr,
+        )
+        return 2
+    if not _one_model(args, "an export"):
+        return 2
+    try:
+        out = export_onnx(args.run_dir, args.out, args.overwrite)
+    except (FileExistsError, FileNotFoundError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"converted {args.run_dir} -> {out} ({_onnx_note(out)})")
+    return 0
+
+
+def _onnx_note(out: Path) -> str:
+    return " + ".join(["npz", *(f for f in ONNX_FILES.values() if (out / f).is_file())])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite]``; exit 2 on a
-    run without a checkpoint, a bad seed index or an unusable OUT."""
+    """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
+    npz|onnx]``; exit 2 on a run without a checkpoint, a bad seed index, an unusable OUT, or
+    ``--format onnx`` without the onnx package or for a GrBAL/ReBAL model."""
     parser = argparse.ArgumentParser(
         prog="python -m faultquad.export",
         description="Export a training run's policy for numpy-only inference (a GrBAL/ReBAL "
-        "run: its dynamics model and normaliser).",
+        "run: its dynamics model and normaliser), optionally with ONNX graphs.",
     )
-    parser.add_argument("run_dir", type=Path, help="training run directory (with a checkpoint)")
+    parser.add_argument(
+        "run_dir",
+        type=Path,
+        metavar="RUN_OR_EXPORT",
+        help="training run directory (with a checkpoint), or a policy export to convert with "
+        "--format onnx",
+    )
     parser.add_argument("out", type=Path, help="export directory to create")
     parser.add_argument(
         "--seed-index", type=int, default=0, help="which trained seed of a multi-seed run"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing export")
+    parser.add_argument(
+        "--format",
+        dest="export_format",
+        choices=FORMATS,
+        default="npz",
+        help="npz (default): params.npz + manifest.json for numpy inference; onnx: also "
+        f"actor.onnx (+ encoder.onnx) for deployment ({DEPLOY_INSTALL})",
+    )
     args = parser.parse_args(argv)
     if not args.run_dir.is_dir():
-        parser.error(f"RUN_DIR {args.run_dir} is not a directory")
+        parser.error(f"RUN_OR_EXPORT {args.run_dir} is not a directory")
+    is_export = _is_export_dir(args.run_dir)
     run, out = args.run_dir.resolve(), args.out.resolve()
     if out == run or run in out.parents:
-        print(f"error: OUT {args.out} must lie outside the run directory", file=sys.stderr)
+        what = "export" if is_export else "run"
+        print(f"error: OUT {args.out} must lie outside the {what} directory", file=sys.stderr)
         return 2
     if out.exists() and not out.is_dir():
         print(f"error: OUT {args.out} exists and is not a directory", file=sys.stderr)
         return 2
+    if args.export_format == "onnx":
+        try:
+            _import_onnx()  # before loading any checkpoint
+        except ImportError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    if is_export:
+        return _main_convert(args)
     from faultquad.baselines.train_mb import is_mb_run
 
     if is_mb_run(args.run_dir):
@@ -520,11 +839,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             nets_in[k] = {**v, **dict(nets_in.get(k) or {})}
         manifest["networks"] = nets_in
     try:
-        out = export_policy(args.out, actor_params, encoder_params, manifest, args.overwrite)
+        out = export_policy(
+            args.out, actor_params, encoder_params, manifest, args.overwrite, args.export_format
+        )
     except (FileExistsError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"exported {args.run_dir} (seed {args.seed_index}) -> {out}")
+    print(f"exported {args.run_dir} (seed {args.seed_index}) -> {out} ({_onnx_note(out)})")
     return 0
 
 

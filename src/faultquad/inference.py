@@ -53,6 +53,8 @@ FORMAT_VERSION = 1
 #: GrBAL / ReBAL exports: a learned dynamics model for MPC, not a policy (refused here).
 MB_FORMAT_NAME = "faultquad-dynamics-model"
 MB_FORMAT_VERSION = 1
+#: The actor's log-std clip when the manifest gives none (the trained actor's defaults).
+LOG_STD_BOUNDS = (-20.0, 2.0)
 
 
 class ExportFormatError(ValueError):
@@ -206,6 +208,10 @@ class Policy:
         except (KeyError, TypeError) as e:
             raise ExportFormatError(f"manifest: missing or malformed field {e}") from e
         self.actor = _build_mlp(nets["actor"], arrays, "actor")
+        self.log_std_bounds = (
+            float(nets["actor"].get("log_std_min", LOG_STD_BOUNDS[0])),
+            float(nets["actor"].get("log_std_max", LOG_STD_BOUNDS[1])),
+        )
         if self.actor.in_size != self.obs_size + self.latent_size:
             raise ExportFormatError(
                 f"actor input {self.actor.in_size} != obs {self.obs_size} + z {self.latent_size}"
@@ -330,7 +336,8 @@ class Policy:
         self, obs: np.ndarray, z: np.ndarray | None = None, normalized: bool = False
     ) -> tuple[np.ndarray, ...]:
         """(mean, log_std) of the actor's pre-tanh Gaussian for raw obs ``(..., obs_size)``
-        (``normalized=True``: obs is already the network input)."""
+        (``normalized=True``: obs is already the network input); log_std clipped to
+        :attr:`log_std_bounds` as the trained actor clips it."""
         o = np.asarray(obs, np.float64)
         if o.shape[-1:] != (self.obs_size,):
             raise ValueError(f"obs must be (..., {self.obs_size}), got {o.shape}")
@@ -351,7 +358,8 @@ class Policy:
         else:
             x = o
         out = self.actor(x)
-        return out[..., : self.action_size], out[..., self.action_size :]
+        log_std = np.clip(out[..., self.action_size :], *self.log_std_bounds)
+        return out[..., : self.action_size], log_std
 
     def act(
         self, obs: np.ndarray, z: np.ndarray | None = None, normalized: bool = False
@@ -532,24 +540,38 @@ class Controller:
             )
         return np.isin(np.asarray(names), parts)
 
-    def reset(self, lock_hint: Any = None) -> None:
-        """Start an episode (step 0, time 0, z = the prior mean, no context) with the locks
-        named by ``lock_hint`` in force."""
+    def reset(self, lock_hint: Any = None, keep_latent: bool = False) -> None:
+        """Start an episode (step 0, time 0, no context) with the locks named by ``lock_hint``
+        in force; z = the prior mean, or with ``keep_latent`` the posterior mean of what the
+        previous episode collected, held from the first step (the paper's protocol: a short
+        exploration episode, then the task episode with the inferred z)."""
+        latent = self.policy.latent_size
+        if keep_latent and self.protocol != "explore":
+            raise ValueError("reset(keep_latent=True) is for the explore protocol only")
+        kept = self.posterior_mean() if keep_latent and latent > 0 else None
         self._lock = self.lock_mask(lock_hint)
         self.generator.reset(self._lock)
         self.steps = 0
         self.time = np.float32(0.0)
-        latent = self.policy.latent_size
         cap = self.online_context if self.protocol == "online" else self.explore_steps
         self._mu = np.zeros((cap, latent))
         self._var = np.ones((cap, latent))
         self._valid = np.zeros(cap, bool)
         self._ptr = 0
-        self._held: np.ndarray | None = None
+        self._held: np.ndarray | None = kept
+        self._adapted = kept is not None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self.z: np.ndarray | None = self.policy.prior_z() if latent > 0 else None
         self.q_ref: np.ndarray | None = None
         self.action: np.ndarray | None = None
+
+    def posterior_mean(self) -> np.ndarray:
+        """The posterior mean z of the transitions collected so far (the prior mean if none);
+        the held z once the exploration is over."""
+        if self._held is not None:
+            return self._held.copy()
+        mu, _ = product_of_gaussians(self._mu, self._var, self._valid)
+        return mu.astype(np.float32)
 
     def set_lock_hint(self, lock_hint: Any) -> None:
         """The locks in force from the next step on (e.g. a lock that struck mid-episode)."""
@@ -568,11 +590,11 @@ class Controller:
             return "none"
         if self.protocol == "online":
             return "online"
-        return "explore" if self.steps < self.explore_steps else "act"
+        return "explore" if self.steps < self.explore_steps and not self._adapted else "act"
 
     def _collecting(self) -> bool:
         """Whether the transition that ended at this step goes into the context."""
-        if self.policy.latent_size == 0 or self._prev is None:
+        if self.policy.latent_size == 0 or self._prev is None or self._adapted:
             return False
         return self.protocol == "online" or self.steps <= self.explore_steps
 
@@ -593,10 +615,7 @@ class Controller:
             return None
         if self.phase == "explore":
             return self.policy.prior_z()
-        if self.phase == "act" and self._held is not None:
-            return self._held
-        mu, _ = product_of_gaussians(self._mu, self._var, self._valid)
-        z = mu.astype(np.float32)
+        z = self.posterior_mean()
         if self.phase == "act":
             self._held = z
         return z

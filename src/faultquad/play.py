@@ -139,10 +139,11 @@ class MujocoSim:
         t = self.time if t is None else t
         return self.lock_mask & (np.float32(t) >= self.onset)
 
-    def reset(self) -> tuple[np.ndarray, np.ndarray]:
-        """The env's reset state (``env.reset`` with this sim's key) in the C data; returns the
-        first observation and the foot forces that go with it (the env's)."""
-        state = self._reset(self._key, self._fault)
+    def reset(self, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The env's reset state (``env.reset`` with this sim's key, or ``PRNGKey(seed)``) in
+        the C data; returns the first observation and the foot forces that go with it."""
+        key = self._key if seed is None else jax.random.PRNGKey(seed)
+        state = self._reset(key, self._fault)
         d = self.data
         mujoco.mj_resetData(self.model, d)
         d.qpos[:] = np.asarray(state.data.qpos, np.float64)
@@ -240,17 +241,21 @@ def rollout(
     sim: MujocoSim,
     seconds: float,
     before_step: Callable[[], bool] | None = None,
+    seed: int | None = None,
+    keep_latent: bool = False,
 ) -> Rollout:
     """Run ``controller`` on ``sim`` for ``seconds`` from a reset (until a fall).
 
     ``before_step()`` is called before every control step (the viewer's pacing and key
-    handling); returning False stops the episode there.
+    handling); returning False stops the episode there. ``seed``: the reset's key (default the
+    sim's); ``keep_latent``: the controller keeps the z its previous episode inferred
+    (:meth:`faultquad.inference.Controller.reset`).
     """
     n = int(round(seconds / sim.config.ctrl_dt))
     if n < 1:
         raise PlayError(f"--seconds {seconds} is shorter than one control step")
-    obs, force = sim.reset()
-    controller.reset(sim.active())
+    obs, force = sim.reset(seed)
+    controller.reset(sim.active(), keep_latent=keep_latent)
     lock = sim.active()
     d = sim.data
     xy, yaw, fallen, qpos = [d.qpos[:2].copy()], [_yaw(obs)], [0.0], [d.qpos.copy()]
