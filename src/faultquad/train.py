@@ -16,18 +16,24 @@ noref_sac       absolute       0 (SAC)       all8
 noref_metarl    absolute       5             train
 ==============  =============  ============  =========================================
 
-Collection (PEARL): each parallel env carries a task (its fault's index in the training set);
-at every iteration each env draws, with probability ``collect_prior_fraction``, a z from the prior
-N(0, I), otherwise the z of its task's posterior given that task's recent context (sampler S_c).
+Collection (``collection``; docs/training.md): each parallel env carries a task (its fault's
+index in the training set). ``explore`` (default): every episode acts with a prior z for its
+first ``explore_steps`` steps, whose transitions are stored as one *window* of its task (the
+encoder's contexts), then with a z from the posterior of that window, held to the episode's end.
+``episode``: a z drawn at each reset (the prior with probability ``collect_prior_fraction``, else
+the task posterior of S_c, the task's recent transitions), held. ``iteration``: that draw redone
+every iteration.
 
 Several devices (``--num-devices N``, 0 = all; :mod:`faultquad.distributed`): the iteration
 runs under ``jax.shard_map`` over a 1-D mesh. Each device steps ``num_envs / N`` envs and keeps
 their transitions in its own shard of every task's replay (``replay_capacity / N`` slots per
 task), collects with z from its own shard's context, and takes every gradient step on its own
 ``batch_size / N`` transitions per task (so ``batch_size`` stays the global batch) with its own
-context of ``context_size`` transitions (from its shard's ``context_window / N`` newest ones);
+context (a window of its shard, or ``context_size`` of its shard's ``context_window / N`` newest
+transitions);
 gradients and metrics are averaged across devices, the parameters and optimizer states are
-replicated. ``num_envs``, ``replay_capacity`` and ``agent.batch_size`` must be multiples of N.
+replicated. ``num_envs``, ``replay_capacity``, ``context_windows`` and ``agent.batch_size``
+must be multiples of N.
 With N = 1 the program is exactly the unsharded one. Multi-host: only process 0 writes the run
 directory (logs, checkpoints); the others compute and read it.
 """
