@@ -119,6 +119,11 @@ def test_cli_help_lists_every_field(capsys):
         (["--method", "magic"], "ref_metarl"),
         (["--env.action.mode", "torque"], "residual"),
         (["--agent.gamma", "1.5"], "gamma"),
+        (["--seed", "4294967296"], "seed must be an int in [0, 2**32)"),
+        (["--seed", "-1"], "seed must be an int in [0, 2**32)"),
+        (["--time-limit-s", "-5"], "time_limit_s must be >= 0"),
+        (["--collection", "sometimes"], "explore"),
+        (["--explore-steps", "0"], "explore_steps=0 must lie in [1, 250)"),
     ],
 )
 def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
