@@ -158,6 +158,10 @@ def test_protocol_and_source_errors(tmp_path: Path, capsys) -> None:
     assert evaluate.main(["reference", "reference", "--out", str(tmp_path / "o")]) == 2
     assert "more than once" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # nothing ran, nothing written
+    (tmp_path / "afile").write_text("keep")
+    assert evaluate.main(["reference", "--out", str(tmp_path / "afile")]) == 2  # before any sweep
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert (tmp_path / "afile").read_text() == "keep"
 
 
 def test_inference_normalization_from_manifest(tmp_path: Path) -> None:

@@ -93,6 +93,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -1066,6 +1067,18 @@ def write_outputs(
     return paths
 
 
+def _check_out_dir(out: Path) -> None:
+    """EvaluationError, before any sweep runs, unless ``out`` is (or can be made) a writable
+    directory."""
+    if out.exists() and not out.is_dir():
+        raise EvaluationError(f"--out {out}: exists and is not a directory")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise EvaluationError(f"--out {out}: {parent} is not a writable directory")
+
+
 def evaluate(
     sources: Sequence[str | PolicySource],
     locks: str = "test",
@@ -1088,6 +1101,8 @@ def evaluate(
     ``mpc`` (e.g. ``{"num_candidates": 200}``) overrides the planner of GrBAL/ReBAL sources."""
     protocol = protocol or Protocol()
     fault_set = faults.parse_fault_set(locks)
+    if out is not None:
+        _check_out_dir(Path(out))
     if snapshot_lock is not None and snapshot_lock not in fault_set.names:
         raise EvaluationError(f"--snapshot-lock {snapshot_lock!r} is not among {fault_set.names}")
     if snapshots:
