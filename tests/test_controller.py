@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from tiny_exports import RecordingController, tiny_policy_export
 
-from faultquad import actions, evaluate, gait, inference, play
+from faultquad import actions, evaluate, gait, inference, play, robot
 from faultquad.agents.pearl import networks as pn
 from faultquad.replay import transition_to_context
 
@@ -190,6 +190,8 @@ def test_manifest_requirements(exported: Path, tmp_path: Path):
     ctl = inference.Controller.load(exported)
     assert ctl.ctrl_dt == 0.02 and ctl.kp.shape == (12,) and ctl.kd.shape == (12,)
     assert ctl.gait_config == gait.GaitConfig() and ctl.online_context == 4
+    np.testing.assert_array_equal(ctl.torque_limit, robot.TORQUE_LIMIT)  # N·m, per joint
+    np.testing.assert_array_equal(ctl.speed_limit, robot.SPEED_LIMIT)  # rad/s
     for drop, missing in (("generator", "generator"), ("env", "env.ctrl_dt")):
         d = tmp_path / drop
         d.mkdir()

@@ -181,6 +181,8 @@ def _action_spec(m: Mapping[str, Any]) -> dict[str, Any]:
         action.get("joint_range", robot.JOINT_RANGE), np.float64
     ).tolist()
     action.setdefault("joint_order", list(robot.JOINT_NAMES))
+    action.setdefault("torque_limit", np.asarray(robot.TORQUE_LIMIT, np.float64).tolist())  # N·m
+    action.setdefault("speed_limit", np.asarray(robot.SPEED_LIMIT, np.float64).tolist())  # rad/s
     action.setdefault("size", robot.NUM_JOINTS)
     action.setdefault("clip", "action to [-1, 1], targets to joint_range")
     return action

@@ -423,6 +423,15 @@ def _per_joint_gain(values: Any, n: int, what: str) -> np.ndarray:
     return v
 
 
+def _optional_per_joint(values: Any, n: int, what: str) -> np.ndarray | None:
+    if values is None:
+        return None
+    v = np.asarray(values, np.float64).ravel()
+    if v.shape != (n,):
+        raise ExportFormatError(f"manifest: action.{what} must have {n} values, got {v.size}")
+    return v
+
+
 class Controller:
     """An exported policy as a robot controller: ``step(obs, foot_force, reward) -> q_des``.
 
@@ -451,8 +460,9 @@ class Controller:
 
     Attributes from the manifest: ``ctrl_dt`` (s), ``kp`` (N·m/rad) and ``kd`` (N·m·s/rad) per
     joint of the PD law the policy was trained with (``tau = kp (q_des - q) - kd qd``),
-    ``joint_names`` (the order of obs joints and of q_des) and ``joint_range`` (rad, q_des is
-    clipped to it).
+    ``torque_limit`` (N·m; tau is clipped to it) and ``speed_limit`` (rad/s; no torque in the
+    driving direction beyond it), ``joint_names`` (the order of obs joints and of q_des) and
+    ``joint_range`` (rad, q_des is clipped to it).
     """
 
     def __init__(
@@ -501,6 +511,11 @@ class Controller:
         self.kd = _per_joint_gain(env["pd_kd"], n, "pd_kd")
         self.joint_names = policy.joint_names
         self.joint_range = policy.joint_range
+        act = m["action"]
+        # per-joint torque (N·m) and speed (rad/s) limits of the PD law the policy was trained
+        # with (None in exports written before the manifest carried them)
+        self.torque_limit = _optional_per_joint(act.get("torque_limit"), n, "torque_limit")
+        self.speed_limit = _optional_per_joint(act.get("speed_limit"), n, "speed_limit")
         self.generator = core.ReferenceGenerator(self.gait_config)
         self.reset()
 
