@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from faultquad import env as fq_env
-from faultquad import evaluate, export, faults, inference, metrics
+from faultquad import evaluate, export, faults, inference, metrics, play, robot
 from faultquad.baselines import Transitions, sample_segments
 from faultquad.baselines import train_mb as tmb
 
@@ -492,3 +492,21 @@ def test_mb_sharded_sweep_equals_unsharded(sharded_proc, mb_sweep):
         assert keys == sorted(k for k in one.files if k.startswith("grbal/"))
         for k in keys:  # the same episodes; float rounding of differently batched programs
             np.testing.assert_allclose(sh[k], one[k], rtol=0, atol=1e-5, err_msg=k)
+
+
+def test_mb_export_plays_in_mujoco_through_its_mpc(mb_export, capsys):
+    """python -m faultquad.play on a GrBAL export: online adaptation + MPC in MuJoCo C, the
+    same steps as the MJX sweep's episode hooks take (the actions stay in [-1, 1] and the
+    targets in the joint ranges); exploration options are refused."""
+    res, crit = play.play(mb_export, lock="HR_knee", seconds=0.3)
+    assert res.steps_run == 15 and np.all(np.isfinite(res.xy))
+    assert set(crit) >= {"x_distance", "cos_theta", "yaw", "fall_rate"}
+    ctl, _ = play.load(mb_export)
+    ctl.reset()
+    obs = np.zeros(37, np.float32)
+    obs[9:21] = robot.J_INIT
+    q = ctl.step(obs, np.full(4, 30.0))
+    lo, hi = np.asarray(robot.JOINT_RANGE).T
+    assert q.shape == (12,) and np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
+    assert play.main([str(mb_export), "--protocol", "online"]) == 2
+    assert "adapts online by design" in capsys.readouterr().err

@@ -81,8 +81,8 @@ def test_cli_refuses_bad_options(exported: Path, tmp_path: Path, capsys, monkeyp
     mb.mkdir()
     (mb / "params.npz").write_bytes(b"")
     (mb / "manifest.json").write_text(json.dumps({"format": inference.MB_FORMAT_NAME}))
-    assert play.main([str(mb)]) == 2
-    assert "dynamics-model export" in capsys.readouterr().err
+    assert play.main([str(mb)]) == 2  # a broken GrBAL/ReBAL export: a clear error
+    assert "not a readable .npz archive" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: --viewer and --video exclude each other
         play.main([str(exported), "--viewer", "--video", "x.mp4"])
 

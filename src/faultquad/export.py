@@ -536,8 +536,11 @@ def _read_export(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any], di
         manifest = json.loads((d / MANIFEST_NAME).read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise ExportFormatError(f"{d / MANIFEST_NAME}: not valid JSON ({e})") from e
-    with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
+    try:
+        with np.load(d / PARAMS_NAME, allow_pickle=False) as npz:
+            arrays = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, EOFError) as e:  # truncated, empty or not an npz archive
+        raise ExportFormatError(f"{d / PARAMS_NAME}: not a readable .npz archive ({e})") from e
     return d, manifest, arrays
 
 

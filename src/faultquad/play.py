@@ -16,8 +16,8 @@ simulator's state; the controller's context needs the reward). The initial state
 ``--viewer``: MuJoCo's passive viewer in real time (needs a display; ``mjpython`` on macOS);
 the ``9`` key locks ``--key-lock`` at its current angle. ``--video PATH``: an MP4 rendered
 headless (:func:`faultquad.figures.render_video`: EGL, else OSMesa; imageio + imageio-ffmpeg).
-GrBAL / ReBAL dynamics-model exports are refused for now (``python -m faultquad.evaluate``
-runs them).
+A GrBAL / ReBAL dynamics-model export plays through its MPC (:class:`MPCController`: online
+model adaptation, sampling MPC in JAX), as :mod:`faultquad.evaluate` runs it.
 """
 
 from __future__ import annotations
@@ -305,24 +305,98 @@ def rollout(
 # --------------------------------------------------------------------------- play
 
 
+class MPCController:
+    """A GrBAL / ReBAL dynamics-model export as play's controller, with the step interface of
+    :class:`faultquad.inference.Controller`: before every step the model adapts online to the
+    episode's own transitions (GrBAL's inner step on its last M, ReBAL's recurrent memory) and
+    a sampling MPC plans the action on it (JAX, :func:`faultquad.baselines.train_mb.array_hooks`,
+    as :mod:`faultquad.evaluate` runs it); the action mode maps it to joint targets (residual
+    mode adds the numpy trot generator's). No exploration phase; ``reward`` is not needed."""
+
+    def __init__(self, export_dir: str | os.PathLike[str], seed: int = 0) -> None:
+        from faultquad import actions, evaluate, gaitcore
+        from faultquad.baselines import train_mb
+
+        src = evaluate.load_mb_export_source(export_dir)
+        cfg = src.env_config
+        self.env_config = cfg
+        self.ctrl_dt = float(cfg.ctrl_dt)
+        self.kp = np.tile(np.asarray(cfg.pd_kp, np.float64), robot.NUM_LEGS)
+        self.kd = np.tile(np.asarray(cfg.pd_kd, np.float64), robot.NUM_LEGS)
+        self.joint_names = robot.JOINT_NAMES
+        act, observe, self._carry0 = train_mb.array_hooks(src.controller, src.model_params)
+        self._act, self._observe = jax.jit(act), jax.jit(observe)
+        self._targets = jax.jit(lambda a, q_ref: actions.joint_targets(a, q_ref, cfg.action))
+        self._residual = cfg.action.mode == "residual"
+        self.generator = gaitcore.ReferenceGenerator(cfg.gait)
+        self.z = None
+        self._seed = seed
+        self.reset()
+
+    def reset(self, lock_hint: Any = None, keep_latent: bool = False) -> None:
+        """A new episode: empty model memory (the meta-trained prior), step 0."""
+        if keep_latent:
+            raise ValueError("a GrBAL/ReBAL controller adapts online; it keeps no latent")
+        self._lock = _lock_mask(lock_hint)
+        self.generator.reset(self._lock)
+        self._carry = self._carry0
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._keys = jax.random.PRNGKey(self._seed)
+        self.steps = 0
+        self.time = np.float32(0.0)
+
+    def set_lock_hint(self, lock_hint: Any) -> None:
+        self._lock = _lock_mask(lock_hint)
+
+    def step(self, obs: np.ndarray, foot_force: np.ndarray, reward: float | None = None) -> Any:
+        """Joint targets (12,) rad for this control step (``reward`` is ignored)."""
+        del reward
+        o = jnp.asarray(obs, jnp.float32)
+        if self._prev is not None:  # the transition that led here
+            self._carry = self._observe(self._carry, *self._prev, o, jnp.bool_(True))
+        self._keys, key = jax.random.split(self._keys)
+        action = self._act(self._carry, o, key)
+        q_ref = np.zeros(robot.NUM_JOINTS, np.float32)
+        if self._residual:
+            q_ref = self.generator.step(self.time, np.asarray(foot_force, np.float32), self._lock)
+        self._prev = (o, action)
+        self.steps += 1
+        self.time = np.float32(self.time + np.float32(self.ctrl_dt))
+        return np.asarray(self._targets(action, jnp.asarray(q_ref)))
+
+
+def _lock_mask(lock_hint: Any) -> np.ndarray:
+    """(12,) bool of a lock hint as :meth:`faultquad.inference.Controller.lock_mask` reads it
+    (play passes the simulator's mask)."""
+    if lock_hint is None:
+        return np.zeros(robot.NUM_JOINTS, bool)
+    return np.asarray(lock_hint, bool).reshape(robot.NUM_JOINTS)
+
+
 def load(
     export: str | os.PathLike[str],
     protocol: str = "explore",
     explore_steps: int = 50,
     online_context: int | None = None,
-) -> tuple[inf.Controller, fq_env.EnvConfig]:
-    """The export's numpy controller and the env config it was trained in (as
-    :func:`faultquad.evaluate.load_export_source` reads it); PlayError for what play cannot run."""
+) -> tuple[inf.Controller | MPCController, fq_env.EnvConfig]:
+    """The export's controller (numpy :class:`~faultquad.inference.Controller`, or
+    :class:`MPCController` for a GrBAL/ReBAL export) and the env config it was trained in (as
+    :mod:`faultquad.evaluate` reads it); PlayError for what play cannot run."""
     from faultquad import evaluate
 
     d = inf.resolve_export_dir(export)
     manifest = json.loads((d / inf.MANIFEST_NAME).read_text(encoding="utf-8"))
     if manifest.get("format") == inf.MB_FORMAT_NAME:
-        raise PlayError(
-            f"{d} is a {manifest.get('method', 'GrBAL/ReBAL')} dynamics-model export: its actions "
-            "come from MPC on a learned model, which faultquad.play does not run yet; evaluate "
-            "it with python -m faultquad.evaluate"
-        )
+        if protocol != "explore" or explore_steps != 50 or online_context is not None:
+            raise PlayError(
+                f"{d}: a GrBAL/ReBAL controller adapts online by design; --protocol, "
+                "--explore-steps and --online-context do not apply to it"
+            )
+        try:
+            mpc = MPCController(d)
+        except evaluate.EvaluationError as e:
+            raise PlayError(str(e)) from e
+        return mpc, mpc.env_config
     try:
         controller = inf.Controller.load(d, protocol, explore_steps, online_context)
     except ValueError as e:  # ExportFormatError, bad protocol options

@@ -645,26 +645,39 @@ def mb_update(
     return controller.update(params, mem, obs, action, next_obs, done, valid)
 
 
+def array_hooks(
+    controller: MBController, params: MBParams
+) -> tuple[Callable[..., Array], Callable[..., Any], Any]:
+    """``(act, observe, carry0)`` on plain arrays for one unbatched env: ``act(carry, obs, key)
+    -> action (A,)``; ``observe(carry, obs, action, next_obs, valid) -> carry`` records the
+    transition (skipped where ``valid`` is False); ``carry0`` is the empty memory."""
+
+    def act(carry: Any, obs: Array, key: Array) -> Array:
+        return controller.act(params, carry, obs[None], key)[0][0]
+
+    def observe(carry: Any, obs: Array, action: Array, next_obs: Array, valid: Array) -> Any:
+        v = jnp.asarray(valid, jnp.float32)[None]
+        done = jnp.zeros_like(v)  # one episode: nothing to forget
+        return controller.update(params, carry, obs[None], action[None], next_obs[None], done, v)
+
+    return act, observe, controller.init(1)
+
+
 def episode_hooks(
     controller: MBController, params: MBParams
 ) -> tuple[Callable[..., Array], Callable[..., tuple[Any, None]], Any]:
-    """``(act, observe, carry0)`` for ``faultquad.evaluate.run_episode`` (one unbatched env).
-
-    ``act(carry, state, key) -> action (A,)``; ``observe(carry, state, action, stepped, valid)
-    -> (carry, None)`` records ``(state.obs, action, stepped.info["next_obs"])`` (skipped where
-    ``valid`` is False); ``carry0`` is the empty memory of one env. Vmap-safe.
-    """
+    """``(act, observe, carry0)`` for ``faultquad.evaluate.run_episode`` (one unbatched env):
+    :func:`array_hooks` on env states, ``observe`` recording ``(state.obs, action,
+    stepped.info["next_obs"])``. Vmap-safe."""
+    act_obs, observe_obs, carry0 = array_hooks(controller, params)
 
     def act(carry: Any, state: Any, key: Array) -> Array:
-        return controller.act(params, carry, state.obs[None], key)[0][0]
+        return act_obs(carry, state.obs, key)
 
     def observe(carry: Any, state: Any, action: Array, stepped: Any, valid: Array):
-        v = jnp.asarray(valid, jnp.float32)[None]
-        done = jnp.zeros_like(v)  # run_episode freezes at the first done; nothing to forget
-        nxt = stepped.info["next_obs"][None]
-        return controller.update(params, carry, state.obs[None], action[None], nxt, done, v), None
+        return observe_obs(carry, state.obs, action, stepped.info["next_obs"], valid), None
 
-    return act, observe, controller.init(1)
+    return act, observe, carry0
 
 
 def is_mb_run(run_dir: str | Path) -> bool:
