@@ -149,10 +149,17 @@ def test_configs_stored_before_the_heading_term_keep_it_off():
         del old["env"]["reward"]["heading"]
         assert runs.config_from_dict(cls, old, stored=True).env.reward.heading == 0.0
         assert runs.config_from_dict(cls, old).env.reward.heading == 1.0  # a user's file
+    # an env section stored by the first design: capped terms (1) and (3), no later terms
     env_section = runs.config_to_dict(TrainConfig().env)
-    del env_section["reward"]["heading"]
-    loaded = runs.config_from_dict(fq_env.EnvConfig, env_section, stored=True)
-    assert loaded.reward.heading == 0.0 and loaded.reward.forward_velocity == 1.0
+    for late in ("heading", "velocity_tracking", "foot_forward"):
+        del env_section["reward"][late]
+    env_section["reward"].update(forward_velocity=1.0, foot_direction=0.1)
+    loaded = runs.config_from_dict(fq_env.EnvConfig, env_section, stored=True).reward
+    assert (loaded.heading, loaded.velocity_tracking, loaded.foot_forward) == (0.0, 0.0, 0.0)
+    assert (loaded.forward_velocity, loaded.foot_direction) == (1.0, 0.1)
+    today = fq_env.EnvConfig().reward  # the tracking forms replace the capped ones
+    assert (today.velocity_tracking, today.forward_velocity) == (1.0, 0.0)
+    assert (today.foot_forward, today.foot_direction) == (0.1, 0.0)
 
 
 def test_presets_set_the_method_defaults():

@@ -70,8 +70,8 @@ class RecordingController(inference.Controller):
     """A controller that logs every step: its inputs (obs, force, reward), the locks it assumed,
     and what it computed (q, q_ref, z, action)."""
 
-    def reset(self, lock_hint: Any = None) -> None:
-        super().reset(lock_hint)
+    def reset(self, lock_hint: Any = None, keep_latent: bool = False) -> None:
+        super().reset(lock_hint, keep_latent)
         self.log: list[dict[str, Any]] = []
 
     def step(self, obs: Any, foot_force: Any, reward: float | None = None) -> np.ndarray:

@@ -110,9 +110,7 @@ def windows_init(
     if int(window_steps) < 0:
         raise ValueError(f"windows_init: window_steps must be >= 0, got {window_steps!r}")
     data = Window(
-        transitions=empty_transitions(
-            (num_tasks, capacity, window_steps), obs_size, action_size
-        ),
+        transitions=empty_transitions((num_tasks, capacity, window_steps), obs_size, action_size),
         length=jnp.zeros((num_tasks, capacity), jnp.int32),
     )
     zeros = jnp.zeros((num_tasks,), jnp.int32)

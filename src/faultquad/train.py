@@ -211,8 +211,10 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.context_windows must be >= 1, got {self.context_windows}"
             )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not (
-            0 <= self.seed < 2**32
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, int)
+            or not (0 <= self.seed < 2**32)
         ):
             raise ValueError(f"TrainConfig.seed must be an int in [0, 2**32), got {self.seed!r}")
         if not self.time_limit_s >= 0:
