@@ -64,6 +64,11 @@ REWARD_TERMS: tuple[str, ...] = (
     "heading",
     "overspeed",
 )
+#: The terms a function of the observation alone (:func:`reward_from_obs`).
+OBS_REWARD_TERMS: tuple[str, ...] = tuple(
+    t for t in REWARD_TERMS if t not in ("foot_forward", "foot_direction", "motor_cost",
+                                         "body_contact")
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -282,24 +287,25 @@ def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.A
 def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
     """The part of the reward that is a function of the observation alone (for MPC baselines).
 
-    Terms (1) (both forms), (2), (6), ``heading`` and ``overspeed`` with the env's weights; the
+    The terms of :data:`OBS_REWARD_TERMS` of :func:`reward_terms`, with the env's weights; the
     world-frame velocity is the base-frame velocity turned by yaw (roll and pitch ignored).
-    Terms (3)-(5) need simulator state that the observation does not hold and are left out.
+    The other terms need simulator state that the observation does not hold and are left out.
     """
     del obs
     v_b = next_obs[OBS_SLICES["base_lin_vel"]]
     rpy = next_obs[OBS_SLICES["rpy"]]
     c, s = jnp.cos(rpy[2]), jnp.sin(rpy[2])
-    v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1]])
-    w = cfg.reward
-    return (
-        w.velocity_tracking * reward_velocity_tracking(v_w, cfg.target_velocity, cfg.tracking_sigma)
-        + w.forward_velocity * reward_forward_velocity(v_w, cfg.target_velocity)
-        + w.roll_pitch * reward_roll_pitch(rpy)
-        + w.foot_contact * reward_foot_contact(next_obs[OBS_SLICES["foot_contact"]])
-        + w.heading * reward_heading(rpy[2])
-        + w.overspeed * reward_overspeed(v_w, cfg.target_velocity)
+    v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1], 0.0])
+    q = StepQuantities(  # feet velocities, power and body points are not observed: placeholders
+        base_vel_world=v_w,
+        rpy=rpy,
+        foot_vel_x=jnp.zeros(4),
+        power=jnp.zeros(()),
+        point_heights=jnp.ones(8),
+        foot_contact=next_obs[OBS_SLICES["foot_contact"]],
     )
+    terms = reward_terms(cfg, q)
+    return sum(terms[k] for k in OBS_REWARD_TERMS)
 
 
 @struct.dataclass

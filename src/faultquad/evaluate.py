@@ -1025,19 +1025,17 @@ def write_outputs(
     }
     paths["episodes"] = out_dir / "episodes.npz"
     np.savez(paths["episodes"], **arrays)
-    latents = {
-        f"{name}/{lock}": res.records["z"][i]
+    by_method = {  # context methods: the z each scored episode acted with, (seeds, episodes, L)
+        name: {lock: res.records["z"][i] for i, lock in enumerate(res.locks)}
         for name, res in results.items()
         if "z" in res.records
-        for i, lock in enumerate(res.locks)
     }
-    if latents:  # context methods: the z each scored episode acted with, (seeds, episodes, L)
+    if by_method:
         paths["latents"] = out_dir / "latents.npz"
-        np.savez(paths["latents"], **latents)
-        by_method: dict[str, dict[str, np.ndarray]] = {}
-        for key, z in latents.items():
-            method, lock = key.rsplit("/", 1)
-            by_method.setdefault(method, {})[lock] = z
+        np.savez(
+            paths["latents"],
+            **{f"{m}/{lock}": z for m, by_lock in by_method.items() for lock, z in by_lock.items()},
+        )
         front = faults.parse_fault_set("train").names
         paths["fig_latents"] = figures.plot_latents(by_method, out_dir / "fig_latents.png", front)
         paths["latents_table"] = out_dir / "latents.md"

@@ -432,6 +432,30 @@ def _optional_per_joint(values: Any, n: int, what: str) -> np.ndarray | None:
     return v
 
 
+def lock_mask(lock_hint: Any, names: tuple[str, ...]) -> np.ndarray:
+    """Bool mask over the motors ``names`` of a lock hint: ``None`` (healthy), ``"FL_knee"``,
+    ``"FL_hip+HR_knee"``, a list of names or a bool mask; ValueError if malformed."""
+    if lock_hint is None:
+        return np.zeros(len(names), bool)
+    if isinstance(lock_hint, str):
+        text = lock_hint.strip()
+        parts = [] if text == "none" else [p.strip() for p in text.split("+")]
+    else:
+        arr = np.asarray(lock_hint)
+        if arr.dtype == bool:
+            if arr.shape != (len(names),):
+                raise ValueError(f"a lock mask must be ({len(names)},) bool, got {arr.shape}")
+            return arr.copy()
+        parts = [str(p) for p in lock_hint]
+    unknown = [p for p in parts if p not in names]
+    if unknown:
+        raise ValueError(
+            f"lock hint {lock_hint!r}: unknown motor(s) {unknown}; give motor names joined "
+            f"by '+' (angles and onsets are not needed), from {', '.join(names)}"
+        )
+    return np.isin(np.asarray(names), parts)
+
+
 class Controller:
     """An exported policy as a robot controller: ``step(obs, foot_force, reward) -> q_des``.
 
@@ -534,26 +558,7 @@ class Controller:
 
     def lock_mask(self, lock_hint: Any) -> np.ndarray:
         """(12,) bool mask of a lock hint (see the class docstring); ValueError if malformed."""
-        names = self.joint_names
-        if lock_hint is None:
-            return np.zeros(len(names), bool)
-        if isinstance(lock_hint, str):
-            text = lock_hint.strip()
-            parts = [] if text == "none" else [p.strip() for p in text.split("+")]
-        else:
-            arr = np.asarray(lock_hint)
-            if arr.dtype == bool:
-                if arr.shape != (len(names),):
-                    raise ValueError(f"a lock mask must be ({len(names)},) bool, got {arr.shape}")
-                return arr.copy()
-            parts = [str(p) for p in lock_hint]
-        unknown = [p for p in parts if p not in names]
-        if unknown:
-            raise ValueError(
-                f"lock hint {lock_hint!r}: unknown motor(s) {unknown}; give motor names joined "
-                f"by '+' (angles and onsets are not needed), from {', '.join(names)}"
-            )
-        return np.isin(np.asarray(names), parts)
+        return lock_mask(lock_hint, self.joint_names)
 
     def reset(self, lock_hint: Any = None, keep_latent: bool = False) -> None:
         """Start an episode (step 0, time 0, no context) with the locks named by ``lock_hint``

@@ -337,7 +337,7 @@ class MPCController:
         """A new episode: empty model memory (the meta-trained prior), step 0."""
         if keep_latent:
             raise ValueError("a GrBAL/ReBAL controller adapts online; it keeps no latent")
-        self._lock = _lock_mask(lock_hint)
+        self._lock = inf.lock_mask(lock_hint, robot.JOINT_NAMES)
         self.generator.reset(self._lock)
         self._carry = self._carry0
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
@@ -346,7 +346,7 @@ class MPCController:
         self.time = np.float32(0.0)
 
     def set_lock_hint(self, lock_hint: Any) -> None:
-        self._lock = _lock_mask(lock_hint)
+        self._lock = inf.lock_mask(lock_hint, robot.JOINT_NAMES)
 
     def step(self, obs: np.ndarray, foot_force: np.ndarray, reward: float | None = None) -> Any:
         """Joint targets (12,) rad for this control step (``reward`` is ignored)."""
@@ -363,14 +363,6 @@ class MPCController:
         self.steps += 1
         self.time = np.float32(self.time + np.float32(self.ctrl_dt))
         return np.asarray(self._targets(action, jnp.asarray(q_ref)))
-
-
-def _lock_mask(lock_hint: Any) -> np.ndarray:
-    """(12,) bool of a lock hint as :meth:`faultquad.inference.Controller.lock_mask` reads it
-    (play passes the simulator's mask)."""
-    if lock_hint is None:
-        return np.zeros(robot.NUM_JOINTS, bool)
-    return np.asarray(lock_hint, bool).reshape(robot.NUM_JOINTS)
 
 
 def load(

@@ -1405,7 +1405,8 @@ def restore_checkpoint(
 # ---------------------------------------------------------------------------------------------
 
 
-def _check_seed(seed: Any) -> int:
+def check_seed(seed: Any) -> int:
+    """``seed`` as an int; ValueError unless it is an int in [0, 2**32)."""
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**32:
         raise ValueError(f"seed must be an int in [0, 2**32), got {seed!r}")
     return int(seed)
@@ -1419,7 +1420,7 @@ def seed_everything(seed: int) -> jax.Array:
     too, only as a safety net for third-party code; our own host-side randomness uses
     `host_rng(seed)`. Seeds must be in [0, 2**32) (larger ones would alias in 32-bit JAX).
     """
-    seed = _check_seed(seed)
+    seed = check_seed(seed)
     random.seed(seed)
     np.random.seed(seed)
     return jax.random.key(seed)
@@ -1427,7 +1428,7 @@ def seed_everything(seed: int) -> jax.Array:
 
 def host_rng(seed: int, *stream: int) -> np.random.Generator:
     """numpy Generator derived from `seed` (and optional stream ids) for host-side randomness."""
-    return np.random.default_rng(np.random.SeedSequence([_check_seed(seed), *map(int, stream)]))
+    return np.random.default_rng(np.random.SeedSequence([check_seed(seed), *map(int, stream)]))
 
 
 # --------------------------------------------------------------------------- training CLIs

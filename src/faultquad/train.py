@@ -211,12 +211,10 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.context_windows must be >= 1, got {self.context_windows}"
             )
-        if (
-            isinstance(self.seed, bool)
-            or not isinstance(self.seed, int)
-            or not (0 <= self.seed < 2**32)
-        ):
-            raise ValueError(f"TrainConfig.seed must be an int in [0, 2**32), got {self.seed!r}")
+        try:
+            runs.check_seed(self.seed)
+        except ValueError as e:
+            raise ValueError(f"TrainConfig.{e}") from None
         if not self.time_limit_s >= 0:
             raise ValueError(f"TrainConfig.time_limit_s must be >= 0, got {self.time_limit_s}")
         if self.num_devices < 0:
@@ -560,9 +558,7 @@ class Trainer:
             windows = replay_insert(
                 windows, task_id, Window(transitions=window, length=length), complete
             )
-            has = precision > 0
-            post_var = jnp.where(has, 1.0 / jnp.where(has, precision, 1.0), 1.0)
-            post_z = nets.sample_z(k_post, weighted_mu * post_var, post_var)
+            post_z = nets.sample_z(k_post, *nets.posterior_from_sums(precision, weighted_mu))
             switch = in_window & (k + 1 == w) & ~done
             z = jnp.where(done[:, None], fresh, jnp.where(switch[:, None], post_z, lat.z))
             keep = (~done)[:, None]

@@ -244,8 +244,13 @@ def product_of_gaussians(mu: Array, var: Array, mask: Array | None = None) -> tu
     precision = 1.0 / var
     if mask is not None:
         precision = precision * mask.astype(var.dtype)[..., None]
-    total_precision = jnp.sum(precision, axis=-2)
-    weighted_mu = jnp.sum(precision * mu, axis=-2)
+    return posterior_from_sums(jnp.sum(precision, axis=-2), jnp.sum(precision * mu, axis=-2))
+
+
+def posterior_from_sums(total_precision: Array, weighted_mu: Array) -> tuple[Array, Array]:
+    """Eq. 11 from its running sums ``sum 1/sigma_n^2`` and ``sum mu_n/sigma_n^2`` (``(..., L)``
+    each): ``(mu, var)``, the prior N(0, I) where no factor was added (a zero precision sum).
+    Lets a posterior be accumulated one transition at a time."""
     has_data = total_precision > 0
     safe_total = jnp.where(has_data, total_precision, 1.0)
     post_var = jnp.where(has_data, 1.0 / safe_total, 1.0)
