@@ -18,6 +18,7 @@ from tiny_configs import tiny_train_config
 
 from faultquad import env as fq_env
 from faultquad import evaluate, export, faults, inference, train
+from faultquad import metrics as fq_metrics
 from faultquad.agents.pearl import networks as pn
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -162,6 +163,48 @@ def test_protocol_and_source_errors(tmp_path: Path, capsys) -> None:
     assert evaluate.main(["reference", "--out", str(tmp_path / "afile")]) == 2  # before any sweep
     assert "exists and is not a directory" in capsys.readouterr().err
     assert (tmp_path / "afile").read_text() == "keep"
+
+
+def _fake_sweep(source, fault_set, seeds, episodes, *args, **kwargs) -> evaluate.SweepResult:
+    """A SweepResult of straight walks, in place of the compiled sweep."""
+    shape, steps = (fault_set.size, seeds, episodes), 10
+    xy = np.zeros((*shape, steps, 2))
+    xy[..., 0] = np.linspace(0.0, 0.5, steps)
+    yaw, fallen = np.zeros((*shape, steps)), np.zeros((*shape, steps), bool)
+    per_ep = fq_metrics.episode_metrics(xy, yaw, fallen, v_d=0.5, duration=1.0)
+    per_episode = {
+        lock: {crit: v[i] for crit, v in per_ep.items()} for i, lock in enumerate(fault_set.names)
+    }
+    records = {"xy": xy, "yaw": yaw, "fallen": fallen, "nan_reset": np.zeros(shape)}
+    return evaluate.SweepResult(
+        source=source, locks=tuple(fault_set.names), records=records, per_episode=per_episode,
+        num_seeds=seeds, episodes=episodes, n_steps=steps, duration=1.0, v_d=0.5, wall_s=0.1,
+        seed_axis="evaluation rng seeds",
+    )  # fmt: skip
+
+
+def test_out_must_be_new_or_empty_and_overwrite_replaces_only_its_files(
+    tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "ev"
+    out.mkdir()
+    (out / "fig3_rewards.png").write_bytes(PNG)  # an earlier sweep's
+    (out / "table.md").write_text("old table")
+    (out / "notes.txt").write_text("mine")  # not evaluate's
+    argv = ["reference", "--locks", LOCKS, "--seeds", "1", "--episodes", "2", "--out", str(out)]
+    assert evaluate.main([*argv, "--quiet"]) == 2  # before any sweep (none is patched in)
+    err = capsys.readouterr().err
+    assert "exists and is not empty" in err and "--overwrite" in err
+    assert (out / "table.md").read_text() == "old table"
+    monkeypatch.setattr(evaluate, "evaluate_source", _fake_sweep)
+    assert evaluate.main([*argv, "--overwrite"]) == 0
+    printed = capsys.readouterr().out
+    assert "reference: compiling and running its sweep ..." in printed  # before it runs
+    names = {p.name for p in out.iterdir()}
+    assert "fig3_rewards.png" not in names  # no stale figure beside the new table
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "table.md").read_text() != "old table"
+    assert names - {"notes.txt"} <= set(evaluate.OUTPUT_NAMES)
 
 
 def test_inference_normalization_from_manifest(tmp_path: Path) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 import textwrap
@@ -247,3 +249,18 @@ def test_numpy_log_std_bounds_default_to_the_trained_actors() -> None:
 
     cfg = AgentConfig()
     assert (cfg.log_std_min, cfg.log_std_max) == inference.LOG_STD_BOUNDS
+
+
+def test_exports_get_the_umask_mode(tmp_path: Path, nets_and_params) -> None:
+    """Not mkdtemp's / mkstemp's private 0700 / 0600: others may read an export."""
+    _, p = nets_and_params
+    old = os.umask(0o022)
+    try:
+        out = export.export_policy(tmp_path / "policy", p.actor, p.encoder, MANIFEST)
+        export.export_onnx(out)  # in place: .onnx files and manifest through temporary files
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    files = sorted(out.iterdir())
+    assert {f.name for f in files} >= {"manifest.json", "params.npz", "actor.onnx"}
+    assert {f.name: stat.S_IMODE(f.stat().st_mode) for f in files} == {f.name: 0o644 for f in files}

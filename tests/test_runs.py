@@ -355,6 +355,21 @@ def test_metrics_resume_truncates_and_repairs(tmp_path: Path) -> None:
     assert [r["x"] for r in _read_csv(tmp_path / "metrics.csv")] == ["1.0", "2.0", "3.0", "40.0"]
 
 
+def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    with runs.MetricsLogger(tmp_path) as log:
+        for s in range(1, 6):
+            log.log(s, {"x": float(s)})
+    time.sleep(1.1)  # event files are ordered by their names' second-resolution time
+    with runs.MetricsLogger(tmp_path, truncate_after=3) as log:
+        assert log.last_record is not None and log.last_record["step"] == 3
+        log.log(4, {"x": 40.0})
+    acc = EventAccumulator(str(tmp_path / "tb"))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("x")] == [(1, 1), (2, 2), (3, 3), (4, 40)]
+
+
 def test_progress_line() -> None:
     line = runs.format_progress(
         12_000, 1_000_000, sps=3456.0, elapsed_s=62, metrics={"ret": 12.345, "q_loss": 0.0123}
@@ -533,6 +548,31 @@ def test_interrupted_save_keeps_previous(tmp_path: Path, monkeypatch: pytest.Mon
     assert step == 1 and extra == {"s": 1} and float(tree["a"][0]) == 1.0
 
 
+def test_truncated_checkpoint_fallback_is_one_warning_not_asyncio_noise(tmp_path: Path) -> None:
+    """A damaged data file makes tensorstore call into Orbax's closed event loop once per
+    pending read; those unraisable 'Event loop is closed' errors are not printed."""
+    code = textwrap.dedent(
+        f"""
+        import numpy as np
+        from faultquad.runs import CheckpointStore
+        rng = np.random.default_rng(0)
+        tree = lambda s: {{f"a{{i}}": rng.random(1000 + i, np.float32) for i in range(300)}}
+        store = CheckpointStore({str(tmp_path)!r})
+        store.save(1, tree(1))
+        store.save(2, tree(2))
+        data = max((p for p in store.path.joinpath("2", "state").rglob("*") if p.is_file()),
+                   key=lambda p: p.stat().st_size)
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 3])
+        print("restored", store.restore_latest(tree(0))[0])
+        """
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "restored 1" in r.stdout, r.stderr
+    lines = r.stderr.strip().splitlines()  # (-c code: no source line under the warning)
+    assert len(lines) == 1, r.stderr
+    assert "CheckpointWarning: SKIPPED 1 corrupt/incomplete checkpoint(s)" in lines[0]
+
+
 def test_bad_save_inputs(tmp_path: Path) -> None:
     store = runs.CheckpointStore(tmp_path)
     with pytest.raises(TypeError, match="JSON"):
@@ -619,6 +659,44 @@ def test_sigkill_at_random_moments_leaves_valid_checkpoint(tmp_path: Path) -> No
         assert extra == {"step": step}, msg
         _assert_bit_equal(tree, ns["tree"](step))
     assert len(starts) == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# Run lock
+# ---------------------------------------------------------------------------------------------
+
+LOCK_HOLDER = "import sys; from faultquad.runs import RunLock; RunLock(sys.argv[1]).acquire(); "
+LOCK_HOLDER += "print('locked', flush=True); sys.stdin.read()"
+
+
+def test_run_lock_one_writer_and_a_dead_holder_taken_over(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", LOCK_HOLDER, str(tmp_path)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        host = __import__("socket").gethostname()
+        with pytest.raises(runs.RunLockedError, match=f"in use by process {proc.pid} on host"):
+            runs.RunLock(tmp_path).acquire()
+        assert host in json.loads((tmp_path / runs.LOCK_NAME).read_text())["host"]
+        os.kill(proc.pid, signal.SIGKILL)  # dies holding it: its record stays behind
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    with pytest.warns(RuntimeWarning, match=f"left by process {proc.pid} .* no longer runs"):
+        lock = runs.RunLock(tmp_path).acquire()
+    assert json.loads((tmp_path / runs.LOCK_NAME).read_text())["pid"] == os.getpid()
+    with pytest.raises(runs.RunLockedError, match=f"process {os.getpid()}"):
+        runs.RunLock(tmp_path).acquire()  # one writer, also within a process
+    lock.release()
+    assert (tmp_path / runs.LOCK_NAME).read_text() == ""
+    with runs.RunLock(tmp_path):  # released: free again, without a warning
+        pass
 
 
 # ---------------------------------------------------------------------------------------------

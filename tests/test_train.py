@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
 import warnings
 
 import jax
@@ -55,18 +57,47 @@ def test_same_seed_same_result_and_seeds_differ(trainer):
 
 
 @pytest.mark.slow
-def test_resume_continues_like_an_uninterrupted_run(trainer, tmp_path):
+def test_resume_continues_like_an_uninterrupted_run(trainer, tmp_path, capsys):
     cfg = tiny(tmp_path, name="killed", iterations=2)
     path = train.train(cfg, quiet=True)
     # A killed run resumes from its last checkpoint and continues to 3 iterations.
-    train.train(None, resume=str(path), quiet=True, iterations=3)
+    train.train(None, resume=str(path), quiet=False, iterations=3)
+    assert "resumed from step 2 (of 3)" in capsys.readouterr().out
     _, _, resumed, step = train.load_run(path)
     assert step == 3
     straight = _run(trainer, 3)
     assert _leaves_equal(resumed, straight)
-    lines = (path / "metrics.jsonl").read_text().splitlines()
-    assert [json.loads(line)["step"] for line in lines] == [1, 2, 3]
+    recs = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs] == [1, 2, 3]
+    assert recs[1]["wall_s"] <= recs[2]["wall_s"]  # the wall clock goes on across the resume
     assert json.loads((path / "config.json").read_text())["iterations"] == 3
+
+
+@pytest.mark.slow
+def test_ctrl_c_checkpoints_exits_130_and_resumes_bit_identically(
+    trainer, tmp_path, capsys, monkeypatch
+):
+    cfg = tiny(tmp_path, name="sigint", iterations=5, checkpoint_every=10)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(runs.config_to_dict(cfg)))
+    log = runs.MetricsLogger.log
+
+    def log_then_ctrl_c(self, step, metrics):
+        rec = log(self, step, metrics)
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGINT)  # a real SIGINT, as from the terminal
+        return rec
+
+    monkeypatch.setattr(runs.MetricsLogger, "log", log_then_ctrl_c)
+    assert train.main(["--config", str(cfg_file), "--quiet"]) == 130
+    path = tmp_path / "sigint"
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"interrupted: checkpoint at step 2 written in '{path}'; continue with --resume {path}"
+    )
+    monkeypatch.setattr(runs.MetricsLogger, "log", log)
+    assert train.main(["--resume", str(path), "--iterations", "3", "--quiet"]) == 0
+    _, _, resumed, step = train.load_run(path)
+    assert step == 3 and _leaves_equal(resumed, _run(trainer, 3))
 
 
 @pytest.mark.slow

@@ -84,7 +84,9 @@ the last),
 ``fig2_trajectories.png``; with
 ``--reward-curves`` ``fig3_rewards.png`` (run directories' ``metrics.jsonl``), with
 ``--snapshots`` ``fig4_snapshots.png`` (one rendered episode per method, needs a headless GL
-backend).
+backend). ``--out`` must be a new or empty directory; ``--overwrite`` reuses one, deleting only
+these files (:data:`OUTPUT_NAMES`) before the new ones are written, so no earlier sweep's file
+is left beside the new table.
 """
 
 from __future__ import annotations
@@ -93,7 +95,7 @@ import argparse
 import dataclasses
 import json
 import math
-import os
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -1065,16 +1067,42 @@ def write_outputs(
     return paths
 
 
-def _check_out_dir(out: Path) -> None:
+# Every file evaluate writes into --out (the only ones --overwrite deletes).
+OUTPUT_NAMES: tuple[str, ...] = (
+    "table.md", "results.csv", "results.json", "episodes.npz", "latents.npz", "fig_latents.png",
+    "latents.md", "trajectories.npz", "fig2_trajectories.png", "fig3_rewards.png",
+    "fig4_snapshots.png",
+)  # fmt: skip
+
+
+def _check_out_dir(out: Path, overwrite: bool = False) -> None:
     """EvaluationError, before any sweep runs, unless ``out`` is (or can be made) a writable
-    directory."""
+    directory that is new or empty (or ``overwrite``)."""
     if out.exists() and not out.is_dir():
         raise EvaluationError(f"--out {out}: exists and is not a directory")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise EvaluationError(f"--out {out}: {parent} is not a writable directory")
+    problem = runs.writable_dir_problem(out)
+    if problem is not None:
+        raise EvaluationError(f"--out {out}: {problem}")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise EvaluationError(
+            f"--out {out}: exists and is not empty; give a new directory, or --overwrite to "
+            f"replace the files of an earlier sweep there ({', '.join(OUTPUT_NAMES)}; other "
+            "files are kept)"
+        )
+
+
+def clear_outputs(out_dir: Path) -> list[Path]:
+    """Delete the :data:`OUTPUT_NAMES` files (and fig4's per-method leftovers) in ``out_dir``;
+    returns the paths deleted. Nothing else there is touched."""
+    names = set(OUTPUT_NAMES)
+    gone = []
+    for f in sorted(out_dir.iterdir()) if out_dir.is_dir() else []:
+        if f.is_file() and (
+            f.name in names or re.fullmatch(r"fig4_snapshots_\d+\.png", f.name) is not None
+        ):
+            f.unlink()
+            gone.append(f)
+    return gone
 
 
 def evaluate(
@@ -1093,14 +1121,17 @@ def evaluate(
     quiet: bool = True,
     num_devices: int = 1,
     mpc: dict[str, Any] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, SweepResult]:
     """Evaluate every source on every lock; write the outputs into ``out`` (if given; on
-    process 0 only). ``num_devices`` > 1 (0: all) shards every sweep over the devices.
-    ``mpc`` (e.g. ``{"num_candidates": 200}``) overrides the planner of GrBAL/ReBAL sources."""
+    process 0 only): a new or empty directory, or with ``overwrite`` one whose earlier
+    outputs (:data:`OUTPUT_NAMES`) are deleted first. ``num_devices`` > 1 (0: all) shards
+    every sweep over the devices. ``mpc`` (e.g. ``{"num_candidates": 200}``) overrides the
+    planner of GrBAL/ReBAL sources."""
     protocol = protocol or Protocol()
     fault_set = faults.parse_fault_set(locks)
     if out is not None:
-        _check_out_dir(Path(out))
+        _check_out_dir(Path(out), overwrite)
     if snapshot_lock is not None and snapshot_lock not in fault_set.names:
         raise EvaluationError(f"--snapshot-lock {snapshot_lock!r} is not among {fault_set.names}")
     if snapshots:
@@ -1120,6 +1151,8 @@ def evaluate(
     method_names = _unique_names(loaded, names)
     results: dict[str, SweepResult] = {}
     for name, src in zip(method_names, loaded, strict=True):
+        if not quiet and distributed.is_main_process():
+            print(f"{name}: compiling and running its sweep ...", flush=True)
         res = evaluate_source(
             src, fault_set, seeds, episodes, protocol, episode_length, seed, snapshots,
             num_devices=num_devices,
@@ -1140,6 +1173,7 @@ def evaluate(
         return results
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
+    clear_outputs(out_dir)  # only with --overwrite is there anything to clear
     first = next(iter(results.values()))
     meta = {
         "locks": list(fault_set.names),
@@ -1186,7 +1220,7 @@ def evaluate(
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = runs.ArgumentParser(
         prog="python -m faultquad.evaluate",
         description=__doc__.split("\n\n")[0],
         epilog="See the module docstring (python -c 'import faultquad.evaluate as e; "
@@ -1202,7 +1236,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--locks", default="test", help="fault spec list (faults.py syntax)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per method (see docstring)")
     p.add_argument("--episodes", type=int, default=64, help="episodes per lock and seed")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help="output directory (new or empty)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="reuse a non-empty --out: delete the files an earlier sweep wrote there first",
+    )
     p.add_argument("--names", default=None, help="comma-separated method names, one per SOURCE")
     p.add_argument("--protocol", choices=PROTOCOLS, default="explore", help="adaptation protocol")
     p.add_argument("--explore-steps", type=int, default=50, help="exploration control steps")
@@ -1264,6 +1303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             quiet=args.quiet,
             num_devices=args.devices,
             mpc=mpc,
+            overwrite=args.overwrite,
         )
     except (
         EvaluationError,
@@ -1274,6 +1314,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # e.g. a full disk while writing --out
+        print(f"error: writing the results failed: {e}", file=sys.stderr)
+        return 1
     if not args.quiet and distributed.is_main_process():
         print(f"results in {args.out}")
     return 0

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from faultquad import __version__, robot
+from faultquad.cli import ArgumentParser
 from faultquad.inference import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -326,6 +327,7 @@ def _write_export_dir(
     sibling, then renamed into place."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's 0700 would make the export private
     try:
         with (tmp / PARAMS_NAME).open("wb") as f:
             np.savez(f, **arrays)
@@ -544,10 +546,19 @@ def _read_export(path: str | os.PathLike[str]) -> tuple[Path, dict[str, Any], di
     return d, manifest, arrays
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _replace_file(path: Path, data: bytes) -> None:
-    """Write ``path`` through a temporary sibling, so it is never half-written."""
+    """Write ``path`` through a temporary sibling, so it is never half-written (with the
+    umask's normal file mode, not mkstemp's 0600)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
@@ -768,7 +779,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
     npz|onnx]``; exit 2 on a run without a checkpoint, a bad seed index, an unusable OUT, or
     ``--format onnx`` without the onnx package or for a GrBAL/ReBAL model."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m faultquad.export",
         description="Export a training run's policy for numpy-only inference (a GrBAL/ReBAL "
         "run: its dynamics model and normaliser), optionally with ONNX graphs.",

@@ -42,6 +42,7 @@ import numpy as np
 from faultquad import env as fq_env
 from faultquad import faults, metrics, robot
 from faultquad import inference as inf
+from faultquad.cli import ArgumentParser
 
 VIEWER_LOCK_KEY = ord("9")  # GLFW key of the viewer's "lock now" (the viewer uses every letter)
 
@@ -520,7 +521,7 @@ def play(
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m faultquad.play",
         description="Run an exported controller (numpy) in plain MuJoCo and print the Table "
         "III metrics of the rollout.",

@@ -14,34 +14,48 @@ Independent of the RL algorithm. Sections:
   saves plus our own integrity manifest, written after Orbax finalises the step; a step without a
   manifest that verifies is never loaded.
 * **Seeding** (`seed_everything`, `host_rng`).
+* **Training CLIs** (`ArgumentParser`, `RunLock`, `training_session`, `run_training_cli`): one
+  writer per run directory, checks before anything is written, Ctrl-C as "checkpoint and stop",
+  library noise into the run's `train.log`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import errno
+import fcntl
+import gc
 import hashlib
 import io
 import json
+import logging
 import math
 import os
 import random
 import re
 import shutil
+import signal
+import socket
 import sys
+import threading
 import time
+import traceback
 import types
 import typing
 import uuid
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from faultquad.cli import ArgumentParser
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -52,15 +66,20 @@ else:  # pragma: no cover - Python 3.10 fallback
         tomllib = None
 
 __all__ = [
+    "ArgumentParser",
     "CheckpointCorruptError",
     "CheckpointError",
     "CheckpointMismatchError",
+    "CheckpointSaveError",
     "CheckpointStore",
     "CheckpointWarning",
     "ConfigError",
     "MetricsLogger",
     "ProgressTracker",
     "RunDir",
+    "RunLock",
+    "RunLockedError",
+    "TrainingInterrupted",
     "add_dataclass_arguments",
     "atomic_write_json",
     "config_from_dict",
@@ -74,6 +93,8 @@ __all__ = [
     "parse_config",
     "restore_checkpoint",
     "seed_everything",
+    "training_session",
+    "writable_dir_problem",
 ]
 
 T = TypeVar("T")
@@ -591,7 +612,7 @@ def parse_args_and_config(
     the namespace (config fields are removed from it; `config` and `preset` stay).
     """
     if parser is None:
-        parser = argparse.ArgumentParser(
+        parser = ArgumentParser(
             description=description or (cls.__doc__ or "").strip() or None, allow_abbrev=False
         )
     presets = dict(presets or {})
@@ -688,6 +709,25 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     _atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
+def writable_dir_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be (made) a writable directory, or None if it can.
+
+    Checks without writing anything: ``path`` is an existing directory or its nearest existing
+    ancestor is one, and that directory is writable by this process.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        return f"'{p}' exists and is not a directory"
+    parent = p
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"'{parent}' is not a directory"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"'{parent}' is not writable"
+    return None
+
+
 _RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]*$")
 
 
@@ -695,7 +735,8 @@ class RunDir:
     """`<root>/<name>/` holding `config.json`, `metrics.*`, `tb/` and `checkpoints/`.
 
     A new run refuses an existing non-empty directory; `resume=True` requires an existing run
-    (one with a `config.json`).
+    (one with a `config.json`). Opening it writes nothing but the (empty) directory of a new
+    run; a writer takes `lock()` first (one writer per run directory).
     """
 
     def __init__(self, root: str | os.PathLike, name: str, *, resume: bool = False) -> None:
@@ -713,7 +754,12 @@ class RunDir:
                     "--resume first)"
                 )
         else:
-            if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
+            # a lock file and train.log alone are left by a start that failed before its config
+            taken = self.path.exists() and (
+                not self.path.is_dir()
+                or any(p.name not in (LOCK_NAME, "train.log") for p in self.path.iterdir())
+            )
+            if taken:
                 raise FileExistsError(
                     f"run directory '{self.path}' already exists and is not empty; pass --resume "
                     "to continue it or choose another run name"
@@ -727,6 +773,24 @@ class RunDir:
     @property
     def checkpoint_dir(self) -> Path:
         return self.path / "checkpoints"
+
+    @property
+    def log_path(self) -> Path:
+        """`train.log`: library messages (Orbax, asyncio) and full tracebacks of failures."""
+        return self.path / "train.log"
+
+    def lock(self) -> RunLock:
+        """Take the run's writer lock (`RunLock`; raises `RunLockedError` if it is held).
+
+        A new run also refuses a `config.json` written meanwhile by another process."""
+        lock = RunLock(self.path).acquire()
+        if not self.resume and self.config_path.exists():
+            lock.release()
+            raise FileExistsError(
+                f"run directory '{self.path}' was just started by another process; pass "
+                "--resume to continue it or choose another run name"
+            )
+        return lock
 
     def write_config(self, cfg: Any) -> None:
         """Write `config.json` atomically; on resume, refuse a config that differs from it."""
@@ -772,12 +836,20 @@ class RunDir:
 class _TBWriter:
     """Minimal TF-free TensorBoard scalar writer on top of tensorboard's EventFileWriter."""
 
-    def __init__(self, logdir: Path) -> None:
+    def __init__(self, logdir: Path, purge_step: int | None = None) -> None:
+        """``purge_step``: TensorBoard drops the events of earlier files at steps >= it (a
+        resumed run's steps after its checkpoint), as a `SessionLog.START` at that step says."""
         from tensorboard.compat.proto import event_pb2, summary_pb2
         from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
         self._event_pb2, self._summary_pb2 = event_pb2, summary_pb2
         self._writer = EventFileWriter(str(logdir))
+        if purge_step is not None:
+            start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
+            self._writer.add_event(
+                event_pb2.Event(wall_time=time.time(), step=purge_step, session_log=start)
+            )
+            self._writer.flush()
 
     def scalars(self, step: int, values: Mapping[str, float], wall_time: float) -> None:
         s = self._summary_pb2
@@ -807,8 +879,10 @@ class MetricsLogger:
     header is the union of keys in first-seen order; a record with new keys rewrites the CSV
     (atomically) with the wider header, missing cells stay empty. On reopening an existing log,
     a torn last line (from a kill) is dropped and `truncate_after=step` drops records newer than
-    the checkpoint being resumed. NaN/inf are written as Python's json does (`NaN`, `Infinity`).
-    TensorBoard is optional: if it cannot be imported a warning is issued and it is skipped.
+    the checkpoint being resumed (TensorBoard too: its viewer purges the old events at steps >
+    `step`). `last_record` is the newest record kept. NaN/inf are written as Python's json does
+    (`NaN`, `Infinity`). TensorBoard is optional: if it cannot be imported a warning is issued
+    and it is skipped.
     """
 
     def __init__(
@@ -823,6 +897,7 @@ class MetricsLogger:
         self.jsonl_path = self.dir / "metrics.jsonl"
         self.csv_path = self.dir / "metrics.csv"
         records = self._load_existing(truncate_after)
+        self.last_record: dict[str, Any] | None = records[-1] if records else None
         self._fields: list[str] = []
         for r in records:
             self._add_fields(r)
@@ -833,7 +908,8 @@ class MetricsLogger:
         self._tb: _TBWriter | None = None
         if tensorboard:
             try:
-                self._tb = _TBWriter(self.dir / "tb")
+                purge = None if truncate_after is None else truncate_after + 1
+                self._tb = _TBWriter(self.dir / "tb", purge_step=purge)
             except ImportError as e:
                 warnings.warn(
                     f"TensorBoard event writer unavailable ({e}); logging JSONL/CSV only",
@@ -1025,8 +1101,122 @@ class CheckpointMismatchError(CheckpointError):
     """A valid checkpoint does not fit the target pytree (structure, shape or dtype)."""
 
 
+class CheckpointSaveError(CheckpointError):
+    """A checkpoint could not be written (e.g. a full disk); its partial files were removed."""
+
+
 class CheckpointWarning(UserWarning):
     """Emitted when corrupt/incomplete checkpoints are skipped or moved aside."""
+
+
+_log = logging.getLogger("faultquad.runs")
+# Libraries whose log records (Orbax logs through absl) are not for the terminal: while
+# `_library_logs_to_debug` is active they are re-logged at DEBUG on `faultquad.runs`, which a
+# `training_session` writes to the run's train.log (and which is silent otherwise).
+_LIBRARY_LOGGERS = ("absl", "orbax", "asyncio")
+_routing = threading.Lock()
+_routing_depth = 0
+
+
+class _ToDebugHandler(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = record.getMessage()
+        except Exception:  # a library's malformed record must not break a checkpoint
+            msg = str(record.msg)
+        _log.debug("[%s %s] %s", record.name, record.levelname, msg, exc_info=record.exc_info)
+
+
+_TO_DEBUG = _ToDebugHandler()
+
+
+@contextlib.contextmanager
+def _library_logs_to_debug() -> Iterator[None]:
+    """Route the `_LIBRARY_LOGGERS` to DEBUG records of `faultquad.runs` (reentrant)."""
+    global _routing_depth
+    with _routing:
+        _routing_depth += 1
+        saved = None
+        if _routing_depth == 1:
+            saved = {}
+            for name in _LIBRARY_LOGGERS:
+                lg = logging.getLogger(name)
+                saved[name] = lg.propagate
+                lg.propagate = False
+                lg.addHandler(_TO_DEBUG)
+    try:
+        yield
+    finally:
+        with _routing:
+            _routing_depth -= 1
+            if saved is not None:
+                for name, propagate in saved.items():
+                    lg = logging.getLogger(name)
+                    lg.removeHandler(_TO_DEBUG)
+                    lg.propagate = propagate
+
+
+def _is_closed_loop_noise(u: Any) -> bool:
+    """tensorstore's completion callbacks calling into an asyncio loop that Orbax has already
+    closed (after a failed read): one unraisable `RuntimeError('Event loop is closed')` each."""
+    if not isinstance(u.exc_value, RuntimeError) or str(u.exc_value) != "Event loop is closed":
+        return False
+    frames = traceback.extract_tb(u.exc_traceback) if u.exc_traceback is not None else []
+    return any(Path(f.filename).parts[-2:] == ("asyncio", "base_events.py") for f in frames)
+
+
+_STORE_PATHS: set[str] = set()  # the directories of the CheckpointStores of this process
+
+
+class _AbandonedReadFilter(logging.Filter):
+    """On the ``asyncio`` logger: "Task exception was never retrieved" of the reads Orbax
+    abandons in a damaged checkpoint of ours (the error names its path) go to DEBUG on
+    `faultquad.runs`; every other record passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if (
+            exc is not None
+            and str(record.msg).startswith("Task exception was never retrieved")
+            and any(p in str(exc) for p in _STORE_PATHS)
+        ):
+            _log.debug("asyncio: %s", record.getMessage(), exc_info=record.exc_info)
+            return False
+        return True
+
+
+_ABANDONED_READS = _AbandonedReadFilter()
+
+
+def _install_unraisable_filter() -> None:
+    """Send `_is_closed_loop_noise` to DEBUG on `faultquad.runs`; every other unraisable
+    exception goes to the previous hook unchanged."""
+    if getattr(sys.unraisablehook, "_faultquad_filter", False):
+        return
+    previous = sys.unraisablehook
+
+    def hook(u: Any) -> None:
+        if _is_closed_loop_noise(u):
+            _log.debug(
+                "asyncio after an Orbax read: %s",
+                u.exc_value,
+                exc_info=(u.exc_type, u.exc_value, u.exc_traceback),
+            )
+            return
+        previous(u)
+
+    hook._faultquad_filter = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
+def _error_reason(e: BaseException) -> str:
+    """One line for a failed write: the OS error if there is one (Orbax wraps it in text)."""
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror
+    m = re.search(r"os_error_code='(\d+)'", str(e))
+    if m:
+        return os.strerror(int(m.group(1)))
+    return f"{type(e).__name__}: {str(e).splitlines()[0][:300] if str(e) else ''}"
 
 
 def _is_key(x: Any) -> bool:
@@ -1084,6 +1274,9 @@ class CheckpointStore:
         for trash in self.path.glob(".trash-*"):  # leftovers of an interrupted delete
             shutil.rmtree(trash, ignore_errors=True)
         self._ocp = ocp
+        _install_unraisable_filter()
+        _STORE_PATHS.add(str(self.path))
+        logging.getLogger("asyncio").addFilter(_ABANDONED_READS)  # once: filters are a set
         options = ocp.CheckpointManagerOptions(
             max_to_keep=None,  # we delete old steps ourselves, after the new manifest is durable
             create=True,
@@ -1157,19 +1350,53 @@ class CheckpointStore:
 
         self._clear_from(step)
         ocp = self._ocp
-        ok = self._mgr.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.PyTreeSave(stored), extra=ocp.args.JsonSave(extra)
-            ),
-            force=True,
-        )
-        self._mgr.wait_until_finished()
-        if not ok or not self._dir(step).is_dir():
-            raise CheckpointError(f"Orbax did not save step {step} in '{self.path}'")
-        self._write_manifest(self._dir(step), manifest)
+        with _library_logs_to_debug():
+            try:
+                ok = self._mgr.save(
+                    step,
+                    args=ocp.args.Composite(
+                        state=ocp.args.PyTreeSave(stored), extra=ocp.args.JsonSave(extra)
+                    ),
+                    force=True,
+                )
+                self._mgr.wait_until_finished()
+                if not ok or not self._dir(step).is_dir():
+                    raise CheckpointError(f"Orbax did not save step {step} in '{self.path}'")
+                self._write_manifest(self._dir(step), manifest)
+            except Exception as e:  # a kill or Ctrl-C leaves it to the next start's cleanup
+                raise self._save_failed(step, e) from e
         self._collect_garbage()
         return self._dir(step)
+
+    def _save_failed(self, step: int, e: Exception) -> CheckpointSaveError:
+        """Remove what a failed save of `step` left (Orbax's temporary directory, a step
+        directory without manifest) once Orbax's writer threads have ended (a failed item
+        does not stop the others); the error names the cause and the checkpoints kept."""
+        _log.debug("saving checkpoint step %d in '%s' failed", step, self.path, exc_info=e)
+        for t in threading.enumerate():
+            if t is not threading.current_thread() and type(t).__module__.startswith("orbax."):
+                threading.Thread.join(t, timeout=60)  # the base join: Orbax's re-raises
+        for tmp in self.path.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+        partial = self._dir(step)
+        if partial.is_dir() and not (partial / MANIFEST_NAME).is_file():
+            shutil.rmtree(partial, ignore_errors=True)
+        with contextlib.suppress(Exception):
+            self._mgr.reload()
+        kept = sorted(
+            int(d.name)
+            for d in self.path.iterdir()
+            if d.name.isdigit() and (d / MANIFEST_NAME).is_file()
+        )
+        what = (
+            f"kept the checkpoint(s) at step {', '.join(map(str, kept))}"
+            if kept
+            else "no earlier checkpoint exists"
+        )
+        return CheckpointSaveError(
+            f"could not write checkpoint step {step} in '{self.path}' ({_error_reason(e)}); "
+            f"removed its partial files, {what}"
+        )
 
     def _write_manifest(self, step_dir: Path, manifest: dict[str, Any]) -> None:
         _atomic_write_bytes(step_dir / MANIFEST_NAME, json.dumps(manifest, indent=1).encode())
@@ -1266,8 +1493,9 @@ class CheckpointStore:
             _leaf_name(i) for i, e in enumerate(manifest["leaves"]) if math.prod(e["data_shape"])
         ]
         rargs = {n: ocp.RestoreArgs(restore_type=np.ndarray) for n in names}
+        failure = None
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), _library_logs_to_debug():
                 warnings.simplefilter("ignore")
                 r = self._mgr.restore(
                     step,
@@ -1278,9 +1506,15 @@ class CheckpointStore:
                 )
             state, extra = dict(r["state"]), r["extra"]
         except Exception as e:  # Orbax/tensorstore raise many types on damaged files
-            raise CheckpointCorruptError(
-                f"step {step}: Orbax could not read it ({type(e).__name__}: {str(e)[:300]})"
-            ) from e
+            _log.debug("Orbax could not read step %d in '%s'", step, self.path, exc_info=e)
+            failure = f"step {step}: Orbax could not read it ({type(e).__name__}: {str(e)[:300]})"
+        if failure is not None:
+            # Not chained to Orbax's error: once it is gone, the read tasks Orbax abandoned
+            # are collected here and asyncio's "Task exception was never retrieved" for each
+            # goes to the debug log, not the terminal.
+            with _library_logs_to_debug():
+                gc.collect()
+            raise CheckpointCorruptError(failure)
         if set(state) != set(names):
             raise CheckpointCorruptError(f"step {step}: stored leaves differ from the manifest")
         if int(np.asarray(state[_STEP_LEAF])) != step:
@@ -1431,6 +1665,232 @@ def host_rng(seed: int, *stream: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([check_seed(seed), *map(int, stream)]))
 
 
+# ---------------------------------------------------------------------------------------------
+# Training CLIs: one writer per run directory, interrupts, library noise
+# ---------------------------------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+
+
+class RunLockedError(RuntimeError):
+    """Another process holds the run directory's writer lock (the message names it)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+class RunLock:
+    """Advisory writer lock of a run directory: `fcntl.flock` on `<run>/.lock`.
+
+    The holder's pid, host and start time are written into the file (and cleared on release),
+    so a refusal can name them. The kernel drops a flock when its process dies; the record a
+    killed process leaves behind is taken over with a `RuntimeWarning` when its pid no longer
+    runs on this host. A record of a live process on this host (a filesystem without working
+    flock) or of another host (its process cannot be checked from here) is refused, naming it.
+    """
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.directory = Path(directory)
+        self.path = self.directory / LOCK_NAME
+        self._fd: int | None = None
+
+    @staticmethod
+    def _read(fd: int) -> dict[str, Any]:
+        try:
+            data = json.loads(os.pread(fd, 4096, 0).decode() or "{}")
+        except (OSError, ValueError, UnicodeDecodeError):
+            return {}
+        return data if isinstance(data, dict) else {}
+
+    def _refusal(self, holder: dict[str, Any], why: str = "") -> RunLockedError:
+        who = f"process {holder.get('pid', '?')} on host {holder.get('host', '?')}"
+        since = f" (since {holder['since']})" if holder.get("since") else ""
+        return RunLockedError(
+            f"run directory '{self.directory}' is in use by {who}{since}{why}; only one "
+            "process may write a run: wait for it to end or stop it, then try again"
+        )
+
+    def acquire(self) -> RunLock:
+        """Take the lock (non-blocking); `RunLockedError` if another process holds it."""
+        if self._fd is not None:
+            raise RuntimeError(f"{self.path} is already held by this RunLock")
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise
+                raise self._refusal(self._read(fd)) from None
+            host, me = socket.gethostname(), os.getpid()
+            prev = self._read(fd)
+            pid = prev.get("pid")
+            if isinstance(pid, int) and (pid, prev.get("host")) != (me, host):
+                if prev.get("host") != host:
+                    raise self._refusal(
+                        prev,
+                        f", by its record in '{self.path}' (another host: it cannot be checked "
+                        "from here; if that process has ended, delete the file)",
+                    )
+                if _pid_alive(pid):
+                    raise self._refusal(
+                        prev,
+                        f", by its record in '{self.path}' (that process still runs; if it "
+                        "is not a faultquad run, delete the file)",
+                    )
+                warnings.warn(
+                    f"taking over the lock of '{self.directory}' left by process {pid} on "
+                    f"{host}, which no longer runs",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+            record = {"pid": me, "host": host, "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+            os.fsync(fd)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        """Clear the record and drop the lock (the file stays: removing it would race)."""
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            os.ftruncate(fd, 0)
+        except OSError:  # a full or read-only disk: the lock goes with the close anyway
+            pass
+        finally:
+            os.close(fd)
+
+    def __enter__(self) -> RunLock:
+        return self if self._fd is not None else self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+class TrainingInterrupted(Exception):  # noqa: N818 - like KeyboardInterrupt, not an error
+    """Training stopped on Ctrl-C (SIGINT) after writing a checkpoint at `step`."""
+
+    def __init__(self, step: int, run_dir: str | os.PathLike) -> None:
+        self.step, self.run_dir = step, Path(run_dir)
+        super().__init__(
+            f"interrupted: checkpoint at step {step} written in '{self.run_dir}'; continue "
+            f"with --resume {self.run_dir}"
+        )
+
+
+class TrainingSession:
+    """What a trainer's loop asks of its `training_session`: `say` and `stop_requested`."""
+
+    def __init__(self, run_dir: RunDir | None, quiet: bool) -> None:
+        self.run_dir = run_dir
+        self.quiet = quiet
+        self.interrupts = 0
+
+    @property
+    def stop_requested(self) -> bool:
+        """Whether Ctrl-C was pressed: checkpoint the current step and stop."""
+        return self.interrupts > 0
+
+    def say(self, text: str) -> None:
+        """A status line on stdout (unless quiet)."""
+        if not self.quiet:
+            print(text, flush=True)
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        self.interrupts += 1
+        if self.interrupts > 1:
+            raise KeyboardInterrupt
+        print(
+            "Ctrl-C: stopping after this iteration with a checkpoint (press again to stop at "
+            "once, without one)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+@contextlib.contextmanager
+def training_session(run_dir: RunDir | None, quiet: bool = False) -> Iterator[TrainingSession]:
+    """Everything a trainer holds while it writes `run_dir` (None: a process that writes
+    nothing): the run's `RunLock`; Orbax/absl/asyncio log records and the full tracebacks of
+    failures in `run_dir.log_path` instead of the terminal; Ctrl-C (SIGINT, main thread only)
+    as `stop_requested` for the loop to checkpoint and stop (a second one raises
+    `KeyboardInterrupt`)."""
+    session = TrainingSession(run_dir, quiet)
+    with contextlib.ExitStack() as stack:
+        if run_dir is not None:
+            stack.enter_context(run_dir.lock())
+            handler = logging.FileHandler(run_dir.log_path, encoding="utf-8", delay=True)
+            handler.setFormatter(
+                logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+            )
+            fq = logging.getLogger("faultquad")
+            saved = fq.level, fq.propagate
+            fq.addHandler(handler)
+            fq.setLevel(logging.DEBUG)
+            fq.propagate = False
+
+            def restore() -> None:
+                fq.removeHandler(handler)
+                handler.close()
+                fq.setLevel(saved[0])
+                fq.propagate = saved[1]
+
+            stack.callback(restore)
+            stack.enter_context(_library_logs_to_debug())
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGINT, session._on_sigint)
+            restored = signal.default_int_handler if previous is None else previous
+            stack.callback(signal.signal, signal.SIGINT, restored)
+        try:
+            yield session
+        except BaseException as e:
+            if not isinstance(e, TrainingInterrupted | KeyboardInterrupt):
+                _log.debug("training failed", exc_info=e)
+            raise
+
+
+def check_run_root(root: str | os.PathLike) -> None:
+    """ConfigError unless the `run_root` field names a directory a run can be created in."""
+    problem = writable_dir_problem(root)
+    if problem is not None:
+        raise ConfigError(
+            f"field 'run_root' (--run-root {root}): {problem}; choose a directory this user "
+            "can write"
+        )
+
+
+def check_resume_iterations(iterations: int, done: int, run_dir: str | os.PathLike) -> None:
+    """ValueError unless a resumed run's `iterations` reach the `done` steps it checkpointed."""
+    if iterations < done:
+        raise ValueError(
+            f"--iterations {iterations} is less than the {done} iterations run '{run_dir}' has "
+            f"done (its checkpoint is at step {done}); give --iterations >= {done} (nothing "
+            "was changed)"
+        )
+
+
+def print_compile_time(say: Any, what: str, compile_fn: Any) -> None:
+    """`say` a line before and after `compile_fn()` (an ahead-of-time jit compile), with its
+    time."""
+    say(f"compiling {what} ...")
+    t0 = time.perf_counter()
+    compile_fn()
+    say(f"compiled {what} in {time.perf_counter() - t0:.1f} s")
+
+
 # --------------------------------------------------------------------------- training CLIs
 
 
@@ -1449,15 +1909,32 @@ def check_resume_flags(
 def run_training_cli(
     train_fn: Any, config: Any, ns: argparse.Namespace, argv: Sequence[str]
 ) -> int:
-    """Call ``train_fn(config | None, resume=, quiet=, iterations=)`` as the CLIs do; exit code."""
+    """Call ``train_fn(config | None, resume=, quiet=, iterations=)`` as the CLIs do; exit code.
+
+    Every failure ends with one line on stderr: 2 for a refused configuration or run
+    directory, 1 for an I/O error while training (the full traceback is in the run's
+    train.log), 130 for Ctrl-C (after the checkpoint, if training had started)."""
     given = any(a.split("=")[0] == "--iterations" for a in argv)
     iterations = config.iterations if ns.resume and given else None
     try:
         path = train_fn(
             None if ns.resume else config, resume=ns.resume, quiet=ns.quiet, iterations=iterations
         )
-    except (ValueError, FileNotFoundError, FileExistsError, CheckpointError) as e:
+    except TrainingInterrupted as e:
+        print(str(e), file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print("interrupted before a checkpoint was written", file=sys.stderr)
+        return 130
+    except CheckpointSaveError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError, FileExistsError, CheckpointError, RunLockedError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
     print(f"run directory: {path}")
     return 0

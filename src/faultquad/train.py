@@ -791,6 +791,14 @@ def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
     return out
 
 
+def validate(config: TrainConfig) -> Trainer:
+    """The trainer of ``config``, built to check every derived constraint (e.g. ``env.ctrl_dt``
+    a multiple of the physics dt, sizes divisible by the devices) before anything is written."""
+    trainer = Trainer.build(config)
+    trainer.num_devices  # noqa: B018 - resolves the devices and checks the divisibility
+    return trainer
+
+
 def train(
     config: TrainConfig | None,
     resume: str | None = None,
@@ -799,7 +807,10 @@ def train(
 ) -> Path:
     """Run a new training (``config``) or continue one (``resume`` = its run directory).
 
-    A resumed run takes its stored config; ``iterations`` may extend it. Multi-process runs
+    A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
+    the checkpointed steps). Every check runs before anything is written; the run directory
+    has one writer (:class:`faultquad.runs.RunLock`); Ctrl-C checkpoints and raises
+    :class:`faultquad.runs.TrainingInterrupted`. Multi-process runs
     (:func:`faultquad.distributed.maybe_initialize_distributed`): every process computes, only
     process 0 writes the run directory (give ``--name`` so all processes agree on it).
     """
@@ -809,42 +820,79 @@ def train(
         if not (path / "config.json").is_file():
             raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
         run_dir = runs.RunDir(path.parent, path.name, resume=True)
-        config = run_dir.load_config(TrainConfig)
-        if iterations is not None:
-            config = dataclasses.replace(config, iterations=iterations)
     else:
         if config is None:
             raise ValueError("train() needs a config for a new run")
+        validate(config)
         name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         if not main:  # process 0 alone creates and writes the run directory
             return _train_worker(config, None, Path(config.run_root) / name)
+        runs.check_run_root(config.run_root)
         run_dir = runs.RunDir(config.run_root, name)
     if not main:
+        config = run_dir.load_config(TrainConfig)
+        if iterations is not None:
+            config = dataclasses.replace(config, iterations=iterations)
         return _train_worker(config, run_dir.path / "checkpoints", run_dir.path)
-    if resume:  # the stored config, possibly with more iterations
-        runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
-    else:
-        run_dir.write_config(config)
-    trainer = Trainer.build(config)
-    store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
-    start, state = _initial_state(trainer, store if resume else None)
-    logger = run_dir.metrics(
-        tensorboard=config.tensorboard, truncate_after=start if resume else None
-    )
-    run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
-    _loop(config, trainer, state, start, store, logger, quiet)
-    logger.close()
+    with runs.training_session(run_dir, quiet) as session:
+        if resume:
+            stored = run_dir.load_config(TrainConfig)
+            config = stored
+            if iterations is not None:
+                config = dataclasses.replace(config, iterations=iterations)
+        session.say(f"run directory: {run_dir.path}")
+        trainer = validate(config)
+        store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
+        start, state, extra = _initial_state(trainer, store if resume else None)
+        if resume:
+            runs.check_resume_iterations(config.iterations, start, run_dir.path)
+            if config != stored:  # the stored config, with more iterations
+                runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
+            session.say(
+                f"resumed from step {start} (of {config.iterations})"
+                if start
+                else "no checkpoint yet: starting from step 0"
+            )
+        else:
+            run_dir.write_config(config)
+        logger = run_dir.metrics(
+            tensorboard=config.tensorboard, truncate_after=start if resume else None
+        )
+        try:
+            run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+            wall0 = _resumed_wall_s(extra, logger, start)
+            stop, step = _loop(config, trainer, state, start, store, logger, session, wall0)
+        finally:
+            logger.close()
+        if stop == "interrupted":
+            raise runs.TrainingInterrupted(step, run_dir.path)
     return run_dir.path
 
 
-def _initial_state(trainer: Trainer, store: runs.CheckpointStore | None) -> tuple[int, TrainState]:
-    """(start iteration, state on the run's devices): the newest checkpoint or a fresh init."""
+def _resumed_wall_s(extra: dict[str, Any], logger: Any, start: int) -> float:
+    """Wall-clock seconds a resumed run had spent up to its checkpoint (0 for a new run): the
+    checkpoint's ``wall_s``, else (older checkpoints) that of the metrics record at its step."""
+    if start == 0:
+        return 0.0
+    if isinstance(extra.get("wall_s"), int | float):
+        return float(extra["wall_s"])
+    last = logger.last_record if logger is not None else None
+    if last is not None and last.get("step") == start and "wall_s" in last:
+        return float(last["wall_s"])
+    return 0.0
+
+
+def _initial_state(
+    trainer: Trainer, store: runs.CheckpointStore | None
+) -> tuple[int, TrainState, dict[str, Any]]:
+    """(start iteration, state on the run's devices, the checkpoint's extra JSON): the newest
+    checkpoint or a fresh init."""
     if store is not None:
         restored = store.restore_latest(_abstract_state(trainer))
         if restored is not None:
-            start, state, _ = restored
-            return start, trainer.place(state)
-    return 0, trainer.init()
+            start, state, extra = restored
+            return start, trainer.place(state), extra
+    return 0, trainer.init(), {}
 
 
 def _train_worker(config: TrainConfig, checkpoints: Path | None, path: Path) -> Path:
@@ -853,9 +901,26 @@ def _train_worker(config: TrainConfig, checkpoints: Path | None, path: Path) -> 
     store = None
     if checkpoints is not None and checkpoints.is_dir():
         store = runs.CheckpointStore(checkpoints, max_to_keep=None, create=False)
-    start, state = _initial_state(trainer, store)
-    _loop(config, trainer, state, start, None, None, quiet=True)
+    start, state, _ = _initial_state(trainer, store)
+    with runs.training_session(None, quiet=True) as session:
+        _loop(config, trainer, state, start, None, None, session, 0.0)
     return path
+
+
+def _compile(
+    config: TrainConfig, trainer: Trainer, state: TrainState, start: int, say: Any
+) -> None:
+    """Compile ahead of time the iteration functions the remaining iterations use (the jit
+    cache keeps them), with a line before and after."""
+    needed = []
+    if start < config.warmup_iterations:
+        needed.append(trainer.iteration_fn(warmup=True))
+    if config.iterations > max(start, config.warmup_iterations):
+        needed.append(trainer.iteration_fn(warmup=False))
+    if needed:
+        runs.print_compile_time(
+            say, "the training iteration", lambda: [fn.lower(state).compile() for fn in needed]
+        )
 
 
 def _loop(
@@ -865,15 +930,23 @@ def _loop(
     start: int,
     store: runs.CheckpointStore | None,
     logger: Any,
-    quiet: bool,
-) -> None:
+    session: runs.TrainingSession,
+    wall0: float,
+) -> tuple[str, int]:
     """Iterations ``start..config.iterations``; ``store`` / ``logger`` None on other processes
-    than 0 (they still take part in the collective gather of a checkpoint)."""
+    than 0 (they still take part in the collective gather of a checkpoint). Returns why it
+    stopped (``"done"``, ``"time"``: the time limit, ``"interrupted"``: Ctrl-C; the last two
+    after a checkpoint) and the last step. ``wall0``: wall-clock seconds of the run before
+    ``start``. Ctrl-C before the first iteration raises KeyboardInterrupt."""
     warm_fn = trainer.iteration_fn(warmup=True)
     learn_fn = trainer.iteration_fn(warmup=False)
+    t_start = time.time()  # wall_s and the time limit count the compilation
+    _compile(config, trainer, state, start, session.say)
+    if session.stop_requested and jax.process_count() == 1:
+        raise KeyboardInterrupt
     progress = runs.ProgressTracker(config.iterations, start_step=start)
     steps_per_it = config.num_seeds * config.num_envs * config.env_steps_per_iteration
-    t_start = time.time()
+    stop, step = "done", start
     for it in range(start, config.iterations):
         t0 = time.time()
         fn = warm_fn if it < config.warmup_iterations else learn_fn
@@ -888,11 +961,11 @@ def _loop(
             env_steps_per_s=steps_per_it / dt,
             grad_steps_per_s=config.num_seeds * grad_steps / dt,
             iteration_s=dt,
-            wall_s=time.time() - t_start,
+            wall_s=wall0 + time.time() - t_start,
         )
         if logger is not None:
             logger.log(it + 1, host)
-        if not quiet:
+        if not session.quiet:
             shown = {
                 k: host[k]
                 for k in ("episode_return", "fall_rate", "loss/critic", "kl")
@@ -900,17 +973,29 @@ def _loop(
             }
             print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
         out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
+        flags = np.asarray([out_of_time, session.stop_requested])
         if jax.process_count() > 1:  # every process must stop at the same iteration
-            out_of_time = bool(multihost_utils.broadcast_one_to_all(np.asarray(out_of_time)))
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations or out_of_time:
+            flags = np.asarray(multihost_utils.broadcast_one_to_all(flags))
+        out_of_time, interrupted = bool(flags[0]), bool(flags[1])
+        step = it + 1
+        last = step == config.iterations
+        if step % config.checkpoint_every == 0 or last or out_of_time or interrupted:
             host_state = distributed.to_host(state)  # collective when multi-process
             if store is not None:
-                extra = {"iteration": it + 1, "env_steps": host["env_steps"]}
-                store.save(it + 1, host_state, extra)
-        if out_of_time:
-            if not quiet:
-                print(f"time limit {config.time_limit_s} s reached after {it + 1} iterations")
+                extra = {
+                    "iteration": step,
+                    "env_steps": host["env_steps"],
+                    "wall_s": host["wall_s"],  # a resumed run's wall clock goes on from here
+                }
+                store.save(step, host_state, extra)
+        if interrupted and not last:
+            stop = "interrupted"
             break
+        if out_of_time:
+            session.say(f"time limit {config.time_limit_s} s reached after {step} iterations")
+            stop = "time"
+            break
+    return stop, step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -920,7 +1005,7 @@ def main(argv: list[str] | None = None) -> int:
     if train_mb.handles(argv):
         return train_mb.main(argv)
     distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
-    parser = argparse.ArgumentParser(
+    parser = runs.ArgumentParser(
         prog="python -m faultquad.train",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -929,12 +1014,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     # --method selects the matching preset unless --preset is given explicitly.
-    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre = runs.ArgumentParser(prog=parser.prog, add_help=False, allow_abbrev=False)
     pre.add_argument("--method", default="ref_metarl")
     pre.add_argument("--preset", default=None)
     pre.add_argument("--config", default=None)
     known, _ = pre.parse_known_args(argv)
-    if known.config and not any(a == "--method" or a.startswith("--method=") for a in argv):
+    method_flag = any(a == "--method" or a.startswith("--method=") for a in argv)
+    if known.config and not method_flag:
         try:  # a config file's method picks the preset too
             known.method = runs.load_config_file(known.config).get("method", known.method)
         except (OSError, ValueError) as e:
@@ -945,6 +1031,13 @@ def main(argv: list[str] | None = None) -> int:
         config, ns = runs.parse_args_and_config(TrainConfig, argv, PRESETS, parser=parser)
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
+    preset_method = PRESETS[ns.preset]["method"] if ns.preset else None
+    if preset_method is not None and config.method != preset_method and not ns.resume:
+        source = f"--method {config.method}" if method_flag else f"--config {ns.config}"
+        parser.error(
+            f"--preset {ns.preset} trains the {preset_method} method but {source} names "
+            f"method {config.method}; give one of them (--method alone selects its preset)"
+        )
     if ns.resume:
         runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--preset"))
     return runs.run_training_cli(train, config, ns, argv)

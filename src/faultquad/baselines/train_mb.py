@@ -56,7 +56,6 @@ bit-identically (same seed, same device).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
@@ -512,16 +511,22 @@ def _host(metrics: dict[str, Array]) -> dict[str, float]:
     return {k: float(np.asarray(v)) for k, v in metrics.items()}
 
 
-def _load_resume(resume: str, iterations: int | None) -> tuple[runs.RunDir, MBTrainConfig]:
-    path = Path(resume)
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
-    run_dir = runs.RunDir(path.parent, path.name, resume=True)
-    config = run_dir.load_config(MBTrainConfig)
-    if iterations is not None and iterations != config.iterations:
-        config = dataclasses.replace(config, iterations=iterations)
-        runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
-    return run_dir, config
+def validate(config: MBTrainConfig) -> MBTrainer:
+    """The trainer of ``config``, built to check every derived constraint (e.g. ``env.ctrl_dt``
+    a multiple of the physics dt) before anything is written."""
+    return MBTrainer.build(config)
+
+
+def _resumed_wall_s(extra: dict[str, Any], logger: runs.MetricsLogger, start: int) -> float:
+    """Wall-clock seconds of a resumed run up to its checkpoint (see faultquad.train)."""
+    if start == 0:
+        return 0.0
+    if isinstance(extra.get("wall_s"), int | float):
+        return float(extra["wall_s"])
+    last = logger.last_record
+    if last is not None and last.get("step") == start and "wall_s" in last:
+        return float(last["wall_s"])
+    return 0.0
 
 
 def train(
@@ -532,32 +537,94 @@ def train(
 ) -> Path:
     """Run a new training (``config``) or continue one (``resume`` = its run directory).
 
-    A resumed run takes its stored config; ``iterations`` may extend it.
+    A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
+    the checkpointed steps). As :func:`faultquad.train.train`: checks before anything is
+    written, one writer per run directory, Ctrl-C checkpoints and raises
+    :class:`faultquad.runs.TrainingInterrupted`.
     """
     if resume:
-        run_dir, config = _load_resume(resume, iterations)
+        path = Path(resume)
+        if not (path / "config.json").is_file():
+            raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
+        run_dir = runs.RunDir(path.parent, path.name, resume=True)
     else:
         if config is None:
             raise ValueError("train() needs a config for a new run")
+        validate(config)
+        runs.check_run_root(config.run_root)
         name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         run_dir = runs.RunDir(config.run_root, name)
-        run_dir.write_config(config)
-    trainer = MBTrainer.build(config)
-    store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
-    start, state = 0, None
-    if resume:
-        restored = store.restore_latest(trainer.abstract_state())
-        if restored is not None:
-            start, state, _ = restored
-    if state is None:
-        state = trainer.init(config.seed)
-    logger = run_dir.metrics(
-        tensorboard=config.tensorboard, truncate_after=start if resume else None
-    )
-    run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+    with runs.training_session(run_dir, quiet) as session:
+        if resume:
+            stored = run_dir.load_config(MBTrainConfig)
+            config = stored
+            if iterations is not None:
+                config = dataclasses.replace(config, iterations=iterations)
+        session.say(f"run directory: {run_dir.path}")
+        trainer = validate(config)
+        store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
+        start, state, extra = 0, None, {}
+        if resume:
+            restored = store.restore_latest(trainer.abstract_state())
+            if restored is not None:
+                start, state, extra = restored
+            runs.check_resume_iterations(config.iterations, start, run_dir.path)
+            if config != stored:
+                runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
+            session.say(
+                f"resumed from step {start} (of {config.iterations})"
+                if start
+                else "no checkpoint yet: starting from step 0"
+            )
+        else:
+            run_dir.write_config(config)
+        if state is None:
+            state = trainer.init(config.seed)
+        logger = run_dir.metrics(
+            tensorboard=config.tensorboard, truncate_after=start if resume else None
+        )
+        try:
+            run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
+            stop, step = _loop(
+                config, trainer, state, start, store, logger, session,
+                _resumed_wall_s(extra, logger, start),
+            )  # fmt: skip
+        finally:
+            logger.close()
+        if stop == "interrupted":
+            raise runs.TrainingInterrupted(step, run_dir.path)
+    return run_dir.path
+
+
+def _loop(
+    config: MBTrainConfig,
+    trainer: MBTrainer,
+    state: MBState,
+    start: int,
+    store: runs.CheckpointStore,
+    logger: runs.MetricsLogger,
+    session: runs.TrainingSession,
+    wall0: float,
+) -> tuple[str, int]:
+    """Iterations ``start..config.iterations``: why it stopped (``"done"``, ``"time"``,
+    ``"interrupted"``, the last two after a checkpoint) and the last step."""
+    t_start = time.time()  # wall_s and the time limit count the compilation
+    if start < config.iterations:
+
+        def compile_all() -> None:
+            trainer.collect.lower(state, jnp.asarray(True)).compile()
+            trainer.fit.lower(state).compile()
+            if config.iterations > max(start, config.random_iterations):  # time_planning's
+                params = MBParams(state.model.params, state.model.norm)
+                obs, key = state.env_state.obs, jax.random.key(0)
+                trainer.act_jit.lower(params, state.memory, obs, key).compile()
+
+        runs.print_compile_time(session.say, "collection and model fit", compile_all)
+    if session.stop_requested:
+        raise KeyboardInterrupt
     progress = runs.ProgressTracker(config.iterations, start_step=start)
     steps_per_it = config.num_envs * config.steps_per_iteration
-    t_start = time.time()
+    stop, step = "done", start
     for it in range(start, config.iterations):
         random_actions = it < config.random_iterations
         t0 = time.perf_counter()
@@ -577,24 +644,30 @@ def train(
             collect_ms_per_step=1e3 * (t1 - t0) / config.steps_per_iteration,
             collect_s=t1 - t0,
             fit_s=t2 - t1,
-            wall_s=time.time() - t_start,
+            wall_s=wall0 + time.time() - t_start,
         )
         if not random_actions:
             host["plan_ms_per_step"] = trainer.time_planning(state)
         logger.log(it + 1, host)
-        if not quiet:
+        if not session.quiet:
             loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
             shown = {k: host[k] for k in ("episode_return", "fall_rate", loss_key) if k in host}
             print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
         out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
-        if (it + 1) % config.checkpoint_every == 0 or it + 1 == config.iterations or out_of_time:
-            store.save(it + 1, state, {"iteration": it + 1, "env_steps": host["env_steps"]})
-        if out_of_time:
-            if not quiet:
-                print(f"time limit {config.time_limit_s} s reached after {it + 1} iterations")
+        interrupted = session.stop_requested
+        step = it + 1
+        last = step == config.iterations
+        if step % config.checkpoint_every == 0 or last or out_of_time or interrupted:
+            extra = {"iteration": step, "env_steps": host["env_steps"], "wall_s": host["wall_s"]}
+            store.save(step, state, extra)
+        if interrupted and not last:
+            stop = "interrupted"
             break
-    logger.close()
-    return run_dir.path
+        if out_of_time:
+            session.say(f"time limit {config.time_limit_s} s reached after {step} iterations")
+            stop = "time"
+            break
+    return stop, step
 
 
 # --------------------------------------------------------------------------- evaluation hook
@@ -719,7 +792,7 @@ def handles(argv: list[str]) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(
+    parser = runs.ArgumentParser(
         prog="python -m faultquad.baselines.train_mb",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
         allow_abbrev=False,
