@@ -275,6 +275,38 @@ def test_termination_truncation_and_observation(env, vreset, vstep):
     )
 
 
+def test_lock_angle_spread_draws_angles_within_range_and_the_lock_holds_there(vreset, vstep):
+    """FaultSet.sample with a spread: the task id and mask stay, each locked angle moves by at
+    most the spread (clipped to the joint range), unlocked ones not at all, the draws cover the
+    interval, and the env holds the joint at the drawn angle."""
+    fault_set = faults.parse_fault_set("FL_hip,HR_knee")
+    n, spread = 256, 0.5
+    ids, fault = fault_set.sample(jax.random.PRNGKey(3), (n,), lock_angle_spread=spread)
+    base = np.asarray(fault_set.faults.lock_angle)[np.asarray(ids)]
+    mask = np.asarray(fault.lock_mask)
+    np.testing.assert_array_equal(mask, np.asarray(fault_set.faults.lock_mask)[np.asarray(ids)])
+    moved = np.asarray(fault.lock_angle) - base
+    assert np.all(moved[~mask] == 0.0)
+    assert np.all(np.abs(moved[mask]) <= spread + 1e-6)
+    assert moved[mask].min() < -0.4 and moved[mask].max() > 0.4  # covers the interval
+    lo, hi = robot.JOINT_RANGE[:, 0], robot.JOINT_RANGE[:, 1]
+    assert np.all((np.asarray(fault.lock_angle) >= lo) & (np.asarray(fault.lock_angle) <= hi))
+    # Clipping at the joint range: a knee locked near its upper limit stays inside it.
+    _, near_limit = faults.parse_fault("HR_knee@2.7")
+    clipped = faults.spread_lock_angles(jax.random.PRNGKey(0), near_limit, 1.0)
+    assert float(clipped.lock_angle[11]) <= robot.JOINT_RANGE[11, 1]
+    # The first 12 draws run in the env: each locked joint starts and stays at its own angle.
+    some = jax.tree.map(lambda x: x[:12], fault)
+    state = vreset(jax.random.split(jax.random.PRNGKey(4), 12), some, ids[:12])
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (12, 1)), jnp.float32)
+    for _ in range(25):  # 0.5 s of standing commands
+        state = vstep(state, cmd)
+    q = np.asarray(state.data.qpos[:, 7:])
+    locked = np.asarray(some.lock_mask)
+    np.testing.assert_allclose(q[locked], np.asarray(some.lock_angle)[locked], atol=0.01)
+    assert np.ptp(np.asarray(some.lock_angle)[locked]) > 0.3  # the angles really differ
+
+
 def test_vec_env_auto_reset_draws_faults_and_keeps_transition(env):
     fault_set = faults.parse_fault_set("train")
     vec = E.VecEnv(env, fault_set, num_envs=8)

@@ -622,23 +622,33 @@ DATA_STATE_FIELDS: tuple[str, ...] = (
 
 
 class VecEnv:
-    """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``.
+    """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``
+    (its lock angles moved by up to ``lock_angle_spread`` rad, :meth:`FaultSet.sample`).
 
     ``info["next_obs"]`` holds the true next observation of the transition just taken (before an
     auto-reset replaced ``obs``); ``info["nan_reset"]`` marks transitions that must not be learnt
     from.
     """
 
-    def __init__(self, env: FaultQuadEnv, fault_set: FaultSet, num_envs: int) -> None:
+    def __init__(
+        self,
+        env: FaultQuadEnv,
+        fault_set: FaultSet,
+        num_envs: int,
+        lock_angle_spread: float = 0.0,
+    ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not lock_angle_spread >= 0.0:
+            raise ValueError(f"lock_angle_spread must be >= 0 rad, got {lock_angle_spread}")
         self.env = env
         self.fault_set = fault_set
         self.num_envs = num_envs
+        self.lock_angle_spread = float(lock_angle_spread)
 
     def _reset_one(self, rng: jax.Array, kinematics: bool = True) -> State:
         fault_rng, reset_rng = jax.random.split(rng)
-        task_id, fault = self.fault_set.sample(fault_rng)
+        task_id, fault = self.fault_set.sample(fault_rng, lock_angle_spread=self.lock_angle_spread)
         return self.env.reset(reset_rng, fault, task_id, kinematics=kinematics)
 
     def reset(self, rng: jax.Array) -> State:

@@ -159,10 +159,30 @@ class FaultSet:
     def __getitem__(self, index: jax.Array | int) -> Fault:
         return jax.tree.map(lambda x: x[index], self.faults)
 
-    def sample(self, rng: jax.Array, shape: Sequence[int] = ()) -> tuple[jax.Array, Fault]:
-        """Draw task ids uniformly and return (task_id int32, the matching Faults)."""
-        task_id = jax.random.randint(rng, tuple(shape), 0, self.size, dtype=jnp.int32)
-        return task_id, self[task_id]
+    def sample(
+        self, rng: jax.Array, shape: Sequence[int] = (), lock_angle_spread: float = 0.0
+    ) -> tuple[jax.Array, Fault]:
+        """Draw task ids uniformly and return (task_id int32, the matching Faults).
+
+        ``lock_angle_spread`` (rad) > 0 moves every lock angle by an offset drawn uniformly in
+        [-spread, spread] (clipped to the joint's range): the task id stays, the angle varies.
+        """
+        id_rng, angle_rng = jax.random.split(rng)
+        task_id = jax.random.randint(id_rng, tuple(shape), 0, self.size, dtype=jnp.int32)
+        fault = self[task_id]
+        if lock_angle_spread > 0.0:
+            return task_id, spread_lock_angles(angle_rng, fault, lock_angle_spread)
+        return task_id, fault
+
+
+def spread_lock_angles(rng: jax.Array, fault: Fault, spread: float) -> Fault:
+    """``fault`` with each locked joint's angle moved by U(-spread, spread) rad, clipped to the
+    joint range (unlocked joints keep theirs)."""
+    offset = jax.random.uniform(rng, fault.lock_angle.shape, minval=-spread, maxval=spread)
+    offset = jnp.where(fault.lock_mask, offset, 0.0)
+    lo, hi = jnp.asarray(robot.JOINT_RANGE[:, 0]), jnp.asarray(robot.JOINT_RANGE[:, 1])
+    angle = jnp.clip(fault.lock_angle + offset, lo, hi).astype(fault.lock_angle.dtype)
+    return fault.replace(lock_angle=angle)
 
 
 def parse_fault_set(spec: str | Sequence[str]) -> FaultSet:

@@ -103,6 +103,13 @@ class TrainConfig:
     train_locks: str = field(
         default="train", metadata={"help": "fault spec of the training tasks (faults.py syntax)"}
     )
+    lock_angle_spread: float = field(
+        default=0.0,
+        metadata={
+            "help": "training only: each episode's lock angles moved by U(-spread, spread) rad "
+            "around the fault's (clipped to the joint range); 0: the fault's angles"
+        },
+    )
     iterations: int = field(default=30, metadata={"help": "training iterations"})
     env_steps_per_iteration: int = field(
         default=25, metadata={"help": "control steps per env collected per iteration"}
@@ -197,6 +204,10 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not self.lock_angle_spread >= 0.0:
+            raise ValueError(
+                f"TrainConfig.lock_angle_spread must be >= 0 rad, got {self.lock_angle_spread}"
+            )
         if self.collection not in COLLECTIONS:
             raise ValueError(
                 f"TrainConfig.collection={self.collection!r}; allowed: {', '.join(COLLECTIONS)}"
@@ -327,7 +338,7 @@ class Trainer:
     @classmethod
     def _build(cls, config: TrainConfig) -> Trainer:
         env = fq_env.FaultQuadEnv(config.env)
-        vec = fq_env.VecEnv(env, config.fault_set, config.num_envs)
+        vec = fq_env.VecEnv(env, config.fault_set, config.num_envs, config.lock_angle_spread)
         networks = losses.make_networks_from_config(
             env.observation_size, env.action_size, config.agent
         )
