@@ -63,6 +63,7 @@ REWARD_TERMS: tuple[str, ...] = (
     "foot_contact",
     "heading",
     "overspeed",
+    "pose",
 )
 #: The terms a function of the observation alone (:func:`reward_from_obs`).
 OBS_REWARD_TERMS: tuple[str, ...] = tuple(
@@ -124,6 +125,13 @@ class RewardConfig:
     overspeed: float = field(
         default=0.0,
         metadata={"help": "weight of -(max(v_x - v_d, 0) / v_d)^2, world frame (ours)"},
+    )
+    pose: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
+            "distance from the standing pose, where the locks sit (ours)"
+        },
     )
 
 
@@ -278,6 +286,13 @@ def reward_heading(yaw: jax.Array) -> jax.Array:
     return -(wrapped**2)
 
 
+def reward_pose(joint_pos: jax.Array) -> jax.Array:
+    """Ours (not in the paper): -sum_j (q_j - J_init_j)^2 over the 12 joints, rad^2. The locks
+    hold a joint at the standing pose J_init; a policy whose walking posture is far from it
+    meets a lock it never saw (docs/training.md, "Posture")."""
+    return -jnp.sum((joint_pos - jnp.asarray(robot.J_INIT, joint_pos.dtype)) ** 2)
+
+
 def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
     """Ours (not in the paper): -(max(v_x - v_d, 0) / v_d)^2; term (1) is capped at v_d but
     nothing in the paper's six terms stops the robot from running faster than commanded."""
@@ -303,6 +318,7 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
         power=jnp.zeros(()),
         point_heights=jnp.ones(8),
         foot_contact=next_obs[OBS_SLICES["foot_contact"]],
+        joint_pos=next_obs[OBS_SLICES["joint_pos"]],
     )
     terms = reward_terms(cfg, q)
     return sum(terms[k] for k in OBS_REWARD_TERMS)
@@ -318,6 +334,7 @@ class StepQuantities:
     power: jax.Array  # () W, mean over the physics steps of sum |tau qd|
     point_heights: jax.Array  # (8,) m, torso corners and knees
     foot_contact: jax.Array  # (4,) 0/1
+    joint_pos: jax.Array  # (12,) rad
 
 
 def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
@@ -335,6 +352,7 @@ def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
         "foot_contact": reward_foot_contact(q.foot_contact),
         "heading": reward_heading(q.rpy[2]),
         "overspeed": reward_overspeed(q.base_vel_world, v_d),
+        "pose": reward_pose(q.joint_pos),
     }
     return {k: getattr(w, k) * unweighted[k] for k in REWARD_TERMS}
 
@@ -555,6 +573,7 @@ class FaultQuadEnv:
                 power=power,
                 point_heights=heights,
                 foot_contact=foot_contact,
+                joint_pos=data.qpos[7:],
             ),
         )
         reward = sum(terms.values())

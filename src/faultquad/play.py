@@ -75,6 +75,7 @@ def measure(
         power=power,
         point_heights=point_heights,
         foot_contact=foot_contact,
+        joint_pos=qpos[7:],
     )
     terms = fq_env.reward_terms(cfg, q)
     fallen = fq_env.has_fallen(cfg, qpos[2], rpy)
