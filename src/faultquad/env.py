@@ -63,6 +63,7 @@ REWARD_TERMS: tuple[str, ...] = (
     "foot_contact",
     "heading",
     "overspeed",
+    "pose",
 )
 #: The terms a function of the observation alone (:func:`reward_from_obs`).
 OBS_REWARD_TERMS: tuple[str, ...] = tuple(
@@ -124,6 +125,13 @@ class RewardConfig:
     overspeed: float = field(
         default=0.0,
         metadata={"help": "weight of -(max(v_x - v_d, 0) / v_d)^2, world frame (ours)"},
+    )
+    pose: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
+            "distance from the standing pose, where the locks sit (ours)"
+        },
     )
 
 
@@ -278,6 +286,13 @@ def reward_heading(yaw: jax.Array) -> jax.Array:
     return -(wrapped**2)
 
 
+def reward_pose(joint_pos: jax.Array) -> jax.Array:
+    """Ours (not in the paper): -sum_j (q_j - J_init_j)^2 over the 12 joints, rad^2. The locks
+    hold a joint at the standing pose J_init; a policy whose walking posture is far from it
+    meets a lock it never saw (docs/training.md, "Posture")."""
+    return -jnp.sum((joint_pos - jnp.asarray(robot.J_INIT, joint_pos.dtype)) ** 2)
+
+
 def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
     """Ours (not in the paper): -(max(v_x - v_d, 0) / v_d)^2; term (1) is capped at v_d but
     nothing in the paper's six terms stops the robot from running faster than commanded."""
@@ -303,6 +318,7 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
         power=jnp.zeros(()),
         point_heights=jnp.ones(8),
         foot_contact=next_obs[OBS_SLICES["foot_contact"]],
+        joint_pos=next_obs[OBS_SLICES["joint_pos"]],
     )
     terms = reward_terms(cfg, q)
     return sum(terms[k] for k in OBS_REWARD_TERMS)
@@ -318,6 +334,7 @@ class StepQuantities:
     power: jax.Array  # () W, mean over the physics steps of sum |tau qd|
     point_heights: jax.Array  # (8,) m, torso corners and knees
     foot_contact: jax.Array  # (4,) 0/1
+    joint_pos: jax.Array  # (12,) rad
 
 
 def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
@@ -335,6 +352,7 @@ def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
         "foot_contact": reward_foot_contact(q.foot_contact),
         "heading": reward_heading(q.rpy[2]),
         "overspeed": reward_overspeed(q.base_vel_world, v_d),
+        "pose": reward_pose(q.joint_pos),
     }
     return {k: getattr(w, k) * unweighted[k] for k in REWARD_TERMS}
 
@@ -555,6 +573,7 @@ class FaultQuadEnv:
                 power=power,
                 point_heights=heights,
                 foot_contact=foot_contact,
+                joint_pos=data.qpos[7:],
             ),
         )
         reward = sum(terms.values())
@@ -622,23 +641,33 @@ DATA_STATE_FIELDS: tuple[str, ...] = (
 
 
 class VecEnv:
-    """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``.
+    """A batch of environments with auto-reset; each reset draws a fault from ``fault_set``
+    (its lock angles moved by up to ``lock_angle_spread`` rad, :meth:`FaultSet.sample`).
 
     ``info["next_obs"]`` holds the true next observation of the transition just taken (before an
     auto-reset replaced ``obs``); ``info["nan_reset"]`` marks transitions that must not be learnt
     from.
     """
 
-    def __init__(self, env: FaultQuadEnv, fault_set: FaultSet, num_envs: int) -> None:
+    def __init__(
+        self,
+        env: FaultQuadEnv,
+        fault_set: FaultSet,
+        num_envs: int,
+        lock_angle_spread: float = 0.0,
+    ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not lock_angle_spread >= 0.0:
+            raise ValueError(f"lock_angle_spread must be >= 0 rad, got {lock_angle_spread}")
         self.env = env
         self.fault_set = fault_set
         self.num_envs = num_envs
+        self.lock_angle_spread = float(lock_angle_spread)
 
     def _reset_one(self, rng: jax.Array, kinematics: bool = True) -> State:
         fault_rng, reset_rng = jax.random.split(rng)
-        task_id, fault = self.fault_set.sample(fault_rng)
+        task_id, fault = self.fault_set.sample(fault_rng, lock_angle_spread=self.lock_angle_spread)
         return self.env.reset(reset_rng, fault, task_id, kinematics=kinematics)
 
     def reset(self, rng: jax.Array) -> State:
