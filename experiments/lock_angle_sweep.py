@@ -1,0 +1,74 @@
+"""Does a policy fail on a lock because of *where* the joint is locked? For each export: the
+policy's own posture (mean measured angle of each named joint while walking healthy) and its
+Table III criteria with that joint locked at a grid of angles (the paper's protocol).
+
+    python experiments/lock_angle_sweep.py EXPORT [EXPORT ...] --joints HL_hip,HR_hip \
+        --angles=-1.5,-1.2,-0.9,-0.6 --episodes 16 --out OUT.md
+
+A policy whose falls vanish once the lock angle is near its own posture fails on the posture
+mismatch, not on the lock as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from faultquad import evaluate, faults, robot
+
+
+def posture(source: evaluate.PolicySource, joints: list[str], episodes: int) -> dict[str, float]:
+    """Mean measured angle (rad) of each joint over the healthy episodes' steps."""
+    res = evaluate.evaluate_source(
+        source, faults.parse_fault_set("none"), seeds=1, episodes=episodes, record_qpos=True
+    )
+    q = res.records["qpos"][0, 0, :, 1:, 7:]  # (E, T, 12), steps after the reset
+    return {j: float(q[..., robot.JOINT_NAMES.index(j)].mean()) for j in joints}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("exports", nargs="+", help="policy exports (faultquad.export)")
+    p.add_argument("--joints", default="HL_hip,HR_hip", help="motors to lock, one at a time")
+    p.add_argument("--angles", default="-1.5,-1.2,-0.9,-0.6", help="lock angles (rad)")
+    p.add_argument("--episodes", type=int, default=16, help="episodes per cell")
+    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    args = p.parse_args(argv)
+    joints = args.joints.split(",")
+    angles = [float(a) for a in args.angles.split(",")]
+    specs = [f"{j}@{a:g}" for j in joints for a in angles]
+    fault_set = faults.parse_fault_set(specs)  # checks names and ranges before any rollout
+    lines = [
+        "# Lock angle against the policy's posture",
+        "",
+        f"`python experiments/lock_angle_sweep.py {' '.join(args.exports)} --joints "
+        f"{args.joints} --angles={args.angles} --episodes {args.episodes}`; {args.episodes} "
+        "episodes per cell, the paper's protocol (1 s exploration, then the scored 5 s "
+        "episode). Posture: the joint's mean measured angle while walking healthy. Cells: "
+        "falls / x (m) / mean |yaw| (rad).",
+        "",
+        "| export | joint | posture (rad) | " + " | ".join(f"@{a:g}" for a in angles) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
+    ]
+    for export in args.exports:
+        source = evaluate.load_export_source(export)
+        own = posture(source, joints, args.episodes)
+        res = evaluate.evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
+        for j in joints:
+            cells = []
+            for a in angles:
+                m = res.per_episode[f"{j}@{a:g}"]
+                cells.append(
+                    f"{m['fall_rate'].mean():.2f} / {m['x_distance'].mean():.2f} / "
+                    f"{m['yaw'].mean():.3f}"
+                )
+            lines.append(f"| {export} | {j} | {own[j]:.2f} | " + " | ".join(cells) + " |")
+            print(lines[-1], flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
