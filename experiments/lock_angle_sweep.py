@@ -1,8 +1,9 @@
-"""Does a policy fail on a lock because of *where* the joint is locked? For each export: the
-policy's own posture (mean measured angle of each named joint while walking healthy) and its
-Table III criteria with that joint locked at a grid of angles (the paper's protocol).
+"""Does a policy fail on a lock because of *where* the joint is locked? For each source (export,
+run directory or ``reference``): its own posture (mean measured angle of each named joint while
+walking healthy) and its Table III criteria with that joint locked at a grid of angles (the
+paper's protocol).
 
-    python experiments/lock_angle_sweep.py EXPORT [EXPORT ...] --joints HL_hip,HR_hip \
+    python experiments/lock_angle_sweep.py SOURCE [SOURCE ...] --joints HL_hip,HR_hip \
         --angles=-1.5,-1.2,-0.9,-0.6 --episodes 16 --out OUT.md
 
 A policy whose falls vanish once the lock angle is near its own posture fails on the posture
@@ -29,7 +30,7 @@ def posture(source: evaluate.PolicySource, joints: list[str], episodes: int) -> 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("exports", nargs="+", help="policy exports (faultquad.export)")
+    p.add_argument("exports", nargs="+", help="exports, run directories or 'reference'")
     p.add_argument("--joints", default="HL_hip,HR_hip", help="motors to lock, one at a time")
     p.add_argument("--angles", default="-1.5,-1.2,-0.9,-0.6", help="lock angles (rad)")
     p.add_argument("--episodes", type=int, default=16, help="episodes per cell")
@@ -48,11 +49,11 @@ def main(argv: list[str] | None = None) -> int:
         "episode). Posture: the joint's mean measured angle while walking healthy. Cells: "
         "falls / x (m) / mean |yaw| (rad).",
         "",
-        "| export | joint | posture (rad) | " + " | ".join(f"@{a:g}" for a in angles) + " |",
+        "| source | joint | posture (rad) | " + " | ".join(f"@{a:g}" for a in angles) + " |",
         "| --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
     ]
     for export in args.exports:
-        source = evaluate.load_export_source(export)
+        source = evaluate.load_source(export)
         own = posture(source, joints, args.episodes)
         res = evaluate.evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:
