@@ -2,7 +2,7 @@
 (``episode_return/seed<k>`` of ``metrics.jsonl``) averaged over a window around each time,
 mean ± 95 % CI over the vmapped seeds, and the curves over wall-clock and env steps.
 
-    python experiments/curve_ab.py A=DIR/run_a/metrics.jsonl B=DIR/run_b/metrics.jsonl \
+    python experiments/curve_ab.py A=DIR/run_a/metrics.jsonl B=DIR/run_b/metrics.jsonl.gz \
         --at 60,120,180,240,290 --out DIR/ab
 
 writes ``DIR/ab.md`` and ``DIR/ab_wall.png`` / ``DIR/ab_steps.png``. The training return is the
@@ -12,6 +12,7 @@ stochastic policy's on the run's own training locks, not an evaluation.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 from pathlib import Path
 
@@ -22,7 +23,9 @@ from faultquad import figures, metrics
 
 def load(path: Path) -> dict[str, np.ndarray]:
     """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl."""
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    opener = gzip.open if path.suffix == ".gz" else open  # stored runs keep it gzipped
+    with opener(path, "rt", encoding="utf-8") as f:
+        rows = [json.loads(line) for line in f if line.strip()]
     seeds = sorted(k for k in rows[0] if k.startswith("episode_return/seed"))
     if not seeds:  # a single-seed run logs only the mean
         seeds = ["episode_return"]
