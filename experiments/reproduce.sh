@@ -23,9 +23,16 @@
 #                                               MB_TRAIN_S seconds each, default 90), eval,
 #                                               planning cost (bench_mpc.py)
 #   reference                                   the generator alone: eval + reference table
+#   ab NAME                                     one A/B arm of ref_metarl (results/ab_hindhip/):
+#                                               SEEDS (5) x 2048 envs, ITERATIONS (730) training
+#                                               iterations (equal env and gradient steps on any
+#                                               card; 400 s wall-clock cap), TRAIN_FLAGS = the
+#                                               arm's one change, eval of the run (no export);
+#                                               e.g. TRAIN_FLAGS="--env.reward.pose 0.2"
+#                                               bash experiments/reproduce.sh ab pose02
 set -euo pipefail
 cd "$(dirname "$0")/.."
-job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference)}
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference ab NAME)}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
     default_seeds=3; [[ $job == ref_metarl || $job == ref_sac ]] && default_seeds=5
@@ -43,5 +50,10 @@ case $job in
       eval:grbal,rebal mpc ;;
   reference)
     bash experiments/gpu_job.sh eval:reference reference ;;
+  ab)
+    name=ref_metarl_${2:?usage: reproduce.sh ab NAME (the arm, e.g. baseline or pose02)}
+    GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name TRAIN_FLAGS="--num-envs 2048 --replay-capacity \
+100000 --iterations ${ITERATIONS:-730} ${TRAIN_FLAGS:-}" \
+      bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "eval:$name" ;;
   *) echo "unknown job $job"; exit 2 ;;
 esac
