@@ -18,13 +18,17 @@ from pathlib import Path
 from faultquad import evaluate, faults, robot
 
 
-def posture(source: evaluate.PolicySource, joints: list[str], episodes: int) -> dict[str, float]:
-    """Mean measured angle (rad) of each joint over the healthy episodes' steps."""
+def posture(
+    source: evaluate.PolicySource, joints: list[str], episodes: int
+) -> tuple[dict[str, float], float]:
+    """Mean measured angle (rad) of each joint over the healthy episodes' steps, and the mean
+    of sum_j (q_j - J_init_j)^2 (rad^2, the unweighted ``pose`` reward term, negated)."""
     res = evaluate.evaluate_source(
         source, faults.parse_fault_set("none"), seeds=1, episodes=episodes, record_qpos=True
     )
     q = res.records["qpos"][0, 0, :, 1:, 7:]  # (E, T, 12), steps after the reset
-    return {j: float(q[..., robot.JOINT_NAMES.index(j)].mean()) for j in joints}
+    pose = float(((q - robot.J_INIT) ** 2).sum(-1).mean())
+    return {j: float(q[..., robot.JOINT_NAMES.index(j)].mean()) for j in joints}, pose
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,15 +50,18 @@ def main(argv: list[str] | None = None) -> int:
         f"`python experiments/lock_angle_sweep.py {' '.join(args.exports)} --joints "
         f"{args.joints} --angles={args.angles} --episodes {args.episodes}`; {args.episodes} "
         "episodes per cell, the paper's protocol (1 s exploration, then the scored 5 s "
-        "episode). Posture: the joint's mean measured angle while walking healthy. Cells: "
-        "falls / x (m) / mean |yaw| (rad).",
+        "episode). Posture: the joint's mean measured angle while walking healthy; Σ(q − "
+        "J_init)²: the whole posture's distance from the standing pose (rad², mean over those "
+        "steps). Cells: falls / x (m) / mean |yaw| (rad).",
         "",
-        "| source | joint | posture (rad) | " + " | ".join(f"@{a:g}" for a in angles) + " |",
-        "| --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
+        "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | "
+        + " | ".join(f"@{a:g}" for a in angles)
+        + " |",
+        "| --- | --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
     ]
     for export in args.exports:
         source = evaluate.load_source(export)
-        own = posture(source, joints, args.episodes)
+        own, pose = posture(source, joints, args.episodes)
         res = evaluate.evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:
             cells = []
@@ -64,7 +71,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"{m['fall_rate'].mean():.2f} / {m['x_distance'].mean():.2f} / "
                     f"{m['yaw'].mean():.3f}"
                 )
-            lines.append(f"| {export} | {j} | {own[j]:.2f} | " + " | ".join(cells) + " |")
+            lines.append(
+                f"| {export} | {pose:.2f} | {j} | {own[j]:.2f} | " + " | ".join(cells) + " |"
+            )
             print(lines[-1], flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -29,7 +29,8 @@ def _history(tmp_path, collection: str, iterations: int = 12):
         explore_steps=W,
         context_windows=8,
         collection=collection,
-    )
+        replay_capacity=256,  # > 12 x 4 x 4 transitions: the replay never wraps, so every
+    )  # stored window's rows are still in it
     trainer = train.Trainer.build(cfg)
     fn = trainer.iteration_fn(warmup=True)
     states = [trainer.init()]

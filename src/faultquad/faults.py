@@ -167,12 +167,12 @@ class FaultSet:
         ``lock_angle_spread`` (rad) > 0 moves every lock angle by an offset drawn uniformly in
         [-spread, spread] (clipped to the joint's range): the task id stays, the angle varies.
         """
+        if lock_angle_spread <= 0.0:  # the task draw alone, from the whole key
+            task_id = jax.random.randint(rng, tuple(shape), 0, self.size, dtype=jnp.int32)
+            return task_id, self[task_id]
         id_rng, angle_rng = jax.random.split(rng)
         task_id = jax.random.randint(id_rng, tuple(shape), 0, self.size, dtype=jnp.int32)
-        fault = self[task_id]
-        if lock_angle_spread > 0.0:
-            return task_id, spread_lock_angles(angle_rng, fault, lock_angle_spread)
-        return task_id, fault
+        return task_id, spread_lock_angles(angle_rng, self[task_id], lock_angle_spread)
 
 
 def spread_lock_angles(rng: jax.Array, fault: Fault, spread: float) -> Fault:
