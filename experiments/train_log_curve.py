@@ -18,7 +18,8 @@ import numpy as np
 from faultquad import figures
 
 LINE = re.compile(
-    r"step ([\d,]+)/.*?\| sps ([\d.]+)(k?) \| episode_return (\S+) \| fall_rate (\S+)"
+    r"step ([\d,]+)/.*?\| (?:sps|env steps/s) ([\d.]+)(k?) \| episode_return (\S+) \| "
+    r"fall_rate (\S+)"
     r"(?: \| loss/critic (\S+) \| kl (\S+))? \| elapsed (\d+):(\d+):(\d+)"
 )
 

@@ -372,14 +372,29 @@ def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path)
 
 def test_progress_line() -> None:
     line = runs.format_progress(
-        12_000, 1_000_000, sps=3456.0, elapsed_s=62, metrics={"ret": 12.345, "q_loss": 0.0123}
-    )
+        12_000, 1_000_000, steps_per_s=3456.0, elapsed_s=62,
+        metrics={"ret": 12.345, "q_loss": 0.0123},
+    )  # fmt: skip
     assert line.startswith("step 12,000/1,000,000 (1.2%)")
-    assert "3456 sps" in line and "ret 12.35" in line and "q_loss 0.0123" in line
+    assert "3456 it/s" in line and "ret 12.35" in line and "q_loss 0.0123" in line
+    assert "sps" not in line  # iterations/s and env steps/s are named apart
     assert "elapsed 00:01:02" in line and "eta 00:04:46" in line
     tr = runs.ProgressTracker(100, start_step=50)
     time.sleep(0.01)
     assert "eta" in tr.line(60, {"ret": 1.0})
+
+
+def test_progress_eta_comes_from_the_limit_that_ends_the_run() -> None:
+    """Under a wall-clock limit the ETA is the time left, not the iteration cap's (a 5-minute
+    run with iterations=100000 showed 'eta 08:00:41')."""
+    tr = runs.ProgressTracker(100_000, start_step=0, time_left_s=300.0)
+    time.sleep(0.02)
+    eta = tr.line(10).rsplit("eta ", 1)[1]
+    assert eta in ("00:04:59", "00:05:00")
+    few = runs.ProgressTracker(20, start_step=0, time_left_s=3_600.0)  # the cap ends it first
+    time.sleep(0.02)
+    h, m, _ = few.line(10).rsplit("eta ", 1)[1].split(":")
+    assert (h, m) == ("00", "00")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1035,49 +1035,60 @@ def format_progress(
     step: int,
     total_steps: int | None,
     *,
-    sps: float,
+    steps_per_s: float,
     elapsed_s: float,
     metrics: Mapping[str, Any] | None = None,
+    eta_s: float | None = None,
 ) -> str:
-    """One terminal line: `step 12,000/1,000,000 (1.2%) | 3.4k sps | ret 12.3 | ... | eta`."""
+    """One terminal line: `step 12,000/1,000,000 (1.2%) | 3.4 it/s | ret 12.3 | ... | eta`.
+
+    A step is a training iteration; ``eta_s`` (default: the remaining steps at
+    ``steps_per_s``) is shown when known."""
     parts = [
         f"step {step:,}"
         + (f"/{total_steps:,} ({100 * step / total_steps:.1f}%)" if total_steps else "")
     ]
-    parts.append(f"{_fmt_num(sps)} sps")
+    parts.append(f"{_fmt_num(steps_per_s)} it/s")
     for k, v in (metrics or {}).items():
         parts.append(f"{k} {_fmt_num(_scalar(k, v))}")
     parts.append(f"elapsed {_fmt_duration(elapsed_s)}")
-    if total_steps:
-        eta = (total_steps - step) / sps if sps > 0 else float("inf")
-        parts.append(f"eta {_fmt_duration(max(eta, 0.0))}")
+    if eta_s is None and total_steps:
+        eta_s = (total_steps - step) / steps_per_s if steps_per_s > 0 else float("inf")
+    if eta_s is not None:
+        parts.append(f"eta {_fmt_duration(max(eta_s, 0.0))}")
     return " | ".join(parts)
 
 
 class ProgressTracker:
-    """Turn (step, metrics) updates into progress lines; SPS over the last interval, ETA from
-    the rate since this process started (so a resumed run does not count restored steps)."""
+    """Turn (step, metrics) updates into progress lines; the rate over the last interval, the
+    ETA from the rate since this process started (so a resumed run does not count restored
+    steps), or from ``time_left_s`` (the run's wall-clock limit, seconds left when the tracker
+    starts) when that ends the run first."""
 
-    def __init__(self, total_steps: int | None, start_step: int = 0) -> None:
+    def __init__(
+        self, total_steps: int | None, start_step: int = 0, time_left_s: float | None = None
+    ) -> None:
         self.total_steps = total_steps
+        self.time_left_s = time_left_s
         self._t0 = self._t_last = time.perf_counter()
         self._s0 = self._s_last = start_step
 
     def line(self, step: int, metrics: Mapping[str, Any] | None = None) -> str:
         now = time.perf_counter()
         dt = now - self._t_last
-        sps = (step - self._s_last) / dt if dt > 0 else 0.0
+        rate = (step - self._s_last) / dt if dt > 0 else 0.0
         self._t_last, self._s_last = now, step
         elapsed = now - self._t0
         avg = (step - self._s0) / elapsed if elapsed > 0 else 0.0
-        text = format_progress(step, self.total_steps, sps=sps, elapsed_s=elapsed, metrics=metrics)
-        if self.total_steps and avg > 0:  # ETA from the average rate, steadier than the last dt
-            text = (
-                text.rsplit(" | eta ", 1)[0]
-                + " | eta "
-                + _fmt_duration((self.total_steps - step) / avg)
-            )
-        return text
+        etas = []
+        if self.total_steps and avg > 0:  # from the average rate, steadier than the last dt
+            etas.append((self.total_steps - step) / avg)
+        if self.time_left_s is not None:
+            etas.append(self.time_left_s - elapsed)
+        return format_progress(
+            step, self.total_steps, steps_per_s=rate, elapsed_s=elapsed, metrics=metrics,
+            eta_s=min(etas) if etas else None,
+        )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

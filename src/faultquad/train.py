@@ -955,7 +955,11 @@ def _loop(
     _compile(config, trainer, state, start, session.say)
     if session.stop_requested and jax.process_count() == 1:
         raise KeyboardInterrupt
-    progress = runs.ProgressTracker(config.iterations, start_step=start)
+    progress = runs.ProgressTracker(
+        config.iterations, start_step=start,
+        time_left_s=config.time_limit_s - (time.time() - t_start) if config.time_limit_s > 0
+        else None,
+    )  # fmt: skip
     steps_per_it = config.num_seeds * config.num_envs * config.env_steps_per_iteration
     stop, step = "done", start
     for it in range(start, config.iterations):
@@ -982,7 +986,8 @@ def _loop(
                 for k in ("episode_return", "fall_rate", "loss/critic", "kl")
                 if k in host
             }
-            print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
+            line = progress.line(it + 1, {"env steps/s": host["env_steps_per_s"], **shown})
+            print(line, flush=True)
         out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
         flags = np.asarray([out_of_time, session.stop_requested])
         if jax.process_count() > 1:  # every process must stop at the same iteration

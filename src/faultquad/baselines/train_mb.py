@@ -622,7 +622,11 @@ def _loop(
         runs.print_compile_time(session.say, "collection and model fit", compile_all)
     if session.stop_requested:
         raise KeyboardInterrupt
-    progress = runs.ProgressTracker(config.iterations, start_step=start)
+    progress = runs.ProgressTracker(
+        config.iterations, start_step=start,
+        time_left_s=config.time_limit_s - (time.time() - t_start) if config.time_limit_s > 0
+        else None,
+    )  # fmt: skip
     steps_per_it = config.num_envs * config.steps_per_iteration
     stop, step = "done", start
     for it in range(start, config.iterations):
@@ -652,7 +656,8 @@ def _loop(
         if not session.quiet:
             loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
             shown = {k: host[k] for k in ("episode_return", "fall_rate", loss_key) if k in host}
-            print(progress.line(it + 1, {"sps": host["env_steps_per_s"], **shown}), flush=True)
+            line = progress.line(it + 1, {"env steps/s": host["env_steps_per_s"], **shown})
+            print(line, flush=True)
         out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
         interrupted = session.stop_requested
         step = it + 1
