@@ -389,7 +389,7 @@ def test_progress_eta_comes_from_the_limit_that_ends_the_run() -> None:
     run with iterations=100000 showed 'eta 08:00:41')."""
     tr = runs.ProgressTracker(100_000, start_step=0, time_left_s=300.0)
     time.sleep(0.02)
-    eta = tr.line(10).rsplit("eta ", 1)[1]
+    eta = tr.line(1).rsplit("eta ", 1)[1]  # the cap would take 100,000 x 0.02 s
     assert eta in ("00:04:59", "00:05:00")
     few = runs.ProgressTracker(20, start_step=0, time_left_s=3_600.0)  # the cap ends it first
     time.sleep(0.02)
