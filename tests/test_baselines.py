@@ -9,16 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from faultquad import env as fq_env
 from faultquad.baselines import (
     GrBALConfig,
     MPCConfig,
     Normalizer,
     ReBALConfig,
-    RewardWeights,
     Transitions,
     adapt_online,
     compute_normalizer,
-    default_reward_from_obs,
     dynamics_loss,
     fit_iteration,
     history_clear,
@@ -27,8 +26,6 @@ from faultquad.baselines import (
     init_dynamics,
     init_model_state,
     inner_adapt,
-    make_grbal_controller,
-    make_rebal_controller,
     meta_loss,
     plan,
     plan_batched,
@@ -36,13 +33,12 @@ from faultquad.baselines import (
     rebal_read_history,
     rebal_reset_state,
     rebal_update_state,
-    reward_terms,
     rollout,
     sample_segments,
     score_sequences,
     sequence_losses,
-    trajectories_from_time_major,
 )
+from faultquad.baselines import train_mb as tmb
 from faultquad.baselines.grbal import batch_meta_loss
 
 
@@ -281,17 +277,19 @@ def test_grbal_controller_follows_adapted_sign(grbal_trained):
     cfg, state, _ = grbal_trained
     goal = 0.5
     reward = lambda s, a, s1: -((s1[..., 0] - goal) ** 2)  # noqa: E731
-    ctrl = make_grbal_controller(
-        state.params, state.norm, cfg, MPCConfig(num_candidates=200, horizon=3), reward
+    mpc = MPCConfig(num_candidates=200, horizon=3)
+    ctrl = tmb.make_mb_controller(
+        "grbal", cfg, ReBALConfig(), mpc, fq_env.EnvConfig(), 1, 1, reward_fn=reward
     )
+    params = tmb.MBParams(state.params, state.norm)
     rng = np.random.default_rng(0)
     ks = np.array([0.9, -0.9, 0.9, -0.9])
     mem = ctrl.init(4)
     for _ in range(cfg.past_m):
         s = rng.uniform(-1, 1, (4, 1)).astype(np.float32)
         a = rng.uniform(-1, 1, (4, 1)).astype(np.float32)
-        mem = ctrl.update(mem, s, a, s + ks[:, None] * a, jnp.zeros(4))
-    act = jax.jit(ctrl.act)(mem, jnp.zeros((4, 1)), jax.random.key(0))
+        mem = ctrl.update(params, mem, s, a, s + ks[:, None] * a, jnp.zeros(4))
+    act, _ = jax.jit(ctrl.act)(params, mem, jnp.zeros((4, 1)), jax.random.key(0))
     assert act.shape == (4, 1)
     assert np.all(np.sign(np.asarray(act[:, 0])) == np.sign(ks)), act
 
@@ -390,20 +388,6 @@ def test_mpc_config_validation(kwargs):
         MPCConfig(**kwargs)
 
 
-def test_default_reward_on_obs_layout():
-    obs = jnp.zeros((4, 37))
-    nxt = obs.at[:, 33:37].set(1.0)
-    nxt = nxt.at[1, 0].set(0.5)  # at the commanded speed
-    nxt = nxt.at[2, 0].set(0.5).at[2, 3].set(0.4)  # rolled
-    nxt = nxt.at[3, 0].set(0.5).at[3, 21:33].set(5.0)  # fast joints
-    r = default_reward_from_obs(obs, jnp.zeros((4, 12)), nxt)
-    assert r.shape == (4,)
-    assert r[1] > r[0] and r[1] > r[2] and r[1] > r[3]
-    terms = reward_terms(obs, jnp.zeros((4, 12)), nxt, RewardWeights())
-    np.testing.assert_allclose(sum(terms.values()), r, rtol=1e-6)
-    np.testing.assert_allclose(terms["vel"][1], 0.0, atol=1e-7)
-
-
 # ------------------------------------------------------------------------------------- ReBAL
 def test_rebal_config_validation():
     with pytest.raises(ValueError):
@@ -459,9 +443,9 @@ def test_rebal_error_falls_as_it_reads_more_transitions():
 
 @pytest.mark.slow
 def test_controllers_smoke_on_obs_layout():
-    """Both controllers on the 37-d / 12-d layout with the default reward: shapes, bounds,
-    jit, reset on done, stream/window/propagate modes."""
-    S, A, N = 37, 12, 3
+    """train_mb's controllers on the 37-d / 12-d layout with the env's MPC reward: shapes,
+    bounds, jit, reset on done, GrBAL and ReBAL window / stream (propagated hidden) modes."""
+    S, A, N = fq_env.OBS_SIZE, fq_env.ACTION_SIZE, 3
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(2, 10, S)).astype(np.float32)
     data = Transitions.make(
@@ -469,45 +453,46 @@ def test_controllers_smoke_on_obs_layout():
         rng.uniform(-1, 1, (2, 10, A)).astype(np.float32),
         obs + 0.1 * rng.normal(size=obs.shape).astype(np.float32),
     )
+    env_cfg = fq_env.EnvConfig()
     mpc = MPCConfig(num_candidates=16, horizon=3, cem_iterations=1, num_elites=4)
     g_cfg = GrBALConfig(
         hidden=(16,), past_m=4, future_k=4, meta_batch_size=4, steps_per_iteration=2
     )
+    r_base = ReBALConfig(
+        lstm_size=8, head_hidden=(8,), seq_len=5, context_len=4, batch_size=4, steps_per_iteration=2
+    )
     g_state, m = fit_iteration(init_model_state(jax.random.key(0), data, g_cfg), data, g_cfg)
     assert np.isfinite(float(m["meta_loss"]))
-    ctrls = [make_grbal_controller(g_state.params, g_state.norm, g_cfg, mpc)]
-    for mode, prop in [("window", False), ("stream", True)]:
-        r_cfg = ReBALConfig(
-            lstm_size=8,
-            head_hidden=(8,),
-            seq_len=5,
-            context_len=4,
-            batch_size=4,
-            steps_per_iteration=2,
-            online_mode=mode,
-            propagate_hidden=prop,
+    ctrls = [
+        (
+            tmb.make_mb_controller("grbal", g_cfg, r_base, mpc, env_cfg),
+            tmb.MBParams(g_state.params, g_state.norm),
         )
+    ]
+    for mode, prop in [("window", False), ("stream", True)]:
+        r_cfg = dataclasses.replace(r_base, online_mode=mode, propagate_hidden=prop)
         r_state, m = fit_iteration(init_model_state(jax.random.key(0), data, r_cfg), data, r_cfg)
         assert np.isfinite(float(m["loss"]))
-        ctrls.append(make_rebal_controller(r_state.params, r_state.norm, r_cfg, mpc))
+        ctrls.append(
+            (
+                tmb.make_mb_controller("rebal", g_cfg, r_cfg, mpc, env_cfg),
+                tmb.MBParams(r_state.params, r_state.norm),
+            )
+        )
+    assert [c.stream for c, _ in ctrls] == [False, False, True]
     x = jnp.asarray(obs[0, :N])
-    for ctrl in ctrls:
+    for ctrl, params in ctrls:
         mem = ctrl.init(N)
         act = jax.jit(ctrl.act)
-        a = act(mem, x, jax.random.key(1))
+        a, _ = act(params, mem, x, jax.random.key(1))
         assert a.shape == (N, A) and np.all(np.abs(np.asarray(a)) <= 1.0)
-        mem = jax.jit(ctrl.update)(mem, x, a, x + 0.1, jnp.array([0.0, 1.0, 0.0]))
+        mem = jax.jit(ctrl.update)(params, mem, x, a, x + 0.1, jnp.array([0.0, 1.0, 0.0]))
         leaves = jax.tree.leaves(mem)
         assert all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
-        np.testing.assert_array_equal(np.asarray(act(mem, x, jax.random.key(1))).shape, (N, A))
+        np.testing.assert_array_equal(
+            np.asarray(act(params, mem, x, jax.random.key(1))[0]).shape, (N, A)
+        )
     # done=1 clears the GrBAL history of env 1 only
-    g_mem = ctrls[0].update(ctrls[0].init(N), x, jnp.zeros((N, A)), x, jnp.array([0, 1, 0]))
+    ctrl, params = ctrls[0]
+    g_mem = ctrl.update(params, ctrl.init(N), x, jnp.zeros((N, A)), x, jnp.array([0, 1, 0]))
     np.testing.assert_array_equal(g_mem.valid[:, -1], [1, 0, 1])
-
-
-def test_trajectories_from_time_major():
-    T, N = 6, 3
-    obs = jnp.arange(T * N * 2, dtype=jnp.float32).reshape(T, N, 2)
-    tr = trajectories_from_time_major(obs, jnp.zeros((T, N, 1)), obs + 1)
-    assert tr.obs.shape == (N, T, 2) and tr.valid.shape == (N, T)
-    np.testing.assert_array_equal(tr.obs[1, 4], obs[4, 1])

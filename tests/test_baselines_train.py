@@ -84,6 +84,21 @@ def test_env_reward_wrapper_equals_reward_from_obs():
     np.testing.assert_allclose(fn(s[0, 0], a[0], s1[0]), ref[0], rtol=1e-6, atol=1e-6)
 
 
+def test_env_reward_on_obs_layout():
+    """The MPC reward on the 37-d observation layout: moving at the commanded speed beats standing
+    still, rolling costs, and one batch of candidates scores in one call."""
+    cfg = fq_env.EnvConfig()
+    sl = fq_env.OBS_SLICES
+    vx, roll = sl["base_lin_vel"].start, sl["rpy"].start
+    obs = jnp.zeros((3, fq_env.OBS_SIZE))
+    nxt = obs.at[:, sl["foot_contact"]].set(1.0)
+    nxt = nxt.at[1, vx].set(cfg.target_velocity)  # at the commanded speed
+    nxt = nxt.at[2, vx].set(cfg.target_velocity).at[2, roll].set(0.4)  # rolled
+    r = tmb.env_reward_fn(cfg)(obs, jnp.zeros((3, fq_env.ACTION_SIZE)), nxt)
+    assert r.shape == (3,)
+    assert r[1] > r[0] and r[1] > r[2], r
+
+
 def test_episode_numbers_count_resets_before_each_step():
     done = jnp.array([[0, 1], [1, 0], [0, 0], [1, 1], [0, 0]], jnp.float32)  # (T=5, N=2)
     ep = np.asarray(tmb.episode_numbers(done))
@@ -289,9 +304,6 @@ def _check_eval_hook(run_dir, method: str):
     assert np.all(np.abs(np.asarray(acts)) <= 1.0) and np.all(np.isfinite(np.asarray(acts)))
     if isinstance(mem, Transitions):  # env 0 was done at t=1: its history holds 2 transitions
         np.testing.assert_array_equal(np.asarray(mem.valid.sum(-1)), [2, 2, 2])
-    # the same functions through the module-level names
-    a2, _ = tmb.mb_act(controller, params, controller.init(N), obs_seq[0], jax.random.key(1))
-    assert a2.shape == (N, fq_env.ACTION_SIZE)
 
 
 # ------------------------------------------------------------------ evaluation and export

@@ -1,14 +1,10 @@
 """GrBAL / ReBAL baselines (Nagabandi et al. 2019): learned dynamics models + sampling MPC."""
 
 from faultquad.baselines.agent import (
-    Controller,
     fit_iteration,
     grbal_act,
     init_model_state,
-    make_grbal_controller,
-    make_rebal_controller,
     rebal_act,
-    trajectories_from_time_major,
 )
 from faultquad.baselines.dynamics import (
     DynamicsMLP,
@@ -38,12 +34,8 @@ from faultquad.baselines.grbal import (
 )
 from faultquad.baselines.mpc import (
     MPCConfig,
-    RewardWeights,
-    default_reward_from_obs,
-    obs_reward,
     plan,
     plan_batched,
-    reward_terms,
     score_sequences,
 )
 from faultquad.baselines.rebal import (
@@ -62,7 +54,6 @@ from faultquad.baselines.rebal import (
 )
 
 __all__ = [
-    "Controller",
     "DynamicsMLP",
     "GrBALConfig",
     "GrBALState",
@@ -70,12 +61,10 @@ __all__ = [
     "Normalizer",
     "ReBALConfig",
     "ReBALState",
-    "RewardWeights",
     "Trajectories",
     "Transitions",
     "adapt_online",
     "compute_normalizer",
-    "default_reward_from_obs",
     "dynamics_loss",
     "fit_iteration",
     "grbal_act",
@@ -88,11 +77,8 @@ __all__ = [
     "init_model_state",
     "init_rebal_state",
     "inner_adapt",
-    "make_grbal_controller",
-    "make_rebal_controller",
     "meta_loss",
     "meta_train_step",
-    "obs_reward",
     "plan",
     "plan_batched",
     "predict_next",
@@ -105,11 +91,9 @@ __all__ = [
     "rebal_step",
     "rebal_train_step",
     "rebal_update_state",
-    "reward_terms",
     "rollout",
     "rollout_fn",
     "sample_segments",
     "score_sequences",
     "sequence_losses",
-    "trajectories_from_time_major",
 ]

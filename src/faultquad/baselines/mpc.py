@@ -6,8 +6,8 @@ Everything is pure and jittable; the model and the reward are parameters:
   ``model_carry`` given, ``predict_fn(carry, s, a) -> (carry, s_next)`` where ``carry`` leaves
   are broadcast to ``(C, ...)`` (a recurrent model propagating its hidden state).
 * ``reward_fn(s, a, s_next) -> r`` over leading batch axes (e.g. ``(C, S), (C, A), (C, S) ->
-  (C,)``). :func:`default_reward_from_obs` is a documented stand-in on the 37-d observation
-  layout until the env exposes its own ``reward_from_obs``.
+  (C,)``). The GrBAL / ReBAL baselines use the env's own reward table,
+  :func:`faultquad.env.reward_from_obs` (see :func:`faultquad.baselines.train_mb.env_reward_fn`).
 
 Determinism: the result depends only on the rng key and inputs.
 """
@@ -159,57 +159,3 @@ def plan_batched(
     """:func:`plan` for ``N`` environments sharing one model: ``s0 (N, S) -> actions (N, A)``."""
     keys = jax.random.split(rng, s0.shape[0])
     return jax.vmap(lambda k, s: plan(k, s, predict_fn, reward_fn, cfg, act_dim))(keys, s0)
-
-
-# ------------------------------------------------------------------ default observation reward
-@dataclasses.dataclass(frozen=True)
-class RewardWeights:
-    """Weights of :func:`obs_reward` (defaults chosen here; the paper gives none).
-
-    Terms, on the *next* observation (37-d layout, docs/architecture.md):
-    ``vel``: -w (v_x - v_d)^2 (obs[0]; v_d = 0.5 m/s, so -w*0.25 standing still),
-    ``lateral``: -w v_y^2 (obs[1]), ``roll_pitch``: -w (roll^2 + pitch^2) (obs[3:5]),
-    ``yaw``: -w yaw^2 (obs[5]), ``yaw_rate``: -w ω_z^2 (obs[8]),
-    ``joint_vel``: -w Σ q̇^2 (obs[21:33], energy proxy), ``action``: -w mean(a^2),
-    ``contact``: +w mean(clip(contacts, 0, 1)) (obs[33:37]).
-    """
-
-    v_d: float = 0.5
-    vel: float = 4.0
-    lateral: float = 1.0
-    roll_pitch: float = 1.0
-    yaw: float = 0.5
-    yaw_rate: float = 0.1
-    joint_vel: float = 2e-4
-    action: float = 0.05
-    contact: float = 0.1
-
-
-def reward_terms(obs: Array, action: Array, next_obs: Array, w: RewardWeights) -> dict:
-    """Each weighted term of the default reward (for logging); leading axes broadcast."""
-    del obs
-    o = next_obs
-    return {
-        "vel": -w.vel * (o[..., 0] - w.v_d) ** 2,
-        "lateral": -w.lateral * o[..., 1] ** 2,
-        "roll_pitch": -w.roll_pitch * (o[..., 3] ** 2 + o[..., 4] ** 2),
-        "yaw": -w.yaw * o[..., 5] ** 2,
-        "yaw_rate": -w.yaw_rate * o[..., 8] ** 2,
-        "joint_vel": -w.joint_vel * jnp.sum(o[..., 21:33] ** 2, axis=-1),
-        "action": -w.action * jnp.mean(action**2, axis=-1),
-        "contact": w.contact * jnp.mean(jnp.clip(o[..., 33:37], 0.0, 1.0), axis=-1),
-    }
-
-
-def obs_reward(weights: RewardWeights | None = None) -> RewardFn:
-    """Pure ``reward_fn(obs, action, next_obs) -> r`` on the 37-d observation layout."""
-    w = RewardWeights() if weights is None else weights
-
-    def reward_fn(obs: Array, action: Array, next_obs: Array) -> Array:
-        return sum(reward_terms(obs, action, next_obs, w).values())
-
-    return reward_fn
-
-
-#: Default MPC reward until the env's ``reward_from_obs`` is swapped in.
-default_reward_from_obs: RewardFn = obs_reward()

@@ -45,7 +45,7 @@ re-adapts from the meta-trained prior on the last ``grbal.past_m`` transitions a
 ``act`` (never chaining adaptations); ReBAL re-reads its last ``rebal.context_len`` transitions
 from a zero LSTM carry (``online_mode="window"``, default) or carries its hidden state
 (``"stream"``). ``params`` is an :class:`MBParams` pytree (pass it as a jit argument);
-``controller`` is static (close over it). ``mb_act`` / ``mb_update`` are the same functions.
+``controller`` is static (close over it).
 :func:`episode_hooks` adapts them to ``faultquad.evaluate.run_episode``'s unbatched
 ``act(carry, state, key)`` / ``observe(carry, state, action, stepped, valid)``.
 
@@ -700,27 +700,6 @@ def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dic
     manifest = manifest_for(config)
     manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
     return trainer.controller, params, manifest
-
-
-def mb_act(
-    controller: MBController, params: MBParams, mem: Any, obs: Array, rng: Array
-) -> tuple[Array, Any]:
-    """``controller.act``: adapt on the memory and plan, ``obs (N, S) -> (action (N, A), mem)``."""
-    return controller.act(params, mem, obs, rng)
-
-
-def mb_update(
-    controller: MBController,
-    params: MBParams,
-    mem: Any,
-    obs: Array,
-    action: Array,
-    next_obs: Array,
-    done: Array,
-    valid: Array | None = None,
-) -> Any:
-    """``controller.update``: record the real transitions, clear memory where ``done``."""
-    return controller.update(params, mem, obs, action, next_obs, done, valid)
 
 
 def array_hooks(
