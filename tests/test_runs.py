@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import random
 import signal
@@ -586,6 +587,27 @@ def test_truncated_checkpoint_fallback_is_one_warning_not_asyncio_noise(tmp_path
     lines = r.stderr.strip().splitlines()  # (-c code: no source line under the warning)
     assert len(lines) == 1, r.stderr
     assert "CheckpointWarning: SKIPPED 1 corrupt/incomplete checkpoint(s)" in lines[0]
+
+
+def test_abandoned_read_filter_takes_both_asyncio_reports(tmp_path: Path) -> None:
+    """Under load asyncio reports an abandoned read of a damaged checkpoint as "Future
+    exception was never retrieved" instead of "Task ..."; both are dropped for our stores'
+    paths, any other asyncio record passes."""
+    runs.CheckpointStore(tmp_path)  # registers its path
+    exc = ValueError(f'OUT_OF_RANGE: Error reading "000146/0" at local file "{tmp_path}/2/state/"')
+    other = ValueError('OUT_OF_RANGE: Error reading "0" at local file "/elsewhere/2/state/"')
+
+    def record(msg: str, e: Exception) -> logging.LogRecord:
+        return logging.LogRecord(
+            "asyncio", logging.ERROR, __file__, 1, msg + "\nfuture: <Future finished>", None,
+            (type(e), e, None),
+        )  # fmt: skip
+
+    flt = runs._ABANDONED_READS
+    assert not flt.filter(record("Future exception was never retrieved", exc))
+    assert not flt.filter(record("Task exception was never retrieved", exc))
+    assert flt.filter(record("Future exception was never retrieved", other))
+    assert flt.filter(record("Unclosed client session", exc))
 
 
 def test_bad_save_inputs(tmp_path: Path) -> None:

@@ -1179,16 +1179,20 @@ def _is_closed_loop_noise(u: Any) -> bool:
 _STORE_PATHS: set[str] = set()  # the directories of the CheckpointStores of this process
 
 
+_NEVER_RETRIEVED = ("Task exception was never retrieved", "Future exception was never retrieved")
+
+
 class _AbandonedReadFilter(logging.Filter):
-    """On the ``asyncio`` logger: "Task exception was never retrieved" of the reads Orbax
-    abandons in a damaged checkpoint of ours (the error names its path) go to DEBUG on
-    `faultquad.runs`; every other record passes."""
+    """On the ``asyncio`` logger: "Task/Future exception was never retrieved" of the reads
+    Orbax abandons in a damaged checkpoint of ours (the error names its path) go to DEBUG on
+    `faultquad.runs`; every other record passes. (Which of the two asyncio reports depends on
+    timing: under load the reads' futures outlive their tasks.)"""
 
     def filter(self, record: logging.LogRecord) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
         if (
             exc is not None
-            and str(record.msg).startswith("Task exception was never retrieved")
+            and str(record.msg).startswith(_NEVER_RETRIEVED)
             and any(p in str(exc) for p in _STORE_PATHS)
         ):
             _log.debug("asyncio: %s", record.getMessage(), exc_info=record.exc_info)
