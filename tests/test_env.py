@@ -487,17 +487,17 @@ def test_heading_term_closed_form_and_weight():
     assert float(diff) == pytest.approx(-1.0 * 0.09, abs=1e-6)
 
 
-def test_pose_term_closed_form_off_by_default_and_in_the_obs_reward():
-    """Our pose term is -sum_j (q_j - J_init_j)^2 (rad^2), weight 0 by default; it reads the
+def test_pose_term_closed_form_and_in_the_obs_reward():
+    """Our pose term is -sum_j (q_j - J_init_j)^2 (rad^2), weight 0.3 by default; it reads the
     observed joint angles, so reward_from_obs (the MPC baselines' reward) has it too."""
-    assert E.EnvConfig().reward.pose == 0.0
+    assert E.EnvConfig().reward.pose == 0.3
     assert "pose" in E.OBS_REWARD_TERMS
     q = jnp.asarray(robot.J_INIT, jnp.float32).at[1].add(0.6).at[11].add(-0.3)
     assert float(E.reward_pose(q)) == pytest.approx(-(0.36 + 0.09), abs=1e-6)
     assert float(E.reward_pose(jnp.asarray(robot.J_INIT, jnp.float32))) == 0.0
     obs = np.zeros(E.OBS_SIZE, np.float32)
     obs[E.OBS_SLICES["joint_pos"]] = np.asarray(q)
-    off = E.EnvConfig()
+    off = dataclasses.replace(E.EnvConfig(), reward=dataclasses.replace(E.RewardConfig(), pose=0))
     on = dataclasses.replace(off, reward=dataclasses.replace(off.reward, pose=2.0))
     diff = E.reward_from_obs(obs, jnp.asarray(obs), on) - E.reward_from_obs(
         obs, jnp.asarray(obs), off

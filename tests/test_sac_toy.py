@@ -124,6 +124,7 @@ def test_agent_config_validation_names_the_field():
         ({"reward_scale": -5.0}, "reward_scale"),
         ({"kl_warmup_steps": -1}, "kl_warmup_steps"),
         ({"use_next_obs_in_context": 1}, "use_next_obs_in_context"),
+        ({"initial_log_std": 3.0}, "initial_log_std"),  # above log_std_max
     ]
     for kwargs, field in bad:
         with pytest.raises(ValueError, match=f"AgentConfig.{field}=.*allowed"):
@@ -160,3 +161,26 @@ def test_critic_burn_in_keeps_the_actor_and_temperature():
     assert same(frozen.params.critic, moved.params.critic)  # the critic step is the same
     assert not same(moved.params.actor, state.params.actor)
     assert float(moved.log_alpha) != float(state.log_alpha)
+
+
+def test_initial_log_std_shifts_only_the_log_std_bias():
+    """initial_log_std moves the log_std half of the actor's output bias and nothing else: the
+    initial mean is unchanged, the initial log_std is about the value, and 0 (the default)
+    leaves the parameters bit-identical to the plain init."""
+    key = jax.random.PRNGKey(3)
+    plain = init_training_state(NETWORKS, CONFIG, key)
+    same = init_training_state(NETWORKS, AgentConfig(**{**CONFIG.__dict__}), key)
+    for x, y in zip(jax.tree.leaves(plain.params), jax.tree.leaves(same.params), strict=True):
+        assert bool(jnp.array_equal(x, y))
+    low = init_training_state(
+        NETWORKS, AgentConfig(**{**CONFIG.__dict__, "initial_log_std": -1.5}), key
+    )
+    obs = jax.random.normal(jax.random.PRNGKey(4), (64, 1))
+    mean0, log_std0 = NETWORKS.actor.apply(plain.params.actor, obs)
+    mean1, log_std1 = NETWORKS.actor.apply(low.params.actor, obs)
+    assert bool(jnp.array_equal(mean0, mean1))
+    assert jnp.allclose(log_std1, log_std0 - 1.5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(log_std1 + 1.5))) < 0.05  # the last layer starts near zero
+    kernels = (plain.params.actor["params"]["mlp"]["out"]["kernel"],
+               low.params.actor["params"]["mlp"]["out"]["kernel"])  # fmt: skip
+    assert bool(jnp.array_equal(*kernels))

@@ -165,28 +165,31 @@ def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
-def test_configs_stored_before_the_heading_term_keep_it_off():
-    """The heading weight's default is 1.0 (tuned); a run directory or export written before
-    the term existed (no ``env.reward.heading``) must still load with 0, or its rewards (which
-    the encoder reads) would change under it."""
+def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
+    """The heading and pose weights' defaults are 1.0 and 0.3 (tuned); a run directory or
+    export written before a term existed (no ``env.reward.<term>``) must still load with 0, or
+    its rewards (which the encoder reads) would change under it."""
     from faultquad import env as fq_env
     from faultquad.baselines import train_mb
 
     TrainConfig = train.TrainConfig
-    assert TrainConfig().env.reward.heading == 1.0
-    assert train_mb.MBTrainConfig().env.reward.heading == 1.0
-    for cls in (TrainConfig, train_mb.MBTrainConfig):
-        old = runs.config_to_dict(cls())
-        del old["env"]["reward"]["heading"]
-        assert runs.config_from_dict(cls, old, stored=True).env.reward.heading == 0.0
-        assert runs.config_from_dict(cls, old).env.reward.heading == 1.0  # a user's file
+    for term, default in (("heading", 1.0), ("pose", 0.3)):
+        assert getattr(TrainConfig().env.reward, term) == default
+        assert getattr(train_mb.MBTrainConfig().env.reward, term) == default
+        for cls in (TrainConfig, train_mb.MBTrainConfig):
+            old = runs.config_to_dict(cls())
+            del old["env"]["reward"][term]
+            assert getattr(runs.config_from_dict(cls, old, stored=True).env.reward, term) == 0.0
+            user = runs.config_from_dict(cls, old).env.reward  # a user's file
+            assert getattr(user, term) == default
     # an env section stored by the first design: capped terms (1) and (3), no later terms
     env_section = runs.config_to_dict(TrainConfig().env)
-    for late in ("heading", "velocity_tracking", "foot_forward"):
+    for late in ("heading", "velocity_tracking", "foot_forward", "pose"):
         del env_section["reward"][late]
     env_section["reward"].update(forward_velocity=1.0, foot_direction=0.1)
     loaded = runs.config_from_dict(fq_env.EnvConfig, env_section, stored=True).reward
     assert (loaded.heading, loaded.velocity_tracking, loaded.foot_forward) == (0.0, 0.0, 0.0)
+    assert loaded.pose == 0.0
     assert (loaded.forward_velocity, loaded.foot_direction) == (1.0, 0.1)
     today = fq_env.EnvConfig().reward  # the tracking forms replace the capped ones
     assert (today.velocity_tracking, today.forward_velocity) == (1.0, 0.0)

@@ -127,10 +127,11 @@ class RewardConfig:
         metadata={"help": "weight of -(max(v_x - v_d, 0) / v_d)^2, world frame (ours)"},
     )
     pose: float = field(
-        default=0.0,
+        default=0.3,  # tuned: removes the hind-hip falls (docs/training.md, "Posture")
         metadata={
             "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
-            "distance from the standing pose, where the locks sit (ours)"
+            "distance from the standing pose, where the locks sit (ours)",
+            runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
         },
     )
 

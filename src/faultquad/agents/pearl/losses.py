@@ -73,6 +73,7 @@ class AgentConfig:
     min_var: float = 1e-6
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    initial_log_std: float = 0.0
     max_grad_norm: float | None = None
 
     def __post_init__(self) -> None:
@@ -129,6 +130,14 @@ class AgentConfig:
             self.log_std_min < self.log_std_max
         ):
             fail("log_std_min", "must be a number below log_std_max", "log_std_min < log_std_max")
+        if not is_num(self.initial_log_std) or not (
+            self.log_std_min <= self.initial_log_std <= self.log_std_max
+        ):
+            fail(
+                "initial_log_std",
+                "must be a number within [log_std_min, log_std_max]",
+                f"{self.log_std_min} <= initial_log_std <= {self.log_std_max} (0: std 1)",
+            )
         if self.max_grad_norm is not None and (
             not is_num(self.max_grad_norm) or not self.max_grad_norm > 0
         ):
@@ -187,6 +196,21 @@ def make_optimizers(config: AgentConfig) -> dict[str, optax.GradientTransformati
     }
 
 
+def shift_initial_log_std(actor_params: nets.Params, initial_log_std: float) -> nets.Params:
+    """Add ``initial_log_std`` to the bias of the actor's log_std outputs.
+
+    The actor's last layer starts near zero (uniform +-3e-3), so its log_std starts at about
+    ``initial_log_std``: the exploration noise of the first collections (pre-tanh std
+    ``exp(initial_log_std)``). Only the initial parameters change; the forward pass does not.
+    """
+    out = actor_params["params"]["mlp"]["out"]
+    half = out["bias"].shape[-1] // 2
+    bias = out["bias"].at[half:].add(initial_log_std)
+    new_out = {**out, "bias": bias}
+    new_mlp = {**actor_params["params"]["mlp"], "out": new_out}
+    return {**actor_params, "params": {**actor_params["params"], "mlp": new_mlp}}
+
+
 def init_training_state(networks: PearlNetworks, config: AgentConfig, rng: Array) -> TrainingState:
     """Fresh parameters (target V = V) and Adam states."""
     if networks.latent_size != config.latent_size:
@@ -195,6 +219,8 @@ def init_training_state(networks: PearlNetworks, config: AgentConfig, rng: Array
             f"{config.latent_size}; build the networks with make_networks_from_config"
         )
     params = networks.init_params(rng)
+    if config.initial_log_std != 0.0:
+        params = params.replace(actor=shift_initial_log_std(params.actor, config.initial_log_std))
     opt = make_optimizers(config)
     return TrainingState(
         params=params,
