@@ -1,41 +1,8 @@
-"""``python -m faultquad.train``: residual meta-RL (PEARL-style context-encoder SAC) and ablations.
+"""``python -m faultquad.train``: the PEARL/SAC trainer (Ref+MetaRL and its ablations).
 
-One training iteration — collect ``env_steps_per_iteration`` steps in every parallel env, insert
-them into the per-task replay, then take ``grad_steps_per_iteration`` gradient steps (eq. 12-14)
-— is a single jitted function built from ``lax.scan`` (PureJaxRL style). Several seeds run in one
-program: the whole training state carries a leading seed axis and the iteration is vmapped.
-
-Methods (presets of :class:`TrainConfig`, docs/method.md §6):
-
-==============  =============  ============  =========================================
-method          action mode    latent size   training locks
-==============  =============  ============  =========================================
-ref_metarl      residual       5             train (FL/FR hip, knee) -> tested on test
-ref_sac         residual       0 (SAC)       all8 (random locks from all 8)
-noref_sac       absolute       0 (SAC)       all8
-noref_metarl    absolute       5             train
-==============  =============  ============  =========================================
-
-Collection (``collection``; docs/training.md): each parallel env carries a task (its fault's
-index in the training set). ``explore`` (default): every episode acts with a prior z for its
-first ``explore_steps`` steps, whose transitions are stored as one *window* of its task (the
-encoder's contexts), then with a z from the posterior of that window, held to the episode's end.
-``episode``: a z drawn at each reset (the prior with probability ``collect_prior_fraction``, else
-the task posterior of S_c, the task's recent transitions), held. ``iteration``: that draw redone
-every iteration.
-
-Several devices (``--num-devices N``, 0 = all; :mod:`faultquad.distributed`): the iteration
-runs under ``jax.shard_map`` over a 1-D mesh. Each device steps ``num_envs / N`` envs and keeps
-their transitions in its own shard of every task's replay (``replay_capacity / N`` slots per
-task), collects with z from its own shard's context, and takes every gradient step on its own
-``batch_size / N`` transitions per task (so ``batch_size`` stays the global batch) with its own
-context (a window of its shard, or ``context_size`` of its shard's ``context_window / N`` newest
-transitions);
-gradients and metrics are averaged across devices, the parameters and optimizer states are
-replicated. ``num_envs``, ``replay_capacity``, ``context_windows`` and ``agent.batch_size``
-must be multiples of N.
-With N = 1 the program is exactly the unsharded one. Multi-host: only process 0 writes the run
-directory (logs, checkpoints); the others compute and read it.
+Entry points: :class:`TrainConfig` (exactly what the CLI accepts), :class:`Trainer` (the jitted
+iteration, vmapped over seeds), :func:`train` and :func:`main`. The iteration, the collection
+modes and the multi-device layout are described in docs/architecture.md ("Training").
 """
 
 from __future__ import annotations
@@ -1014,6 +981,26 @@ def _loop(
     return stop, step
 
 
+CLI_DESCRIPTION = """\
+Train a fault-tolerant quadruped policy. The defaults are a short CPU run of the method;
+experiments/configs/gpu_ref_metarl.toml is the GPU configuration (--config FILE).
+
+Methods (--method):
+  ref_metarl    reference gait + residual SAC with a context encoder, trained on the front-leg
+                locks (the method)
+  ref_sac       reference gait + residual SAC, no context, locks drawn from all 8
+  noref_sac     absolute joint targets around the standing pose, SAC, locks from all 8
+  noref_metarl  absolute joint targets, context encoder, front-leg locks
+  grbal         learned dynamics adapted by one gradient step + MPC (own options: --method
+                grbal --help)
+  rebal         recurrent dynamics model + MPC (own options: --method rebal --help)
+
+Every run writes runs/<name>/ (config, metrics, TensorBoard, checkpoints); --resume RUN_DIR
+continues a killed run. Reward terms, collection modes and departures from the paper:
+docs/training.md.
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     from faultquad.baselines import train_mb  # the model-based baselines have their own config
@@ -1023,7 +1010,7 @@ def main(argv: list[str] | None = None) -> int:
     distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
     parser = runs.ArgumentParser(
         prog="python -m faultquad.train",
-        description=__doc__,
+        description=CLI_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         allow_abbrev=False,
     )
