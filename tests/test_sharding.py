@@ -49,7 +49,8 @@ SCRIPT = textwrap.dedent(
     )
     base = dict(
         num_envs=4, env_steps_per_iteration=2, grad_steps_per_iteration=1, warmup_iterations=0,
-        replay_capacity=16, tensorboard=False, agent=agent, num_seeds=2,
+        critic_warmup_iterations=0, replay_capacity=16, tensorboard=False, agent=agent,
+        num_seeds=2,
     )
 
     def leaves_equal(a, b):

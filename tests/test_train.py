@@ -219,3 +219,24 @@ def test_nan_transitions_never_reach_the_replay(trainer):
         assert np.all(np.isfinite(np.asarray(leaf)))
     cfg = trainer.config
     assert int(replay.size.sum()) == cfg.num_envs * cfg.env_steps_per_iteration - 1
+
+
+def test_cpu_defaults_and_the_gpu_config_that_sets_pearls_values_back():
+    """The CPU-sized defaults pull the residual towards the generator (critic burn-in, small
+    initial noise, strong mean regulariser); the GPU config runs PEARL's values, and a stored
+    agent section without ``initial_log_std`` loads with 0 (its init then)."""
+    from pathlib import Path
+
+    cpu = train.TrainConfig()
+    assert (cpu.iterations, cpu.critic_warmup_iterations) == (80, 40)
+    assert (cpu.agent.initial_log_std, cpu.agent.policy_mean_reg) == (-1.5, 10.0)
+    toml = Path(__file__).resolve().parents[1] / "experiments/configs/gpu_ref_metarl.toml"
+    gpu, _ = runs.parse_args_and_config(
+        train.TrainConfig, ["--config", str(toml), "--preset", "ref_metarl"], train.PRESETS
+    )
+    assert gpu.critic_warmup_iterations == 0
+    assert (gpu.agent.initial_log_std, gpu.agent.policy_mean_reg) == (0.0, 1e-3)
+    assert (gpu.agent.reward_scale, gpu.agent.alpha, gpu.agent.learn_alpha) == (20.0, 0.1, True)
+    old = runs.config_to_dict(cpu)
+    del old["agent"]["initial_log_std"]
+    assert runs.config_from_dict(train.TrainConfig, old, stored=True).agent.initial_log_std == 0.0

@@ -25,6 +25,7 @@ def tiny_train_config(run_root: Any, **overrides: Any) -> train.TrainConfig:
         env_steps_per_iteration=4,
         grad_steps_per_iteration=2,
         warmup_iterations=1,
+        critic_warmup_iterations=0,  # the actor learns from the first update on
         replay_capacity=64,
         explore_steps=3,
         context_windows=4,

@@ -51,8 +51,14 @@ METHODS: tuple[str, ...] = ("ref_metarl", "ref_sac", "noref_sac", "noref_metarl"
 # Tuned for this env (per-step rewards of order 0.5): a larger reward scale than PEARL's 5 keeps
 # the critic loss from being swamped by the KL term (which otherwise collapses q(z|c) onto the
 # prior), and a learnt entropy weight (SAC's automatic temperature, target -12 nats) lets the
-# 12-d residual's exploration noise shrink instead of toppling the robot.
-DEFAULT_AGENT = losses.AgentConfig(reward_scale=20.0, alpha=0.1, learn_alpha=True)
+# 12-d residual's exploration noise shrink instead of toppling the robot. For the CPU-sized
+# default run (~1,000 gradient steps of actor updates) also a small initial exploration noise
+# and a strong pull of the residual's mean towards zero, i.e. towards the generator
+# (docs/training.md, "The CPU default run"); experiments/configs/gpu_ref_metarl.toml sets
+# PEARL's values back for the GPU runs.
+DEFAULT_AGENT = losses.AgentConfig(
+    reward_scale=20.0, alpha=0.1, learn_alpha=True, initial_log_std=-1.5, policy_mean_reg=10.0
+)
 
 
 @dataclass(frozen=True)
@@ -77,7 +83,7 @@ class TrainConfig:
             "around the fault's (clipped to the joint range); 0: the fault's angles"
         },
     )
-    iterations: int = field(default=30, metadata={"help": "training iterations"})
+    iterations: int = field(default=80, metadata={"help": "training iterations"})
     env_steps_per_iteration: int = field(
         default=25, metadata={"help": "control steps per env collected per iteration"}
     )
@@ -89,7 +95,7 @@ class TrainConfig:
         metadata={"help": "first iterations collect with uniform random actions, no updates"},
     )
     critic_warmup_iterations: int = field(
-        default=0,
+        default=40,
         metadata={
             "help": "iterations after the warm-up in which the critic, value and encoder learn "
             "but the actor and entropy weight stay fixed (critic burn-in of residual RL)"

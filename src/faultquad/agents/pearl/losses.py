@@ -73,7 +73,10 @@ class AgentConfig:
     min_var: float = 1e-6
     log_std_min: float = -20.0
     log_std_max: float = 2.0
-    initial_log_std: float = 0.0
+    initial_log_std: float = dataclasses.field(
+        default=0.0,
+        metadata={"stored_default": 0.0},  # configs stored before the field existed had 0
+    )
     max_grad_norm: float | None = None
 
     def __post_init__(self) -> None:
