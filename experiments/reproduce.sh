@@ -28,8 +28,10 @@
 #                                               iterations (equal env and gradient steps on any
 #                                               card; 400 s wall-clock cap), TRAIN_FLAGS = the
 #                                               arm's one change, eval of the run (no export);
-#                                               e.g. TRAIN_FLAGS="--env.reward.pose 0.2"
-#                                               bash experiments/reproduce.sh ab pose02
+#                                               e.g. TRAIN_FLAGS="--env.reward.heading 0
+#                                               --env.reward.pose 0" ... ab six_terms (the
+#                                               paper's six terms alone; pose 0 = the arms
+#                                               before pose became 0.3)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference ab NAME)}
