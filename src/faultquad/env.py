@@ -127,7 +127,7 @@ class RewardConfig:
         metadata={"help": "weight of -(max(v_x - v_d, 0) / v_d)^2, world frame (ours)"},
     )
     pose: float = field(
-        default=0.3,  # tuned: removes the hind-hip falls (docs/training.md, "Posture")
+        default=0.3,  # tuned: removes the hind-hip falls (docs/training.md, Reward, "pose")
         metadata={
             "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
             "distance from the standing pose, where the locks sit (ours)",
@@ -290,7 +290,7 @@ def reward_heading(yaw: jax.Array) -> jax.Array:
 def reward_pose(joint_pos: jax.Array) -> jax.Array:
     """Ours (not in the paper): -sum_j (q_j - J_init_j)^2 over the 12 joints, rad^2. The locks
     hold a joint at the standing pose J_init; a policy whose walking posture is far from it
-    meets a lock it never saw (docs/training.md, "Posture")."""
+    meets a lock it never saw (docs/training.md, Reward, "pose")."""
     return -jnp.sum((joint_pos - jnp.asarray(robot.J_INIT, joint_pos.dtype)) ** 2)
 
 
