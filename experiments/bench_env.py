@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from faultquad import env as fq_env
-from faultquad import faults
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
 
 
 def _bare_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):

@@ -21,11 +21,11 @@ import time
 import jax
 import jax.numpy as jnp
 
-from faultquad import actions
-from faultquad import env as fq_env
-from faultquad.baselines import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
-from faultquad.baselines.dynamics import Transitions
-from faultquad.baselines.train_mb import ACT_DIM, OBS_DIM, MBParams, make_mb_controller
+from faultquad.agents.mb import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
+from faultquad.agents.mb.dynamics import Transitions
+from faultquad.agents.mb.train import ACT_DIM, OBS_DIM, MBParams, make_mb_controller
+from faultquad.envs import actions
+from faultquad.envs import env as fq_env
 
 
 def _random_transitions(rng: jax.Array, shape: tuple[int, ...]) -> Transitions:

@@ -2,8 +2,9 @@
 
 Weak scaling, in one job: the same per-device work on 1 device and on N devices — ``num_envs``,
 ``agent.batch_size`` and ``replay_capacity`` are per-device sizes times the device count. For
-each device count D the sharded training iteration (:meth:`faultquad.train.Trainer.iteration_fn`)
-is compiled, then timed (best of ``--repeats``):
+each device count D the sharded training iteration
+(:meth:`faultquad.agents.pearl.train.Trainer.iteration_fn`) is compiled, then timed (best of
+``--repeats``):
 
 * collect: a warm-up iteration (random actions, no updates) -> env steps/s
   (``num_envs * env_steps_per_iteration / t``);
@@ -26,7 +27,7 @@ import time
 
 import jax
 
-from faultquad import train
+from faultquad.agents.pearl import train
 from faultquad.agents.pearl.losses import AgentConfig
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from faultquad import figures, metrics
+from faultquad.eval import figures, metrics
 
 
 def load(path: Path) -> dict[str, np.ndarray]:

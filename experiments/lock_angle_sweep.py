@@ -15,7 +15,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from faultquad import evaluate, faults, robot
+from faultquad import evaluate
+from faultquad.envs import faults, robot
 
 
 def posture(

@@ -19,9 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad import env as fq_env
-from faultquad import evaluate, faults, metrics
+from faultquad import evaluate
 from faultquad.agents.pearl import networks as nets
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import metrics
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from faultquad import evaluate, figures, metrics
-from faultquad.baselines import train_mb
+from faultquad import evaluate
+from faultquad.agents.mb import train as train_mb
+from faultquad.eval import figures, metrics
 
 # The paper's method names for ours (the comparison table pairs them).
 PAPER_NAMES = {

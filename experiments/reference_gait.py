@@ -26,8 +26,10 @@ from pathlib import Path
 
 import jax
 
-from faultquad import env as fq_env
-from faultquad import evaluate, faults, metrics
+from faultquad import evaluate
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import metrics
 
 CONDITIONS: tuple[str, ...] = ("none",) + faults.ALL8_LOCKS
 

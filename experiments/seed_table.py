@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from faultquad import metrics
+from faultquad.eval import metrics
 
 CRITERIA = ("x_distance", "cos_theta", "yaw", "fall_rate", "distance_ratio")
 HEADS = {"x_distance": "x (m)", "cos_theta": "cos θ", "yaw": "yaw (rad)",

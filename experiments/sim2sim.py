@@ -1,6 +1,6 @@
-"""Sim-to-sim: an exported controller (numpy, ``faultquad.inference.Controller``) in plain MuJoCo
-(C) under the training solver settings, MuJoCo's default solver settings, +20 % torso mass and
-ground friction 0.5, next to the same export's MJX sweep.
+"""Sim-to-sim: an exported controller (numpy, ``faultquad.export.inference.Controller``) in plain
+MuJoCo (C) under the training solver settings, MuJoCo's default solver settings, +20 % torso mass
+and ground friction 0.5, next to the same export's MJX sweep.
 
     python experiments/sim2sim.py EXPORT --mjx EVAL_DIR --seed-index 0 --episodes 8 --out OUT.md
 
@@ -21,7 +21,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from faultquad import faults, play
+from faultquad import play
+from faultquad.envs import faults
 
 
 def train_solver(m: mujoco.MjModel) -> None:

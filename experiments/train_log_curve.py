@@ -15,7 +15,7 @@ import re
 
 import numpy as np
 
-from faultquad import figures
+from faultquad.eval import figures
 
 LINE = re.compile(
     r"step ([\d,]+)/.*?\| (?:sps|env steps/s) ([\d.]+)(k?) \| episode_return (\S+) \| "

@@ -1,8 +1,9 @@
-"""A stand-in for ``faultquad.train.Trainer`` whose iteration is a trivial jitted function (plus
-a short sleep), so tests can run the real training CLI, run directory, lock, checkpoints and
-signal handling in a subprocess in seconds instead of compiling the MJX env.
+"""A stand-in for ``faultquad.agents.pearl.train.Trainer`` whose iteration is a trivial jitted
+function (plus a short sleep), so tests can run the real training CLI, run directory, lock,
+checkpoints and signal handling in a subprocess in seconds instead of compiling the MJX env.
 
-``python tests/stub_trainer.py ARGS...`` runs ``faultquad.train.main(ARGS)`` with the stub."""
+``python tests/stub_trainer.py ARGS...`` runs ``faultquad.train.main(ARGS)`` (the CLI) with the
+stub installed in the PEARL trainer it calls, ``faultquad.agents.pearl.train``."""
 
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ class _Iteration:
 
 
 class StubTrainer:
-    """What ``faultquad.train.train`` uses of a Trainer."""
+    """What ``faultquad.agents.pearl.train.train`` uses of a Trainer."""
 
     num_devices = 1
 
@@ -70,7 +71,8 @@ def install(train_module: Any) -> None:
 
 
 if __name__ == "__main__":
-    from faultquad import train
+    from faultquad import train as train_cli
+    from faultquad.agents.pearl import train
 
     install(train)
-    sys.exit(train.main(sys.argv[1:]))
+    sys.exit(train_cli.main(sys.argv[1:]))

@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import env as fq_env
-from faultquad.baselines import (
+from faultquad.agents.mb import (
     GrBALConfig,
     MPCConfig,
     Normalizer,
@@ -38,8 +37,9 @@ from faultquad.baselines import (
     score_sequences,
     sequence_losses,
 )
-from faultquad.baselines import train_mb as tmb
-from faultquad.baselines.grbal import batch_meta_loss
+from faultquad.agents.mb import train as tmb
+from faultquad.agents.mb.grbal import batch_meta_loss
+from faultquad.envs import env as fq_env
 
 
 # ------------------------------------------------------------------------------------ helpers

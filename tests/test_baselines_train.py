@@ -1,4 +1,4 @@
-"""Tests of the GrBAL / ReBAL training loop (faultquad.baselines.train_mb) at tiny sizes, and of
+"""Tests of the GrBAL / ReBAL training loop (faultquad.agents.mb.train) at tiny sizes, and of
 their evaluation (``faultquad.evaluate``) and dynamics-model export (``faultquad.export``).
 
 The env step is the slow compile on CPU: the end-to-end runs share compiled programs through
@@ -22,10 +22,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import env as fq_env
-from faultquad import evaluate, export, faults, inference, metrics, play, robot
-from faultquad.baselines import Transitions, sample_segments
-from faultquad.baselines import train_mb as tmb
+from faultquad import evaluate, play
+from faultquad.agents.mb import Transitions, sample_segments
+from faultquad.agents.mb import train as tmb
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults, robot
+from faultquad.eval import metrics
+from faultquad.export import export, inference
 
 TINY = [
     "--num-envs", "4", "--steps-per-iteration", "5", "--dataset-iterations", "2",
@@ -53,7 +56,7 @@ def _records(run_dir):
 def _restore(run_dir, step: int):
     config = runs_config(run_dir)
     trainer = tmb.MBTrainer.build(config)
-    from faultquad import runs
+    from faultquad.training import runs
 
     store = runs.CheckpointStore(run_dir / "checkpoints", create=False)
     state, _ = store.restore(step, trainer.abstract_state())
@@ -61,7 +64,7 @@ def _restore(run_dir, step: int):
 
 
 def runs_config(run_dir) -> tmb.MBTrainConfig:
-    from faultquad import runs
+    from faultquad.training import runs
 
     return runs.RunDir(run_dir.parent, run_dir.name, resume=True).load_config(tmb.MBTrainConfig)
 
@@ -183,7 +186,7 @@ def test_dispatch_helpers(tmp_path):
 def test_episode_hooks_match_batched_controller():
     from types import SimpleNamespace
 
-    from faultquad.baselines import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
+    from faultquad.agents.mb import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
 
     g, r = (
         GrBALConfig(hidden=(16,), past_m=2, future_k=2),

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 from tiny_configs import tiny_train_config
 
-from faultquad import env as fq_env
-from faultquad import runs, train
 from faultquad.agents.pearl import networks as nets
-from faultquad.replay import transition_to_context
+from faultquad.agents.pearl import train
+from faultquad.agents.pearl.replay import transition_to_context
+from faultquad.envs import env as fq_env
+from faultquad.training import runs
 
 W = 3
 

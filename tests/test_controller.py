@@ -1,5 +1,5 @@
-"""faultquad.inference.Controller: protocols, lock hints, manifest checks, numpy-only import, and
-the same q_des as the JAX policy path on the same observations.
+"""faultquad.export.inference.Controller: protocols, lock hints, manifest checks, numpy-only
+import, and the same q_des as the JAX policy path on the same observations.
 
 The observations come from a short plain-MuJoCo rollout of the controller itself
 (faultquad.play); the JAX reference recomputes every step from them with the package's JAX
@@ -19,9 +19,11 @@ import numpy as np
 import pytest
 from tiny_exports import RecordingController, tiny_policy_export
 
-from faultquad import actions, evaluate, gait, inference, play, robot
+from faultquad import evaluate, play
 from faultquad.agents.pearl import networks as pn
-from faultquad.replay import transition_to_context
+from faultquad.agents.pearl.replay import transition_to_context
+from faultquad.envs import actions, gait, robot
+from faultquad.export import inference
 
 EXPLORE_STEPS = 10
 LOCK = "FL_knee:0.3"  # strikes mid-rollout: the generator's reference leg goes FL -> FR
@@ -213,7 +215,7 @@ def test_manifest_requirements(exported: Path, tmp_path: Path):
 
 def test_controller_runs_without_jax(exported: Path):
     code = (
-        "import sys; import faultquad.inference as inf\n"
+        "import sys; import faultquad.export.inference as inf\n"
         f"c = inf.Controller.load({str(exported)!r}, 'online')\n"
         "c.reset('FL_knee')\n"
         "for k in range(3): q = c.step([0.0] * 37, [30.0] * 4, None if k == 0 else 0.5)\n"

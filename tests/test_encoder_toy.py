@@ -13,7 +13,7 @@ from faultquad.agents.pearl import (
     sgd_step,
 )
 from faultquad.agents.pearl import networks as nets
-from faultquad.replay import (
+from faultquad.agents.pearl.replay import (
     Transition,
     replay_init,
     replay_insert,

@@ -14,8 +14,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from faultquad import actions, faults, robot
-from faultquad import env as E
+from faultquad.envs import actions, faults, robot
+from faultquad.envs import env as E
 
 # Joint-angle actions: the test drives the PD targets directly.
 CFG = E.EnvConfig(action=actions.ActionConfig(mode="joint"))

@@ -16,10 +16,13 @@ import numpy as np
 import pytest
 from tiny_configs import tiny_train_config
 
-from faultquad import env as fq_env
-from faultquad import evaluate, export, faults, inference, train
-from faultquad import metrics as fq_metrics
+from faultquad import evaluate
 from faultquad.agents.pearl import networks as pn
+from faultquad.agents.pearl import train
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import metrics as fq_metrics
+from faultquad.export import export, inference
 
 PNG = b"\x89PNG\r\n\x1a\n"
 LOCKS = "none,HR_knee"
@@ -59,7 +62,7 @@ def sweep(run_dir: Path, export_dir: Path, tmp_path_factory: pytest.TempPathFact
 
 
 def _has_gl() -> bool:
-    from faultquad import figures
+    from faultquad.eval import figures
 
     try:
         figures.gl_backend()

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 from tiny_exports import random_params
 
-from faultquad import export, inference, robot
 from faultquad.agents.pearl import networks as pn
+from faultquad.envs import robot
+from faultquad.export import export, inference
 
 OBS, ACT, LATENT = 37, 12, 5
 MANIFEST = {
@@ -188,7 +189,7 @@ def _run(code: str) -> subprocess.CompletedProcess:
 def test_inference_does_not_import_jax(exported: Path, tmp_path: Path) -> None:
     code = textwrap.dedent(f"""
         import sys
-        import faultquad.inference as inf
+        import faultquad.export.inference as inf
         p = inf.Policy.load({str(exported)!r})
         p.act([0.0] * 37, p.infer_latent([[0.0] * p.context_dim] * 3))
         bad = sorted(m for m in sys.modules
@@ -216,13 +217,13 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
         export.main([str(tmp_path / "no_run"), str(tmp_path / "out")])
     run = tmp_path / "run"
     run.mkdir()
-    fake = types.ModuleType("faultquad.train")
+    fake = types.ModuleType("faultquad.agents.pearl.train")
 
     def missing(run_dir: Path, seed_index: int = 0):
         raise FileNotFoundError(f"{run_dir}/checkpoints")
 
     fake.load_run_policy = missing
-    monkeypatch.setitem(sys.modules, "faultquad.train", fake)
+    monkeypatch.setitem(sys.modules, "faultquad.agents.pearl.train", fake)
     assert export.main([str(run), str(tmp_path / "out")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
     seen = []

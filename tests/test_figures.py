@@ -10,7 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from faultquad import figures, robot
+from faultquad.envs import robot
+from faultquad.eval import figures
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

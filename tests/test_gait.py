@@ -1,4 +1,5 @@
-"""Tests of the trot reference generator (faultquad.gait) and action modes (faultquad.actions).
+"""Tests of the trot reference generator (faultquad.envs.gait) and action modes
+(faultquad.envs.actions).
 
 Kept small for a 2-core CPU: few jit compilations, small batches.
 """
@@ -10,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import actions, gait, robot
+from faultquad.envs import actions, gait, robot
 
 CFG = gait.GaitConfig()
 DT = 0.02  # s, control step used to drive the clock

@@ -1,4 +1,5 @@
-"""The generator's maths with numpy (faultquad.gaitcore) against its JAX form (faultquad.gait).
+"""The generator's maths with numpy (faultquad.envs.gaitcore) against its JAX form
+(faultquad.envs.gait).
 
 One jitted JAX rollout (vmapped over a few episodes) is the reference; the numpy generator
 replays the same foot forces, locks and float32 times step by step.
@@ -14,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import gait, gaitcore, robot, runs
+from faultquad.envs import gait, gaitcore, robot
+from faultquad.training import runs
 
 CFG = gait.GaitConfig()
 DT = 0.02  # s
@@ -117,8 +119,9 @@ def test_config_from_dict_round_trips_and_refuses_unknown_fields():
 
 def test_gaitcore_imports_no_jax_nor_mujoco():
     code = (
-        "import sys; import faultquad.gaitcore as g; g.ReferenceGenerator().step(0.0, [30.0] * 4,"
-        " [False] * 12); bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "import sys; import faultquad.envs.gaitcore as g; "
+        "g.ReferenceGenerator().step(0.0, [30.0] * 4, [False] * 12); "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
         "('jax', 'jaxlib', 'flax', 'mujoco')); assert not bad, bad; print('ok')"
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

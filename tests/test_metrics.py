@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import metrics
+from faultquad.eval import metrics
 
 REPO = Path(__file__).resolve().parents[1]
 T = 51

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from tiny_exports import tiny_policy_export, tiny_sac_export
 
-from faultquad import export, inference
+from faultquad.export import export, inference
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -224,14 +224,15 @@ def test_export_onnx_in_place(tmp_path: Path) -> None:
 
 
 def _fake_train(monkeypatch: pytest.MonkeyPatch, ex: types.SimpleNamespace) -> None:
-    """``faultquad.train.load_run_policy`` returning ``ex``'s params and training manifest."""
-    fake = types.ModuleType("faultquad.train")
+    """``faultquad.agents.pearl.train.load_run_policy`` returning ``ex``'s params and training
+    manifest."""
+    fake = types.ModuleType("faultquad.agents.pearl.train")
     m = _manifest(ex.dir)
     keep = ("method", "action", "observation_normalization", "generator", "env", "networks")
     fake.load_run_policy = lambda run_dir, seed_index=0: (
         ex.actor, ex.encoder, {k: m[k] for k in keep}
     )  # fmt: skip
-    monkeypatch.setitem(sys.modules, "faultquad.train", fake)
+    monkeypatch.setitem(sys.modules, "faultquad.agents.pearl.train", fake)
 
 
 def test_cli_format_onnx(

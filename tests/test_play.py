@@ -17,8 +17,11 @@ import numpy as np
 import pytest
 from tiny_exports import RecordingController, tiny_policy_export
 
-from faultquad import env as fq_env
-from faultquad import evaluate, faults, figures, inference, play
+from faultquad import evaluate, play
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import figures
+from faultquad.export import inference
 
 LOCK = "FL_knee:0.5"  # a lock mid-episode: the reference leg switches FL -> FR
 X_TOLERANCE = 0.01  # m, x-distance of MuJoCo C vs MJX over 2 s (measured: ~1e-6 m)

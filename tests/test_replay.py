@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad.replay import (
+from faultquad.agents.pearl.replay import (
     Transition,
     Window,
     replay_init,

@@ -24,8 +24,12 @@ import pytest
 import stub_trainer
 from tiny_configs import tiny_train_config
 
-from faultquad import evaluate, export, play, runs, train
-from faultquad.baselines import train_mb
+from faultquad import evaluate, play
+from faultquad import train as train_cli
+from faultquad.agents.mb import train as train_mb
+from faultquad.agents.pearl import train
+from faultquad.export import export
+from faultquad.training import runs
 
 STUB = Path(__file__).with_name("stub_trainer.py")
 
@@ -68,7 +72,7 @@ def test_second_writer_refused_ctrl_c_checkpoints_resume_continues(
         assert re.fullmatch(r"compiled the training iteration in \d+\.\d s", first[2]), first
         # A second writer (here: --resume of the running run) is refused, naming the first.
         config_before = (run / "config.json").read_bytes()
-        assert train.main(["--resume", str(run)]) == 2
+        assert train_cli.main(["--resume", str(run)]) == 2
         err = capsys.readouterr().err
         assert f"in use by process {proc.pid} on host {socket.gethostname()}" in err, err
         assert (run / "config.json").read_bytes() == config_before
@@ -93,11 +97,11 @@ def test_second_writer_refused_ctrl_c_checkpoints_resume_continues(
 
     # --resume with fewer iterations than done: refused, nothing rewritten.
     config_before = (run / "config.json").read_bytes()
-    assert train.main(["--resume", str(run), "--iterations", str(step - 1)]) == 2
+    assert train_cli.main(["--resume", str(run), "--iterations", str(step - 1)]) == 2
     assert f"less than the {step} iterations" in capsys.readouterr().err
     assert (run / "config.json").read_bytes() == config_before
     # --resume says from where, keeps the wall clock.
-    assert train.main(["--resume", str(run), "--iterations", str(step + 2)]) == 0
+    assert train_cli.main(["--resume", str(run), "--iterations", str(step + 2)]) == 0
     out = capsys.readouterr().out
     assert f"resumed from step {step} (of {step + 2})" in out, out
     recs = _records(run)
@@ -122,7 +126,7 @@ def test_full_disk_at_a_checkpoint_is_one_line_and_cleans_up(
     monkeypatch.setattr(ocp.JsonCheckpointHandler, "_save_fn", full_disk)
     cfg = _config_file(tmp_path, iterations=3, checkpoint_every=1)
     run = tmp_path / "runs" / "r"
-    assert train.main(["--config", str(cfg), "--quiet"]) == 1
+    assert train_cli.main(["--config", str(cfg), "--quiet"]) == 1
     _, err = capfd.readouterr()
     assert len(err.strip().splitlines()) == 1, err
     assert err.startswith(f"error: could not write checkpoint step 2 in '{run / 'checkpoints'}'")
@@ -138,22 +142,22 @@ def test_checks_run_before_anything_is_written(
 ) -> None:
     root = tmp_path / "runs"
     argv = ["--run-root", str(root), "--name", "x", "--num-envs", "4"]
-    assert train.main([*argv, "--env.ctrl-dt", "0.003"]) == 2
+    assert train_cli.main([*argv, "--env.ctrl-dt", "0.003"]) == 2
     assert "ctrl_dt=0.003 s must be a positive multiple of the physics dt" in (
         capsys.readouterr().err
     )
     assert not root.exists()
     (tmp_path / "afile").write_text("")
-    assert train.main(["--run-root", str(tmp_path / "afile" / "runs")]) == 2
+    assert train_cli.main(["--run-root", str(tmp_path / "afile" / "runs")]) == 2
     assert "run_root" in capsys.readouterr().err
     if os.geteuid() != 0:  # root writes anywhere
         ro = tmp_path / "ro"
         ro.mkdir(mode=0o555)
-        assert train.main(["--run-root", str(ro)]) == 2
+        assert train_cli.main(["--run-root", str(ro)]) == 2
         assert "is not writable" in capsys.readouterr().err
         assert not any(ro.iterdir())
     with pytest.raises(SystemExit) as exc:
-        train.main(["--preset", "noref_sac", "--method", "ref_metarl", *argv])
+        train_cli.main(["--preset", "noref_sac", "--method", "ref_metarl", *argv])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--preset noref_sac trains the noref_sac method but --method ref_metarl" in err
@@ -165,20 +169,20 @@ def test_mb_trainer_checks_before_writing_and_locks(
 ) -> None:
     root = tmp_path / "runs"
     argv = ["--method", "grbal", "--run-root", str(root), "--env.ctrl-dt", "0.003"]
-    assert train.main(argv) == 2
+    assert train_cli.main(argv) == 2
     assert "multiple of the physics dt" in capsys.readouterr().err
     assert not root.exists()
     rd = runs.RunDir(root, "g")
     rd.write_config(train_mb.MBTrainConfig(run_root=str(root), name="g"))
     with runs.RunLock(rd.path):
-        assert train.main(["--resume", str(rd.path)]) == 2
+        assert train_cli.main(["--resume", str(rd.path)]) == 2
         assert f"in use by process {os.getpid()}" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
     ("main", "argv"),
     [
-        (train.main, ["--num-envs"]),
+        (train_cli.main, ["--num-envs"]),
         (train_mb.main, ["--num-envs", "x"]),
         (evaluate.main, ["reference"]),
         (export.main, []),
@@ -199,7 +203,7 @@ def test_usage_errors_are_one_line_and_a_pointer_to_help(
 
 def test_warp_import_messages_are_dropped_and_nothing_else() -> None:
     code = (
-        "import warnings, faultquad.env, mujoco.mjx.warp as w\n"
+        "import warnings, faultquad.envs.env, mujoco.mjx.warp as w\n"
         "print('warp installed:', w.WARP_INSTALLED)\n"
         "warnings.warn('other warnings still show')\n"
     )

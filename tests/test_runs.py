@@ -1,4 +1,5 @@
-"""Tests for faultquad.runs: config CLI, run dir, metrics, checkpoints, kill-safety, seeding."""
+"""Tests for faultquad.training.runs: config CLI, run dir, metrics, checkpoints, kill-safety,
+seeding."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad import runs
+from faultquad.training import runs
 
 # ---------------------------------------------------------------------------------------------
 # Config <-> CLI
@@ -570,7 +571,7 @@ def test_truncated_checkpoint_fallback_is_one_warning_not_asyncio_noise(tmp_path
     code = textwrap.dedent(
         f"""
         import numpy as np
-        from faultquad.runs import CheckpointStore
+        from faultquad.training.runs import CheckpointStore
         rng = np.random.default_rng(0)
         tree = lambda s: {{f"a{{i}}": rng.random(1000 + i, np.float32) for i in range(300)}}
         store = CheckpointStore({str(tmp_path)!r})
@@ -627,7 +628,7 @@ SAVER = textwrap.dedent(
     """
     import sys, warnings
     import numpy as np, jax, jax.numpy as jnp
-    from faultquad.runs import CheckpointStore
+    from faultquad.training.runs import CheckpointStore
 
     def tree(step):
         i = np.arange(300_000, dtype=np.uint32)
@@ -702,7 +703,9 @@ def test_sigkill_at_random_moments_leaves_valid_checkpoint(tmp_path: Path) -> No
 # Run lock
 # ---------------------------------------------------------------------------------------------
 
-LOCK_HOLDER = "import sys; from faultquad.runs import RunLock; RunLock(sys.argv[1]).acquire(); "
+LOCK_HOLDER = (
+    "import sys; from faultquad.training.runs import RunLock; RunLock(sys.argv[1]).acquire(); "
+)
 LOCK_HOLDER += "print('locked', flush=True); sys.stdin.read()"
 
 

@@ -12,7 +12,7 @@ from faultquad.agents.pearl import (
     sgd_step,
 )
 from faultquad.agents.pearl import networks as nets
-from faultquad.replay import Transition, replay_init, replay_insert, replay_sample
+from faultquad.agents.pearl.replay import Transition, replay_init, replay_insert, replay_sample
 
 HORIZON, NUM_ENVS, STEP = 20, 16, 0.1
 ITERS, RANDOM_ITERS = 2500, 200

@@ -1,4 +1,4 @@
-"""Sharded (several devices) vs unsharded training and evaluation (faultquad.distributed).
+"""Sharded (several devices) vs unsharded training and evaluation (faultquad.training.distributed).
 
 The 4-device checks run in ONE subprocess with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (4 CPU devices), so the flag never
@@ -28,17 +28,20 @@ import textwrap
 
 import pytest
 
-from faultquad import distributed, train
+from faultquad.agents.pearl import train
+from faultquad.training import distributed
 
 SCRIPT = textwrap.dedent(
     r"""
     import dataclasses, json, time
     import jax, jax.numpy as jnp, numpy as np
     from jax.sharding import PartitionSpec as P
-    from faultquad import distributed, evaluate, faults, train
-    from faultquad import env as fq_env
-    from faultquad.agents.pearl import losses
-    from faultquad.replay import Transition
+    from faultquad import evaluate
+    from faultquad.agents.pearl import losses, train
+    from faultquad.agents.pearl.replay import Transition
+    from faultquad.envs import env as fq_env
+    from faultquad.envs import faults
+    from faultquad.training import distributed
 
     assert jax.device_count() == 4, jax.devices()
     out = {}

@@ -17,7 +17,9 @@ import numpy as np
 import pytest
 from tiny_configs import tiny_train_config
 
-from faultquad import runs, train
+from faultquad import train as train_cli
+from faultquad.agents.pearl import train
+from faultquad.training import runs
 
 
 def tiny(tmp_path, **kw) -> train.TrainConfig:
@@ -89,13 +91,13 @@ def test_ctrl_c_checkpoints_exits_130_and_resumes_bit_identically(
         return rec
 
     monkeypatch.setattr(runs.MetricsLogger, "log", log_then_ctrl_c)
-    assert train.main(["--config", str(cfg_file), "--quiet"]) == 130
+    assert train_cli.main(["--config", str(cfg_file), "--quiet"]) == 130
     path = tmp_path / "sigint"
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"interrupted: checkpoint at step 2 written in '{path}'; continue with --resume {path}"
     )
     monkeypatch.setattr(runs.MetricsLogger, "log", log)
-    assert train.main(["--resume", str(path), "--iterations", "3", "--quiet"]) == 0
+    assert train_cli.main(["--resume", str(path), "--iterations", "3", "--quiet"]) == 0
     _, _, resumed, step = train.load_run(path)
     assert step == 3 and _leaves_equal(resumed, _run(trainer, 3))
 
@@ -128,7 +130,7 @@ def test_run_without_checkpoint_is_a_clear_error(tmp_path):
 
 def test_cli_help_lists_every_field(capsys):
     with pytest.raises(SystemExit) as exc:
-        train.main(["--help"])
+        train_cli.main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
     for flag in (
@@ -159,7 +161,7 @@ def test_cli_help_lists_every_field(capsys):
 )
 def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
-        train.main(argv + ["--run-root", str(tmp_path)])
+        train_cli.main(argv + ["--run-root", str(tmp_path)])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing written
@@ -169,8 +171,8 @@ def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
     """The heading and pose weights' defaults are 1.0 and 0.3 (tuned); a run directory or
     export written before a term existed (no ``env.reward.<term>``) must still load with 0, or
     its rewards (which the encoder reads) would change under it."""
-    from faultquad import env as fq_env
-    from faultquad.baselines import train_mb
+    from faultquad.agents.mb import train as train_mb
+    from faultquad.envs import env as fq_env
 
     TrainConfig = train.TrainConfig
     for term, default in (("heading", 1.0), ("pose", 0.3)):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from faultquad import train
+from faultquad.agents.pearl import train
 from faultquad.agents.pearl.losses import AgentConfig
 
 TINY_AGENT = AgentConfig(

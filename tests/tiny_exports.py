@@ -11,9 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 from tiny_configs import TINY_AGENT
 
-from faultquad import env as fq_env
-from faultquad import export, inference, train
 from faultquad.agents.pearl import networks as pn
+from faultquad.agents.pearl import train
+from faultquad.envs import env as fq_env
+from faultquad.export import export, inference
 
 OBS, ACT = 37, 12
 

@@ -1,14 +1,14 @@
 """Action modes: policy action (12,) in [-1, 1] -> desired joint angles (rad) (docs/method.md §6).
 
 - ``residual`` (Ref+SAC, Ref+MetaRL; eq. 2): ``q = q_ref + residual_bound * clip(a, -1, 1)``
-  with ``q_ref = pi_G(s)`` from :func:`faultquad.gait.reference_targets`.
+  with ``q_ref = pi_G(s)`` from :func:`faultquad.envs.gait.reference_targets`.
 - ``absolute`` (NoRef+SAC, NoRef+MetaRL): ``q = J_init + absolute_bound * clip(a, -1, 1)``,
   the paper's J_final = J_init + J_act with J_act within [+-0.2, +-0.7, +-0.7] per leg.
 - ``joint``: the action *is* the desired joint angles (rad), no scaling (scripted controllers,
   tests, MPC baselines that plan in joint space).
 
 Every mode clips the result to the joint ranges (``robot.JOINT_RANGE``). A locked motor's
-target is ignored by the env (the lock is mechanical, see ``faultquad.env``), not here.
+target is ignored by the env (the lock is mechanical, see ``faultquad.envs.env``), not here.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad import robot
+from faultquad.envs import robot
 
 ACTION_MODES: tuple[str, ...] = ("residual", "absolute", "joint")
 

@@ -2,7 +2,7 @@
 
 One code path for 1…N devices: a 1-D :class:`jax.sharding.Mesh` with the axis ``"d"``
 (:data:`AXIS`). With one device nothing is sharded and the programs are exactly the unsharded
-ones of :mod:`faultquad.train` / :mod:`faultquad.evaluate`; with N devices
+ones of :mod:`faultquad.agents.pearl.train` / :mod:`faultquad.evaluate`; with N devices
 
 * training (``TrainConfig.num_devices``) runs its jitted iteration under ``jax.shard_map``:
   environments (axis 1 of every ``env_state`` leaf, and ``episode_return``) and the per-task

@@ -3,7 +3,7 @@
 :func:`grbal_act` / :func:`rebal_act` adapt + plan for ``N`` envs at once (pure, batched,
 ``params``/``norm`` as arguments so one compiled program survives model updates);
 :func:`_push_all` records real transitions into per-env history FIFOs. The controller built on
-them is :func:`faultquad.baselines.train_mb.make_mb_controller`.
+them is :func:`faultquad.agents.mb.train.make_mb_controller`.
 
 Training: :func:`init_model_state` makes a fresh model state and :func:`fit_iteration` refits
 on a data set of trajectories ``(num_traj, T, ...)``.
@@ -16,8 +16,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from faultquad.baselines.dynamics import Normalizer, Transitions, compute_normalizer, predict_next
-from faultquad.baselines.grbal import (
+from faultquad.agents.mb.dynamics import Normalizer, Transitions, compute_normalizer, predict_next
+from faultquad.agents.mb.grbal import (
     GrBALConfig,
     GrBALState,
     adapt_online,
@@ -26,8 +26,8 @@ from faultquad.baselines.grbal import (
     history_push,
     init_grbal_state,
 )
-from faultquad.baselines.mpc import MPCConfig, RewardFn, plan
-from faultquad.baselines.rebal import (
+from faultquad.agents.mb.mpc import MPCConfig, RewardFn, plan
+from faultquad.agents.mb.rebal import (
     ReBALConfig,
     ReBALState,
     init_rebal_state,

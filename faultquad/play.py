@@ -3,19 +3,19 @@
     python -m faultquad.play EXPORT [--lock HR_knee[@angle][:onset]] [--viewer | --video out.mp4]
                                     [--seconds 10] [--protocol explore|online]
 
-The export's numpy :class:`faultquad.inference.Controller` (generator, encoder, actor,
+The export's numpy :class:`faultquad.export.inference.Controller` (generator, encoder, actor,
 adaptation) drives the package's scene in the C simulator ``mujoco`` the way
-:class:`faultquad.env.FaultQuadEnv` runs MJX: its PD law (``pd_torque``) at every physics step,
+:class:`faultquad.envs.env.FaultQuadEnv` runs MJX: its PD law (``pd_torque``) at every physics step,
 a lock as the joint's equality constraint with zero torque on that motor, its observation,
-foot forces, fall test and reward terms (the :mod:`faultquad.env` functions, fed from the
+foot forces, fall test and reward terms (the :mod:`faultquad.envs.env` functions, fed from the
 simulator's state; the controller's context needs the reward). The initial state is the env's
 ``reset`` (``--seed``: its key). The episode runs ``--seconds`` continuously (under
 ``explore`` its first ``--explore-steps`` steps explore) and ends at a fall, padded as in
-:mod:`faultquad.evaluate`; the Table III metrics are printed (:mod:`faultquad.metrics`).
+:mod:`faultquad.evaluate`; the Table III metrics are printed (:mod:`faultquad.eval.metrics`).
 
 ``--viewer``: MuJoCo's passive viewer in real time (needs a display; ``mjpython`` on macOS);
 the ``9`` key locks ``--key-lock`` at its current angle. ``--video PATH``: an MP4 rendered
-headless (:func:`faultquad.figures.render_video`: EGL, else OSMesa; imageio + imageio-ffmpeg).
+headless (:func:`faultquad.eval.figures.render_video`: EGL, else OSMesa; imageio + imageio-ffmpeg).
 A GrBAL / ReBAL dynamics-model export plays through its MPC (:class:`MPCController`: online
 model adaptation, sampling MPC in JAX), as :mod:`faultquad.evaluate` runs it.
 """
@@ -39,10 +39,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from faultquad import env as fq_env
-from faultquad import faults, metrics, robot
-from faultquad import inference as inf
-from faultquad.cli import ArgumentParser
+from faultquad.common.cli import ArgumentParser
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults, robot
+from faultquad.eval import metrics
+from faultquad.export import inference as inf
 
 VIEWER_LOCK_KEY = ord("9")  # GLFW key of the viewer's "lock now" (the viewer uses every letter)
 
@@ -105,9 +106,9 @@ class SimStep:
 
 
 class MujocoSim:
-    """One robot of :class:`faultquad.env.FaultQuadEnv` in MuJoCo C (float64), with a fault.
+    """One robot of :class:`faultquad.envs.env.FaultQuadEnv` in MuJoCo C (float64), with a fault.
 
-    ``fault`` is a :class:`faultquad.faults.Fault`; :meth:`lock_now` adds a lock at run time.
+    ``fault`` is a :class:`faultquad.envs.faults.Fault`; :meth:`lock_now` adds a lock at run time.
     """
 
     def __init__(self, env_config: fq_env.EnvConfig, fault: faults.Fault, seed: int = 0) -> None:
@@ -251,7 +252,7 @@ def rollout(
     ``before_step()`` is called before every control step (the viewer's pacing and key
     handling); returning False stops the episode there. ``seed``: the reset's key (default the
     sim's); ``keep_latent``: the controller keeps the z its previous episode inferred
-    (:meth:`faultquad.inference.Controller.reset`).
+    (:meth:`faultquad.export.inference.Controller.reset`).
     """
     n = int(round(seconds / sim.config.ctrl_dt))
     if n < 1:
@@ -309,15 +310,16 @@ def rollout(
 
 class MPCController:
     """A GrBAL / ReBAL dynamics-model export as play's controller, with the step interface of
-    :class:`faultquad.inference.Controller`: before every step the model adapts online to the
+    :class:`faultquad.export.inference.Controller`: before every step the model adapts online to the
     episode's own transitions (GrBAL's inner step on its last M, ReBAL's recurrent memory) and
-    a sampling MPC plans the action on it (JAX, :func:`faultquad.baselines.train_mb.array_hooks`,
+    a sampling MPC plans the action on it (JAX, :func:`faultquad.agents.mb.train.array_hooks`,
     as :mod:`faultquad.evaluate` runs it); the action mode maps it to joint targets (residual
     mode adds the numpy trot generator's). No exploration phase; ``reward`` is not needed."""
 
     def __init__(self, export_dir: str | os.PathLike[str], seed: int = 0) -> None:
-        from faultquad import actions, evaluate, gaitcore
-        from faultquad.baselines import train_mb
+        from faultquad import evaluate
+        from faultquad.agents.mb import train as train_mb
+        from faultquad.envs import actions, gaitcore
 
         src = evaluate.load_mb_export_source(export_dir)
         cfg = src.env_config
@@ -373,7 +375,7 @@ def load(
     explore_steps: int = 50,
     online_context: int | None = None,
 ) -> tuple[inf.Controller | MPCController, fq_env.EnvConfig]:
-    """The export's controller (numpy :class:`~faultquad.inference.Controller`, or
+    """The export's controller (numpy :class:`~faultquad.export.inference.Controller`, or
     :class:`MPCController` for a GrBAL/ReBAL export) and the env config it was trained in (as
     :mod:`faultquad.evaluate` reads it); PlayError for what play cannot run."""
     from faultquad import evaluate
@@ -450,7 +452,7 @@ def _run_viewer(controller: inf.Controller, sim: MujocoSim, seconds: float, key:
 
 
 def _check_video(path: Path) -> None:
-    from faultquad import figures
+    from faultquad.eval import figures
 
     try:
         figures.gl_backend()
@@ -514,7 +516,7 @@ def play(
     else:
         result = rollout(controller, sim, seconds)
     if video is not None:
-        from faultquad import figures
+        from faultquad.eval import figures
 
         if figures.render_video(sim.model, result.qpos, video, fps=1.0 / cfg.ctrl_dt) is None:
             raise PlayError(f"--video {video} could not be written (pip install imageio-ffmpeg)")

@@ -1,8 +1,8 @@
 """Trot reference action generator pi_G (paper §II-B, eq. 3-10; docs/method.md §4), JAX API.
 
-The maths is written once, against an array namespace, in :mod:`faultquad.gaitcore` (which
-numpy-only code such as :mod:`faultquad.inference` runs with numpy); the functions here are its
-``jax.numpy`` form with a :class:`GaitState` pytree. Pure JAX, jit- and vmap-safe, no Python
+The maths is written once, against an array namespace, in :mod:`faultquad.envs.gaitcore` (which
+numpy-only code such as :mod:`faultquad.export.inference` runs with numpy); the functions here
+are its ``jax.numpy`` form with a :class:`GaitState` pytree. Pure JAX, jit- and vmap-safe, no Python
 control flow on traced values.
 
 Pipeline:
@@ -38,9 +38,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from faultquad import gaitcore as core
-from faultquad import robot
-from faultquad.gaitcore import (  # noqa: F401 (re-exported: part of this module's API)
+from faultquad.envs import gaitcore as core
+from faultquad.envs import robot
+from faultquad.envs.gaitcore import (  # noqa: F401 (re-exported: part of this module's API)
     TROT_OFFSETS_FL_REF,
     TROT_OFFSETS_FR_REF,
     GaitConfig,
@@ -62,7 +62,8 @@ class GaitState:
     ref_leg: jax.Array
 
     def as_tuple(self) -> core.ClockState:
-        """``(t_touchdown, prev_contact, ref_leg)``, the state form of :mod:`faultquad.gaitcore`."""
+        """``(t_touchdown, prev_contact, ref_leg)``, the state form of
+        :mod:`faultquad.envs.gaitcore`."""
         return self.t_touchdown, self.prev_contact, self.ref_leg
 
 
@@ -143,7 +144,7 @@ def foot_targets(S: jax.Array, cfg: GaitConfig) -> jax.Array:
 
 def leg_fk(leg: jax.Array | int, q_leg: jax.Array) -> jax.Array:
     """Foot centre (3,) in the torso frame (m) for (abd, hip, knee) (rad); JAX twin of
-    :func:`faultquad.robot.leg_foot_position`."""
+    :func:`faultquad.envs.robot.leg_foot_position`."""
     return core.leg_fk(leg, q_leg, xp=jnp)
 
 

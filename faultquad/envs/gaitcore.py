@@ -1,19 +1,19 @@
 """The trot reference generator's maths (paper eq. 3-10) against an array namespace.
 
 Every function takes ``xp``, the array module it computes with: ``numpy`` (the default; what
-:mod:`faultquad.inference` uses, without JAX) or ``jax.numpy`` (what :mod:`faultquad.gait`
-passes; its public JAX API wraps these functions, jit- and vmap-safe, and vmaps the one-leg
-kinematics over the legs where :func:`legs_fk` / :func:`legs_ik` broadcast, so it traces the
-program it always has). This is the one copy of the generator's maths: it uses only operations
-the two namespaces share with the same meaning (no ``lax.cond``, no ``.at[].set``, no Python
-control flow on array values), and it imports nothing but numpy and the robot constants of
-:mod:`faultquad.robot` (numpy-only at import time). :class:`ReferenceGenerator` steps it with
-numpy state the way :mod:`faultquad.env` drives :mod:`faultquad.gait` every control step.
+:mod:`faultquad.export.inference` uses, without JAX) or ``jax.numpy`` (what
+:mod:`faultquad.envs.gait` passes; its public JAX API wraps these functions, jit- and vmap-safe, and
+vmaps the one-leg kinematics over the legs where :func:`legs_fk` / :func:`legs_ik` broadcast, so it
+traces the program it always has). This is the one copy of the generator's maths: it uses only
+operations the two namespaces share with the same meaning (no ``lax.cond``, no ``.at[].set``, no
+Python control flow on array values), and it imports nothing but numpy and the robot constants of
+:mod:`faultquad.envs.robot` (numpy-only at import time). :class:`ReferenceGenerator` steps it with
+numpy state the way :mod:`faultquad.envs.env` drives :mod:`faultquad.envs.gait` every control step.
 
 The generator state is three arrays, passed and returned as a tuple: ``t_touchdown`` (s,
 float32), ``prev_contact`` (bool) and ``ref_leg`` (int32, 0 = FL, 1 = FR); see
-:class:`faultquad.gait.GaitState`. The phase convention, the touch-down event and the curves
-are described in :mod:`faultquad.gait`.
+:class:`faultquad.envs.gait.GaitState`. The phase convention, the touch-down event and the curves
+are described in :mod:`faultquad.envs.gait`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from faultquad import robot
+from faultquad.envs import robot
 
 # Trot phase offsets dS (fraction of T_stride) per leg FL, FR, HL, HR.
 TROT_OFFSETS_FL_REF = np.array([0.0, 0.5, 0.5, 0.0])  # eq. 6
@@ -329,7 +329,7 @@ def _leg_consts(leg: Array | int, dtype: Any, xp: Any) -> tuple[Array, Array]:
 def leg_fk(leg: Array | int, q_leg: Array, *, xp: Any = np) -> Array:
     """Foot centre (..., 3) in the torso frame (m) for (..., 3) (abd, hip, knee) (rad) of leg
     ``leg`` (an int, or an array broadcasting against q_leg's leading axes); the array twin of
-    :func:`faultquad.robot.leg_foot_position`."""
+    :func:`faultquad.envs.robot.leg_foot_position`."""
     q_leg = xp.asarray(q_leg)
     dtype = q_leg.dtype if xp.issubdtype(q_leg.dtype, xp.floating) else xp.float32
     hip_pos, y = _leg_consts(leg, dtype, xp)
@@ -418,7 +418,7 @@ def reference_targets(
 
 
 class ReferenceGenerator:
-    """pi_G with numpy state for one robot, stepped as :mod:`faultquad.env` steps it.
+    """pi_G with numpy state for one robot, stepped as :mod:`faultquad.envs.env` steps it.
 
     ``reset(lock_mask)`` at the start of an episode; then once per control step
     ``step(time, foot_force_z, lock_mask) -> q_ref (12,)`` (rad), with the control step's time

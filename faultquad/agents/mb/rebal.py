@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from faultquad.baselines.dynamics import (
+from faultquad.agents.mb.dynamics import (
     DynamicsMLP,
     Normalizer,
     Transitions,

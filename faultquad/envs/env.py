@@ -9,8 +9,8 @@ Functional API in the style of Brax / MuJoCo Playground:
   environment through ``data.eq_active`` and holding the fault's angle (``model.eq_data``, set per
   environment inside the vmapped step), while that motor's torque is zero. The faults are data,
   so batches with different faults share one compiled program.
-* Control: the policy action (12,) is mapped to joint targets by :mod:`faultquad.actions`
-  (``residual`` adds it to the trot reference pi_G of :mod:`faultquad.gait`), and our PD law
+* Control: the policy action (12,) is mapped to joint targets by :mod:`faultquad.envs.actions`
+  (``residual`` adds it to the trot reference pi_G of :mod:`faultquad.envs.gait`), and our PD law
   ``tau = kp (q* - q) - kd qd`` (clipped to the torque limits, zero beyond the speed limits in the
   driving direction) runs at every physics step.
 * Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
@@ -39,8 +39,9 @@ from flax import struct
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support
 
-from faultquad import actions, gait, robot, runs
-from faultquad.faults import Fault, FaultSet
+from faultquad.common import fields
+from faultquad.envs import actions, gait, robot
+from faultquad.envs.faults import Fault, FaultSet
 
 OBS_SIZE = 37
 ACTION_SIZE = robot.NUM_JOINTS
@@ -84,7 +85,7 @@ class RewardConfig:
         metadata={
             "help": "term (1), tracking form: weight of exp(-((v_x - v_d)^2 + v_y^2) / "
             "tracking_sigma^2), world frame",
-            runs.STORED_DEFAULT: 0.0,  # runs written before the tracking form existed
+            fields.STORED_DEFAULT: 0.0,  # runs written before the tracking form existed
         },
     )
     forward_velocity: float = field(
@@ -99,7 +100,7 @@ class RewardConfig:
         metadata={
             "help": "term (3), capped at v_d: weight of the mean over feet of "
             "clip(v_foot_x / v_d, -1, 1)",
-            runs.STORED_DEFAULT: 0.0,
+            fields.STORED_DEFAULT: 0.0,
         },
     )
     foot_direction: float = field(
@@ -119,7 +120,7 @@ class RewardConfig:
         default=1.0,  # tuned: cuts mean |yaw| on every lock (docs/training.md)
         metadata={
             "help": "weight of -yaw^2 (rad^2), yaw from the commanded heading +x (ours)",
-            runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
+            fields.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
         },
     )
     overspeed: float = field(
@@ -131,7 +132,7 @@ class RewardConfig:
         metadata={
             "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
             "distance from the standing pose, where the locks sit (ours)",
-            runs.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
+            fields.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
         },
     )
 
@@ -628,7 +629,7 @@ class FaultQuadEnv:
 def feet_world_positions(qpos: jax.Array) -> jax.Array:
     """(4, 3) world positions (m) of the foot centres (the ``<leg>_foot_site`` sites) for a
     full ``qpos`` (19,): base position + base rotation @ the closed-form leg FK
-    (:func:`faultquad.gait.legs_fk`); equals ``mjx.kinematics`` without running it."""
+    (:func:`faultquad.envs.gait.legs_fk`); equals ``mjx.kinematics`` without running it."""
     rot = quat_to_mat(qpos[3:7])
     return qpos[0:3] + gait.legs_fk(qpos[7:]) @ rot.T
 

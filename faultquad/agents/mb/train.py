@@ -1,15 +1,16 @@
-"""``python -m faultquad.baselines.train_mb``: GrBAL / ReBAL training (Nagabandi et al. 2019).
+"""``python -m faultquad.train --method grbal|rebal``: GrBAL / ReBAL training (Nagabandi et al.
+2019).
 
 Model-based loop (docs/method.md §6), one iteration =
 
 1. **collect** ``steps_per_iteration`` control steps in each of ``num_envs`` auto-resetting envs
-   (:class:`faultquad.env.VecEnv`, faults drawn from ``train_locks``) with the current MPC
+   (:class:`faultquad.envs.env.VecEnv`, faults drawn from ``train_locks``) with the current MPC
    controller (uniform random actions in the first ``random_iterations`` iterations), adapting
    online at every step exactly as at test time;
 2. write the iteration's trajectories ``(num_envs, T, ...)`` into a fixed-size ring data set of
    the last ``dataset_iterations`` iterations (``num_envs * dataset_iterations`` rows of ``T``
    transitions; shapes stay static, one compiled program for the whole run);
-3. **refit** the model (:func:`faultquad.baselines.fit_iteration`: MAML outer steps for
+3. **refit** the model (:func:`faultquad.agents.mb.fit_iteration`: MAML outer steps for
    GrBAL, truncated BPTT for ReBAL) on the whole ring.
 
 Data set rows and tasks. A row is one env over one iteration. An auto-reset inside a row draws a
@@ -24,9 +25,9 @@ mode is ``absolute`` (joint targets ``J_init + bound * a``, ``a`` in ``[-1, 1]^1
 §6); MPC samples ``a`` uniformly in ``[mpc.action_low, mpc.action_high]``. ``--env.action.mode``
 may change it (the run's manifest records the mode; evaluation must use the same).
 
-MPC reward: :func:`env_reward_fn` wraps :func:`faultquad.env.reward_from_obs` (terms 1, 2 and
+MPC reward: :func:`env_reward_fn` wraps :func:`faultquad.envs.env.reward_from_obs` (terms 1, 2 and
 6 of the env reward, with the env's weights; the others need simulator state) into the
-``(s, a, s_next) -> r`` signature of :mod:`faultquad.baselines.mpc`, broadcast over any leading
+``(s, a, s_next) -> r`` signature of :mod:`faultquad.agents.mb.mpc`, broadcast over any leading
 axes (candidates).
 
 Evaluation hook (for ``faultquad.evaluate``)::
@@ -71,19 +72,21 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from faultquad import __version__, actions, faults, runs
-from faultquad import env as fq_env
-from faultquad.baselines.agent import _push_all, fit_iteration, grbal_act, rebal_act
-from faultquad.baselines.dynamics import Normalizer, Transitions, compute_normalizer
-from faultquad.baselines.grbal import GrBALConfig, GrBALState, history_init, init_grbal_state
-from faultquad.baselines.mpc import MPCConfig, RewardFn
-from faultquad.baselines.rebal import (
+from faultquad import __version__
+from faultquad.agents.mb.controller import _push_all, fit_iteration, grbal_act, rebal_act
+from faultquad.agents.mb.dynamics import Normalizer, Transitions, compute_normalizer
+from faultquad.agents.mb.grbal import GrBALConfig, GrBALState, history_init, init_grbal_state
+from faultquad.agents.mb.mpc import MPCConfig, RewardFn
+from faultquad.agents.mb.rebal import (
     ReBALConfig,
     ReBALState,
     init_rebal_state,
     rebal_reset_where,
     rebal_update_state,
 )
+from faultquad.envs import actions, faults
+from faultquad.envs import env as fq_env
+from faultquad.training import runs
 
 Array = jax.Array
 Method = Literal["grbal", "rebal"]
@@ -180,7 +183,7 @@ class MBTrainConfig:
 
 
 def env_reward_fn(env_cfg: fq_env.EnvConfig) -> RewardFn:
-    """``reward_fn(s, a, s_next) -> r`` for MPC: :func:`faultquad.env.reward_from_obs`.
+    """``reward_fn(s, a, s_next) -> r`` for MPC: :func:`faultquad.envs.env.reward_from_obs`.
 
     Any leading axes broadcast (``(C, S), (C, A), (C, S) -> (C,)``); ``a`` is unused.
     """
@@ -503,7 +506,7 @@ def manifest_for(config: MBTrainConfig) -> dict[str, Any]:
         "train_locks": config.train_locks,
         "mpc": runs.config_to_dict(config.mpc),
         config.method: runs.config_to_dict(config.model_config),
-        "controller": "faultquad.baselines.train_mb.load_mb_controller",
+        "controller": "faultquad.agents.mb.train.load_mb_controller",
     }
 
 
@@ -518,7 +521,8 @@ def validate(config: MBTrainConfig) -> MBTrainer:
 
 
 def _resumed_wall_s(extra: dict[str, Any], logger: runs.MetricsLogger, start: int) -> float:
-    """Wall-clock seconds of a resumed run up to its checkpoint (see faultquad.train)."""
+    """Wall-clock seconds of a resumed run up to its checkpoint (see
+    faultquad.agents.pearl.train)."""
     if start == 0:
         return 0.0
     if isinstance(extra.get("wall_s"), int | float):
@@ -538,9 +542,9 @@ def train(
     """Run a new training (``config``) or continue one (``resume`` = its run directory).
 
     A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
-    the checkpointed steps). As :func:`faultquad.train.train`: checks before anything is
-    written, one writer per run directory, Ctrl-C checkpoints and raises
-    :class:`faultquad.runs.TrainingInterrupted`.
+    the checkpointed steps). As :func:`faultquad.agents.pearl.train.train`: checks before
+    anything is written, one writer per run directory, Ctrl-C checkpoints and raises
+    :class:`faultquad.training.runs.TrainingInterrupted`.
     """
     if resume:
         path = Path(resume)
@@ -777,7 +781,7 @@ def handles(argv: list[str]) -> bool:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = runs.ArgumentParser(
-        prog="python -m faultquad.baselines.train_mb",
+        prog="python -m faultquad.train --method grbal|rebal",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
         allow_abbrev=False,
     )
@@ -794,7 +798,3 @@ def main(argv: list[str] | None = None) -> int:
             if stored != config.method:
                 parser.error(f"--method {config.method} differs from the run's method {stored}")
     return runs.run_training_cli(train, config, ns, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

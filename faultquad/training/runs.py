@@ -55,7 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad.cli import ArgumentParser
+from faultquad.common.cli import ArgumentParser
+from faultquad.common.fields import STORED_DEFAULT
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -99,9 +100,6 @@ __all__ = [
 
 T = TypeVar("T")
 _MISSING = dataclasses.MISSING
-# Field metadata key: the value that configs stored before the field existed (or before its
-# default changed) implicitly had; `config_from_dict(..., stored=True)` fills it in for them.
-STORED_DEFAULT = "stored_default"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Everything here is a plain constant or a pure function of constants: the joint order, the
 joint ranges (rad), torque limits (N·m), speed limits (rad/s), the leg geometry (m) used by the
-kinematics in :mod:`faultquad.gait`, the PD gains, and the standing pose ``J_INIT``.
+kinematics in :mod:`faultquad.envs.gait`, the PD gains, and the standing pose ``J_INIT``.
 
 Joint order everywhere: legs FL, FR, HL, HR; inside a leg (abd, hip, knee). A joint's index is
 ``3 * leg + kind`` with ``kind`` 0 = abd, 1 = hip, 2 = knee.
@@ -12,13 +12,13 @@ Sign convention (the paper's, J_init = (0, -0.9, 1.8) per leg): abduction turns 
 thigh backwards-down and a positive knee angle swings the shank forwards: the knee points back.
 
 Only numpy is imported at import time (``load_model`` imports mujoco when called), so numpy-only
-code — :mod:`faultquad.gaitcore`, the controller of :mod:`faultquad.inference` — can use these
-constants without MuJoCo or JAX.
+code — :mod:`faultquad.envs.gaitcore`, the controller of :mod:`faultquad.export.inference` — can
+use these constants without MuJoCo or JAX.
 """
 
 from __future__ import annotations
 
-import importlib.resources
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -76,7 +76,7 @@ def leg_foot_position(leg: int, q_leg: np.ndarray) -> np.ndarray:
     """Foot centre in the torso frame (m) for one leg's (abd, hip, knee) angles (rad), numpy.
 
     A reference implementation kept next to the constants so tests can compare it with both
-    MuJoCo's own forward kinematics and the JAX kinematics in :mod:`faultquad.gait`.
+    MuJoCo's own forward kinematics and the JAX kinematics in :mod:`faultquad.envs.gait`.
     """
     abd, hip, knee = (float(v) for v in q_leg)
     # In the abduction-rotated frame: lateral thigh offset, then the planar 2-link chain
@@ -95,14 +95,22 @@ def standing_height() -> float:
 
 
 def mjcf_path(name: str = "scene.xml") -> str:
-    """Path of a packaged MJCF file (works from a wheel install, not only from the checkout)."""
-    ref = importlib.resources.files("faultquad") / "mjcf" / name
-    with importlib.resources.as_file(ref) as path:
-        return str(path)
+    """Path of an MJCF file: ``faultquad/mjcf/`` of an installed wheel (setuptools maps the
+    repository's top-level ``mjcf/`` there), else ``mjcf/`` of the checkout (editable install,
+    or run from the repository root)."""
+    here = Path(__file__).resolve()
+    candidates = (here.parents[1] / "mjcf", here.parents[2] / "mjcf")
+    for folder in candidates:
+        if (folder / name).is_file():
+            return str(folder / name)
+    raise FileNotFoundError(
+        f"MJCF file {name!r} is in neither {candidates[0]} (installed) nor {candidates[1]} "
+        "(checkout)"
+    )
 
 
 def load_model(name: str = "scene.xml") -> mujoco.MjModel:
     """Load a packaged MJCF scene as a MuJoCo model."""
-    import mujoco  # here, not at the top: the constants are numpy-only (faultquad.gaitcore)
+    import mujoco  # here, not at the top: the constants are numpy-only (faultquad.envs.gaitcore)
 
     return mujoco.MjModel.from_xml_path(mjcf_path(name))

@@ -1,6 +1,6 @@
 """Motor-lock faults as per-environment data (docs/method.md §3).
 
-A :class:`Fault` says, per motor (12, in :data:`faultquad.robot.JOINT_NAMES` order), whether it
+A :class:`Fault` says, per motor (12, in :data:`faultquad.envs.robot.JOINT_NAMES` order), whether it
 is locked, at which angle (rad) and from which time in the episode (s). It is a pytree of fixed
 shape, so a batch of environments with different faults runs in one compiled program and
 changing the fault never recompiles.
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from faultquad import robot
+from faultquad.envs import robot
 
 DEFAULT_LOCK_ANGLE_BY_KIND = {"abd": 0.0, "hip": -0.9, "knee": 1.8}  # rad
 

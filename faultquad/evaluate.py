@@ -4,10 +4,11 @@
 
 Each SOURCE is one of
 
-* ``run``: a training run directory (``config.json`` + checkpoints, :mod:`faultquad.train`);
+* ``run``: a training run directory (``config.json`` + checkpoints,
+  :mod:`faultquad.agents.pearl.train`);
 * ``export``: a policy export directory (``manifest.json`` + ``params.npz``,
-  :mod:`faultquad.export`);
-* ``mb``: a GrBAL / ReBAL run directory (:mod:`faultquad.baselines.train_mb`, detected by
+  :mod:`faultquad.export.export`);
+* ``mb``: a GrBAL / ReBAL run directory (:mod:`faultquad.agents.mb.train`, detected by
   ``train_mb.is_mb_run``): the learned dynamics model and normaliser of its newest checkpoint,
   driven by its MPC controller in the run's env config (``absolute`` action mode by default);
 * ``mb_export``: a dynamics-model export of such a run (``python -m faultquad.export``,
@@ -66,14 +67,14 @@ Keys inside an episode: ``jax.random.split(key, 5)`` gives (exploration reset, e
 exploration steps, scored reset, scored steps); the scored episode is ``run_episode(env,
 env.reset(k[3], fault), T, ..., k[4])`` for every kind of source.
 
-Several devices (``--devices N``, 0 = all; :mod:`faultquad.distributed`): the lock and episode
-axes are flattened into one batch, padded to a multiple of N (padding repeats the last item and
-is dropped afterwards) and sharded over a 1-D mesh (``NamedSharding``; policy or model parameters
-replicated, the seed axis kept whole on every device); the numbers are those of the
+Several devices (``--devices N``, 0 = all; :mod:`faultquad.training.distributed`): the lock and
+episode axes are flattened into one batch, padded to a multiple of N (padding repeats the last item
+and is dropped afterwards) and sharded over a 1-D mesh (``NamedSharding``; policy or model
+parameters replicated, the seed axis kept whole on every device); the numbers are those of the
 one-device sweep. Multi-host: only process 0 writes ``--out``.
 
 Outputs in ``--out``: ``table.md`` (Table III layout, header with the protocol), ``results.csv``,
-``results.json`` (:func:`faultquad.metrics.write_results`, plus a ``"_meta"`` entry with the
+``results.json`` (:func:`faultquad.eval.metrics.write_results`, plus a ``"_meta"`` entry with the
 protocol, lengths, seeds and sources), ``episodes.npz`` (per-episode criteria, keys
 ``method/lock/criterion``, arrays (seeds, episodes)), ``latents.npz`` (context methods: the z of
 every scored episode, keys ``method/lock``, (seeds, episodes, latent)) and ``fig_latents.png``
@@ -107,10 +108,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad import distributed, faults, metrics, runs
-from faultquad import env as fq_env
 from faultquad.agents.pearl import networks as nets
-from faultquad.replay import transition_to_context
+from faultquad.agents.pearl.replay import transition_to_context
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import metrics
+from faultquad.training import distributed, runs
 
 REFERENCE = "reference"
 PROTOCOLS: tuple[str, ...] = ("explore", "online")
@@ -190,10 +193,10 @@ class MBSpec:
     @staticmethod
     def from_manifest(manifest: dict[str, Any], source: str) -> MBSpec:
         """From a ``train_mb.manifest_for`` manifest (a run's or a dynamics-model export's)."""
-        from faultquad.baselines import train_mb
-        from faultquad.baselines.grbal import GrBALConfig
-        from faultquad.baselines.mpc import MPCConfig
-        from faultquad.baselines.rebal import ReBALConfig
+        from faultquad.agents.mb import train as train_mb
+        from faultquad.agents.mb.grbal import GrBALConfig
+        from faultquad.agents.mb.mpc import MPCConfig
+        from faultquad.agents.mb.rebal import ReBALConfig
 
         method = manifest.get("method")
         if method not in train_mb.METHODS:
@@ -213,9 +216,9 @@ class MBSpec:
         )
 
     def make_controller(self) -> Any:
-        from faultquad.baselines import train_mb
-        from faultquad.baselines.grbal import GrBALConfig
-        from faultquad.baselines.rebal import ReBALConfig
+        from faultquad.agents.mb import train as train_mb
+        from faultquad.agents.mb.grbal import GrBALConfig
+        from faultquad.agents.mb.rebal import ReBALConfig
 
         grbal = self.model if self.method == "grbal" else GrBALConfig()
         rebal = self.model if self.method == "rebal" else ReBALConfig()
@@ -246,7 +249,7 @@ def reference_source(env_config: fq_env.EnvConfig | None = None) -> PolicySource
 
 def load_run_source(run_dir: str | Path) -> PolicySource:
     """A training run directory (newest checkpoint, all trained seeds)."""
-    from faultquad import train
+    from faultquad.agents.pearl import train
 
     config, trainer, state, step = train.load_run(run_dir)
     params = state.agent.params
@@ -268,14 +271,14 @@ def load_run_source(run_dir: str | Path) -> PolicySource:
 
 
 def _unflatten(arrays: dict[str, np.ndarray], prefix: str) -> dict[str, Any]:
-    from faultquad.export import unflatten_params
+    from faultquad.export.export import unflatten_params
 
     return jax.tree.map(jnp.asarray, unflatten_params(arrays, prefix))
 
 
 def load_export_source(export_dir: str | Path) -> PolicySource:
     """A policy export: the exported arrays run through the same JAX networks as a run."""
-    from faultquad import inference
+    from faultquad.export import inference
 
     d = inference.resolve_export_dir(export_dir)
     manifest = json.loads((d / inference.MANIFEST_NAME).read_text(encoding="utf-8"))
@@ -368,15 +371,16 @@ def _mb_source(
 
 def load_mb_source(run_dir: str | Path) -> PolicySource:
     """A GrBAL / ReBAL run directory: its newest checkpoint's model under its MPC controller."""
-    from faultquad.baselines import train_mb
+    from faultquad.agents.mb import train as train_mb
 
     controller, params, manifest = train_mb.load_mb_controller(run_dir)
     return _mb_source(manifest["method"], "mb", str(run_dir), manifest, params, controller)
 
 
 def load_mb_export_source(export_dir: str | Path) -> PolicySource:
-    """A dynamics-model export (:func:`faultquad.export.export_mb_model`) of a GrBAL/ReBAL run."""
-    from faultquad import export, inference
+    """A dynamics-model export (:func:`faultquad.export.export.export_mb_model`) of a GrBAL/ReBAL
+    run."""
+    from faultquad.export import export, inference
 
     d = Path(export_dir)
     try:
@@ -408,7 +412,7 @@ def load_source(spec: str) -> PolicySource:
     if not path.exists():
         raise EvaluationError(f"source {spec!r} is neither 'reference' nor an existing directory")
     if (path / "config.json").is_file():
-        from faultquad.baselines import train_mb
+        from faultquad.agents.mb import train as train_mb
 
         try:
             if train_mb.is_mb_run(path):
@@ -555,7 +559,7 @@ def make_episode_fn(
 
         extra: dict[str, Any] = {}
         if controller is not None:
-            from faultquad.baselines import train_mb
+            from faultquad.agents.mb import train as train_mb
 
             act, observe, carry = train_mb.episode_hooks(controller, actor)
         elif networks is None:
@@ -923,7 +927,8 @@ def render_snapshot_strip(
     """fig4: one rendered strip per method (episode 0 of seed 0 under ``lock``), stacked."""
     import matplotlib.pyplot as plt
 
-    from faultquad import figures, robot
+    from faultquad.envs import robot
+    from faultquad.eval import figures
 
     model = robot.load_model("scene.xml")
     strips = []
@@ -958,9 +963,9 @@ def _subsample_path(xy: np.ndarray) -> np.ndarray:
 
 def latent_table(latents: dict[str, dict[str, np.ndarray]], train_locks: Sequence[str]) -> str:
     """Markdown: per method and lock, how far the lock's mean z lies from the nearest training
-    lock's and how widely its episodes spread (:func:`faultquad.figures.latent_separation`,
+    lock's and how widely its episodes spread (:func:`faultquad.eval.figures.latent_separation`,
     per seed, then mean and range over seeds)."""
-    from faultquad import figures
+    from faultquad.eval import figures
 
     lines = [
         "# Inferred z per lock (units: mean distance between the training locks' mean z)",
@@ -996,7 +1001,7 @@ def write_outputs(
 ) -> dict[str, Path]:
     """table.md, results.csv, results.json (+ _meta), episodes.npz, trajectories.npz,
     fig2_trajectories.png."""
-    from faultquad import figures
+    from faultquad.eval import figures
 
     first = next(iter(results.values()))
     locks = list(first.locks)
@@ -1135,7 +1140,7 @@ def evaluate(
     if snapshot_lock is not None and snapshot_lock not in fault_set.names:
         raise EvaluationError(f"--snapshot-lock {snapshot_lock!r} is not among {fault_set.names}")
     if snapshots:
-        from faultquad import figures
+        from faultquad.eval import figures
 
         try:
             figures.gl_backend()
@@ -1202,7 +1207,7 @@ def evaluate(
     }
     write_outputs(results, out_dir, protocol, meta)
     if reward_curves_fig:
-        from faultquad import figures
+        from faultquad.eval import figures
 
         curves = {
             name: reward_curves(r.source.path)
@@ -1272,7 +1277,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(list(sys.argv[1:] if argv is None else argv))
-    distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
+    # multi-host launchers (faultquad.training.distributed)
+    distributed.maybe_initialize_distributed()
     try:
         protocol = Protocol(
             kind=args.protocol,

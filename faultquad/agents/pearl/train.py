@@ -1,17 +1,16 @@
-"""``python -m faultquad.train``: the PEARL/SAC trainer (Ref+MetaRL and its ablations).
+"""The PEARL/SAC trainer (Ref+MetaRL and its ablations) behind ``python -m faultquad.train``.
 
 Entry points: :class:`TrainConfig` (exactly what the CLI accepts), :class:`Trainer` (the jitted
-iteration, vmapped over seeds), :func:`train` and :func:`main`. The iteration, the collection
-modes and the multi-device layout are described in docs/architecture.md ("Training").
+iteration, vmapped over seeds) and :func:`train`; the CLI's ``main`` is :mod:`faultquad.train`.
+The iteration, the collection modes and the multi-device layout are described in
+docs/architecture.md ("Training").
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,11 +23,10 @@ from flax import struct
 from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
-from faultquad import __version__, actions, distributed, faults, runs
-from faultquad import env as fq_env
+from faultquad import __version__
 from faultquad.agents.pearl import losses
 from faultquad.agents.pearl import networks as nets
-from faultquad.replay import (
+from faultquad.agents.pearl.replay import (
     ReplayBuffer,
     Transition,
     Window,
@@ -41,6 +39,10 @@ from faultquad.replay import (
     transition_to_context,
     windows_init,
 )
+from faultquad.common import fields
+from faultquad.envs import actions, faults
+from faultquad.envs import env as fq_env
+from faultquad.training import distributed, runs
 
 Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
 Collection = Literal["explore", "episode", "iteration"]
@@ -110,7 +112,7 @@ class TrainConfig:
             "own first explore_steps transitions, held; contexts = those windows), episode (z "
             "drawn at reset from the prior or the task posterior, held; contexts from the "
             "task's recent transitions), iteration (z redrawn every iteration; recent contexts)",
-            runs.STORED_DEFAULT: "iteration",  # runs stored before the other modes existed
+            fields.STORED_DEFAULT: "iteration",  # runs stored before the other modes existed
         },
     )
     explore_steps: int = field(
@@ -342,9 +344,9 @@ class Trainer:
 
     @functools.cache  # noqa: B019
     def state_specs(self) -> TrainState:
-        """PartitionSpecs of the global TrainState (module docstring of faultquad.distributed):
-        envs on axis 1, replay capacity on axis 2, device-major ring pointers on axis 1,
-        everything else replicated."""
+        """PartitionSpecs of the global TrainState (module docstring of
+        faultquad.training.distributed): envs on axis 1, replay capacity on axis 2, device-major
+        ring pointers on axis 1, everything else replicated."""
         abstract = jax.eval_shape(self._global_init_fn(1), self._seed_keys())
         envs, cap, rep = distributed.sharded_spec(1), distributed.sharded_spec(2), P()
         return TrainState(
@@ -719,7 +721,7 @@ def _abstract_state(trainer: Trainer) -> TrainState:
 
 
 def manifest_for(config: TrainConfig) -> dict[str, Any]:
-    """What an export must know to run the policy (see faultquad.export)."""
+    """What an export must know to run the policy (see faultquad.export.export)."""
     action_cfg = config.env.action
     return {
         "method": config.method,
@@ -793,10 +795,11 @@ def train(
 
     A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
     the checkpointed steps). Every check runs before anything is written; the run directory
-    has one writer (:class:`faultquad.runs.RunLock`); Ctrl-C checkpoints and raises
-    :class:`faultquad.runs.TrainingInterrupted`. Multi-process runs
-    (:func:`faultquad.distributed.maybe_initialize_distributed`): every process computes, only
-    process 0 writes the run directory (give ``--name`` so all processes agree on it).
+    has one writer (:class:`faultquad.training.runs.RunLock`); Ctrl-C checkpoints and raises
+    :class:`faultquad.training.runs.TrainingInterrupted`. Multi-process runs
+    (:func:`faultquad.training.distributed.maybe_initialize_distributed`): every process
+    computes, only process 0 writes the run directory (give ``--name`` so all processes agree on
+    it).
     """
     main = distributed.is_main_process()
     if resume:
@@ -985,72 +988,3 @@ def _loop(
             stop = "time"
             break
     return stop, step
-
-
-CLI_DESCRIPTION = """\
-Train a fault-tolerant quadruped policy. The defaults are a short CPU run of the method;
-experiments/configs/gpu_ref_metarl.toml is the GPU configuration (--config FILE).
-
-Methods (--method):
-  ref_metarl    reference gait + residual SAC with a context encoder, trained on the front-leg
-                locks (the method)
-  ref_sac       reference gait + residual SAC, no context, locks drawn from all 8
-  noref_sac     absolute joint targets around the standing pose, SAC, locks from all 8
-  noref_metarl  absolute joint targets, context encoder, front-leg locks
-  grbal         learned dynamics adapted by one gradient step + MPC (own options: --method
-                grbal --help)
-  rebal         recurrent dynamics model + MPC (own options: --method rebal --help)
-
-Every run writes runs/<name>/ (config, metrics, TensorBoard, checkpoints); --resume RUN_DIR
-continues a killed run. Reward terms, collection modes and departures from the paper:
-docs/training.md.
-"""
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    from faultquad.baselines import train_mb  # the model-based baselines have their own config
-
-    if train_mb.handles(argv):
-        return train_mb.main(argv)
-    distributed.maybe_initialize_distributed()  # multi-host launchers (faultquad.distributed)
-    parser = runs.ArgumentParser(
-        prog="python -m faultquad.train",
-        description=CLI_DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        allow_abbrev=False,
-    )
-    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    # --method selects the matching preset unless --preset is given explicitly.
-    pre = runs.ArgumentParser(prog=parser.prog, add_help=False, allow_abbrev=False)
-    pre.add_argument("--method", default="ref_metarl")
-    pre.add_argument("--preset", default=None)
-    pre.add_argument("--config", default=None)
-    known, _ = pre.parse_known_args(argv)
-    method_flag = any(a == "--method" or a.startswith("--method=") for a in argv)
-    if known.config and not method_flag:
-        try:  # a config file's method picks the preset too
-            known.method = runs.load_config_file(known.config).get("method", known.method)
-        except (OSError, ValueError) as e:
-            parser.error(f"--config {known.config}: {e}")
-    if known.preset is None and known.method in PRESETS:
-        argv = argv + ["--preset", known.method]
-    try:
-        config, ns = runs.parse_args_and_config(TrainConfig, argv, PRESETS, parser=parser)
-    except (ValueError, faults.FaultSpecError) as e:
-        parser.error(str(e))
-    preset_method = PRESETS[ns.preset]["method"] if ns.preset else None
-    if preset_method is not None and config.method != preset_method and not ns.resume:
-        source = f"--method {config.method}" if method_flag else f"--config {ns.config}"
-        parser.error(
-            f"--preset {ns.preset} trains the {preset_method} method but {source} names "
-            f"method {config.method}; give one of them (--method alone selects its preset)"
-        )
-    if ns.resume:
-        runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--preset"))
-    return runs.run_training_cli(train, config, ns, argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,5 +1,5 @@
 """Export trained policy parameters to a portable directory (``params.npz`` + ``manifest.json``)
-that :mod:`faultquad.inference` runs with numpy alone.
+that :mod:`faultquad.export.inference` runs with numpy alone.
 
 ``params.npz`` keys are the flax parameter paths joined with ``/`` under a network prefix,
 e.g. ``actor/params/mlp/hidden_0/kernel``. ``manifest.json`` records the observation layout,
@@ -8,18 +8,18 @@ the targets are clipped to), the reference generator's parameters, the latent si
 package version, and each network's ordered layer list with activations.
 
 CLI (``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
-npz|onnx]``): loads seed K of the run with ``faultquad.train.load_run_policy(run_dir,
+npz|onnx]``): loads seed K of the run with ``faultquad.agents.pearl.train.load_run_policy(run_dir,
 seed_index) -> (actor_params, encoder_params | None, manifest)`` (FileNotFoundError when the
 run has no checkpoint; the manifest carries ``observation_normalization``), adds the run's
 encoder / actor settings from its ``config.json`` (``min_var``, ``context_size``,
 ``use_next_obs_in_context``, log-std bounds) under ``networks`` and writes the export.
 
-GrBAL / ReBAL runs (:mod:`faultquad.baselines.train_mb`) have no policy: the CLI writes a
+GrBAL / ReBAL runs (:mod:`faultquad.agents.mb.train`) have no policy: the CLI writes a
 **dynamics-model export** instead (:func:`export_mb_model`; manifest ``format``
-``faultquad-dynamics-model``, which :mod:`faultquad.inference` refuses): ``params.npz`` holds the
-model parameters under ``model/`` (e.g. ``model/params/hidden_0/kernel``) and the normaliser
-under ``norm/`` (``norm/obs_mean`` ... ``norm/delta_std``); ``manifest.json`` the method, the
-model architecture (layer lists, every array's shape), the normaliser's formulas, the MPC and
+``faultquad-dynamics-model``, which :mod:`faultquad.export.inference` refuses): ``params.npz``
+holds the model parameters under ``model/`` (e.g. ``model/params/hidden_0/kernel``) and the
+normaliser under ``norm/`` (``norm/obs_mean`` ... ``norm/delta_std``); ``manifest.json`` the method,
+the model architecture (layer lists, every array's shape), the normaliser's formulas, the MPC and
 method settings, the env / action config, the checkpoint iteration and the versions.
 :func:`load_mb_model` reads it back and ``faultquad.evaluate`` evaluates it like the run.
 
@@ -28,11 +28,11 @@ export also gets ``actor.onnx`` (inputs ``obs`` (batch, 37) raw and, for latent 
 (batch, latent); the graph normalises obs as the manifest says, concatenates z and outputs
 ``action`` = tanh(mean), ``mean`` and ``log_std`` clipped to the actor's log-std bounds, as the
 trained network does) and, with an encoder, ``encoder.onnx`` (input ``context`` (batch,
-context_dim): rows exactly as :meth:`faultquad.inference.Policy.context` builds them, so the
+context_dim): rows exactly as :meth:`faultquad.export.inference.Policy.context` builds them, so the
 observations in them are already normalised; outputs the per-transition ``mu`` and ``var``, as
-:meth:`~faultquad.inference.Policy.encode`; the product of Gaussians stays with the caller). The
-graphs are float32 with a dynamic batch dimension, built from the arrays with onnx's helper
-API; manifest ``onnx`` records the opset and each file's inputs and outputs. ``RUN_DIR`` may
+:meth:`~faultquad.export.inference.Policy.encode`; the product of Gaussians stays with the
+caller). The graphs are float32 with a dynamic batch dimension, built from the arrays with onnx's
+helper API; manifest ``onnx`` records the opset and each file's inputs and outputs. ``RUN_DIR`` may
 also be an existing policy export: ``--format onnx`` writes a copy of it with the graphs added.
 GrBAL / ReBAL models are not converted (their actions come from sampling MPC, not a network).
 """
@@ -53,9 +53,10 @@ from typing import Any
 
 import numpy as np
 
-from faultquad import __version__, robot
-from faultquad.cli import ArgumentParser
-from faultquad.inference import (
+from faultquad import __version__
+from faultquad.common.cli import ArgumentParser
+from faultquad.envs import robot
+from faultquad.export.inference import (
     FORMAT_NAME,
     FORMAT_VERSION,
     MANIFEST_NAME,
@@ -464,10 +465,10 @@ def onnx_graphs(
     """ONNX models of a policy export (its manifest and ``params.npz`` arrays): ``({file name:
     serialised model}, the manifest's ``onnx`` entry)``.
 
-    The manifest and arrays are validated as :class:`~faultquad.inference.Policy` reads them,
+    The manifest and arrays are validated as :class:`~faultquad.export.inference.Policy` reads them,
     so the graphs compute what it computes (float32): the actor ``action = tanh(mean)``,
     ``mean`` and ``log_std`` (clipped to ``networks.actor.log_std_min/max``, default -20 / 2)
-    of raw ``obs`` and ``z``; the encoder :meth:`~faultquad.inference.Policy.encode`'s
+    of raw ``obs`` and ``z``; the encoder :meth:`~faultquad.export.inference.Policy.encode`'s
     ``(mu, var)`` of ``context`` rows. ExportFormatError for a dynamics-model export.
     """
     onnx = _import_onnx()
@@ -524,8 +525,9 @@ def onnx_graphs(
             "inputs": _io_entry(inputs),
             "outputs": _io_entry(outputs),
             "computes": computes,
-            "context": "rows as faultquad.inference.Policy.context builds them, concat(norm(s), "
-            "a, r[, norm(s')]): observations normalised before the graph, not inside it",
+            "context": "rows as faultquad.export.inference.Policy.context builds them, "
+            "concat(norm(s), a, r[, norm(s')]): observations normalised before the graph, not "
+            "inside it",
             "min_var": policy.min_var,
         }
     return files, entry
@@ -615,14 +617,14 @@ def build_mb_manifest(
     }
     if method == "grbal":
         model.update(_layer_spec(model_flat, "model", "relu"))
-        model.update(type="mlp", module="faultquad.baselines.dynamics.DynamicsMLP", input=norm_in)
+        model.update(type="mlp", module="faultquad.agents.mb.dynamics.DynamicsMLP", input=norm_in)
     else:
         head = {k[len("params/head/") :]: v for k, v in model_flat.items()
                 if k.startswith("params/head/")}  # fmt: skip
         cell = m[method].get("lstm_size")
         model.update(
             type="lstm_reader+mlp_head",
-            module="faultquad.baselines.rebal.ReBALModel",
+            module="faultquad.agents.mb.rebal.ReBALModel",
             lstm={
                 "prefix": "model/params/cell",
                 "cell": "flax.linen.OptimizedLSTMCell",
@@ -655,7 +657,7 @@ def export_mb_model(
     overwrite: bool = False,
 ) -> Path:
     """Write a GrBAL/ReBAL dynamics-model export: ``params`` (``train_mb.MBParams``: model
-    params + :class:`~faultquad.baselines.dynamics.Normalizer`) and the completed manifest."""
+    params + :class:`~faultquad.agents.mb.dynamics.Normalizer`) and the completed manifest."""
     out = _check_out_dir(out_dir, overwrite)
     model_flat = flatten_params(_unwrap(params.model))
     full = build_mb_manifest(model_flat, manifest)
@@ -667,8 +669,8 @@ def export_mb_model(
 def load_mb_model(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Any]:
     """``(manifest, train_mb.MBParams)`` of a dynamics-model export (ExportFormatError if it is
     something else)."""
-    from faultquad.baselines.dynamics import Normalizer
-    from faultquad.baselines.train_mb import MBParams
+    from faultquad.agents.mb.dynamics import Normalizer
+    from faultquad.agents.mb.train import MBParams
 
     d, manifest, arrays = _read_export(path)
     if manifest.get("format") != MB_FORMAT_NAME:
@@ -701,7 +703,7 @@ def _one_model(args: argparse.Namespace, what: str) -> bool:
 
 def _main_mb(args: argparse.Namespace) -> int:
     """The CLI for a GrBAL/ReBAL run: a dynamics-model export of its newest checkpoint."""
-    from faultquad.baselines import train_mb
+    from faultquad.agents.mb import train as train_mb
 
     if args.export_format == "onnx":
         print(f"error: {_MB_NOT_ONNX.format(fmt=MB_FORMAT_NAME)}", file=sys.stderr)
@@ -824,14 +826,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
     if is_export:
         return _main_convert(args)
-    from faultquad.baselines.train_mb import is_mb_run
+    from faultquad.agents.mb.train import is_mb_run
 
     if is_mb_run(args.run_dir):
         return _main_mb(args)
     try:
-        from faultquad.train import load_run_policy
+        from faultquad.agents.pearl.train import load_run_policy
     except ImportError as e:
-        print(f"error: faultquad.train.load_run_policy is not available ({e})", file=sys.stderr)
+        print(
+            f"error: faultquad.agents.pearl.train.load_run_policy is not available ({e})",
+            file=sys.stderr,
+        )
         return 2
     try:
         actor_params, encoder_params, manifest = load_run_policy(args.run_dir, args.seed_index)

@@ -1,15 +1,15 @@
-"""numpy-only inference for exported policies (see :mod:`faultquad.export`).
+"""numpy-only inference for exported policies (see :mod:`faultquad.export.export`).
 
 This module imports nothing but the standard library and numpy — no jax, flax or mujoco — so
 :class:`Policy` can be copied next to an export and used on a robot's computer as a standalone
 file. :class:`Controller` (generator + policy + adaptation) also needs the trot generator's
-maths, :mod:`faultquad.gaitcore` (numpy-only too, with :mod:`faultquad.robot`'s constants),
-which it imports when it is built; so it wants the faultquad package installed, not its JAX
-dependencies at run time.
+maths, :mod:`faultquad.envs.gaitcore` (numpy-only too, with :mod:`faultquad.envs.robot`'s
+constants), which it imports when it is built; so it wants the faultquad package installed, not its
+JAX dependencies at run time.
 
 An export is a directory with ``params.npz`` (flattened parameter arrays, keys like
 ``actor/params/mlp/hidden_0/kernel``) and ``manifest.json`` (observation layout, joint order,
-action mode and bounds, network layer lists, latent size; see ``faultquad.export``).
+action mode and bounds, network layer lists, latent size; see ``faultquad.export.export``).
 GrBAL / ReBAL exports (``format`` ``faultquad-dynamics-model``) hold a dynamics model for MPC,
 not a policy: :class:`Policy` refuses them (``faultquad.evaluate`` runs them).
 
@@ -402,13 +402,13 @@ DEFAULT_CONTEXT_SIZE = 100  # online buffer when the manifest has no networks.en
 
 
 def _gaitcore() -> Any:
-    """:mod:`faultquad.gaitcore`, the trot generator's maths (numpy-only; imported here, not at
+    """:mod:`faultquad.envs.gaitcore`, the trot generator's maths (numpy-only; imported here, not at
     the top, so that :class:`Policy` alone still works from a copy of this file)."""
     try:
-        from faultquad import gaitcore
+        from faultquad.envs import gaitcore
     except ImportError as e:
         raise ImportError(
-            "Controller needs the faultquad package (faultquad.gaitcore: the trot reference "
+            "Controller needs the faultquad package (faultquad.envs.gaitcore: the trot reference "
             f"generator, numpy-only); install it or put it on sys.path ({e})"
         ) from e
     return gaitcore
@@ -459,8 +459,8 @@ def lock_mask(lock_hint: Any, names: tuple[str, ...]) -> np.ndarray:
 class Controller:
     """An exported policy as a robot controller: ``step(obs, foot_force, reward) -> q_des``.
 
-    One object holds the trot reference generator pi_G (:mod:`faultquad.gaitcore`, stepped as
-    :mod:`faultquad.env` steps it), the context encoder, the actor and the adaptation protocol:
+    One object holds the trot reference generator pi_G (:mod:`faultquad.envs.gaitcore`, stepped as
+    :mod:`faultquad.envs.env` steps it), the context encoder, the actor and the adaptation protocol:
 
     * ``"explore"`` (the paper's explore-then-act): the first ``explore_steps`` control steps act
       with z = the prior mean and the deterministic policy while their transitions

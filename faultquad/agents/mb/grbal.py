@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from faultquad.baselines.dynamics import (
+from faultquad.agents.mb.dynamics import (
     Normalizer,
     Transitions,
     compute_normalizer,

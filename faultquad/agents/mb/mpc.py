@@ -7,7 +7,7 @@ Everything is pure and jittable; the model and the reward are parameters:
   are broadcast to ``(C, ...)`` (a recurrent model propagating its hidden state).
 * ``reward_fn(s, a, s_next) -> r`` over leading batch axes (e.g. ``(C, S), (C, A), (C, S) ->
   (C,)``). The GrBAL / ReBAL baselines use the env's own reward table,
-  :func:`faultquad.env.reward_from_obs` (see :func:`faultquad.baselines.train_mb.env_reward_fn`).
+  :func:`faultquad.envs.env.reward_from_obs` (see :func:`faultquad.agents.mb.train.env_reward_fn`).
 
 Determinism: the result depends only on the rng key and inputs.
 """

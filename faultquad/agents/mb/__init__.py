@@ -1,12 +1,12 @@
 """GrBAL / ReBAL baselines (Nagabandi et al. 2019): learned dynamics models + sampling MPC."""
 
-from faultquad.baselines.agent import (
+from faultquad.agents.mb.controller import (
     fit_iteration,
     grbal_act,
     init_model_state,
     rebal_act,
 )
-from faultquad.baselines.dynamics import (
+from faultquad.agents.mb.dynamics import (
     DynamicsMLP,
     Normalizer,
     Trajectories,
@@ -19,7 +19,7 @@ from faultquad.baselines.dynamics import (
     rollout_fn,
     sample_segments,
 )
-from faultquad.baselines.grbal import (
+from faultquad.agents.mb.grbal import (
     GrBALConfig,
     GrBALState,
     adapt_online,
@@ -32,13 +32,13 @@ from faultquad.baselines.grbal import (
     meta_loss,
     meta_train_step,
 )
-from faultquad.baselines.mpc import (
+from faultquad.agents.mb.mpc import (
     MPCConfig,
     plan,
     plan_batched,
     score_sequences,
 )
-from faultquad.baselines.rebal import (
+from faultquad.agents.mb.rebal import (
     ReBALConfig,
     ReBALState,
     init_rebal_state,

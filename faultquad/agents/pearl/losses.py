@@ -34,7 +34,8 @@ from flax import struct
 
 from faultquad.agents.pearl import networks as nets
 from faultquad.agents.pearl.networks import PearlNetworks, PearlParams
-from faultquad.replay import Transition
+from faultquad.agents.pearl.replay import Transition
+from faultquad.common import fields
 
 Array = jax.Array
 Metrics = dict[str, Array]
@@ -75,7 +76,7 @@ class AgentConfig:
     log_std_max: float = 2.0
     initial_log_std: float = dataclasses.field(
         default=0.0,
-        metadata={"stored_default": 0.0},  # configs stored before the field existed had 0
+        metadata={fields.STORED_DEFAULT: 0.0},  # configs stored before the field existed had 0
     )
     max_grad_norm: float | None = None
 

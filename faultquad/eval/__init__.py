@@ -1,0 +1,1 @@
+"""Evaluation helpers: the Table III metrics and the figures."""

@@ -1,0 +1,1 @@
+"""Training infrastructure: typed configs <-> CLI, run directories, checkpoints, devices."""
