@@ -72,7 +72,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from faultquad import __version__
 from faultquad.agents.mb.controller import _push_all, fit_iteration, grbal_act, rebal_act
 from faultquad.agents.mb.dynamics import Normalizer, Transitions, compute_normalizer
 from faultquad.agents.mb.grbal import GrBALConfig, GrBALState, history_init, init_grbal_state
@@ -86,7 +85,7 @@ from faultquad.agents.mb.rebal import (
 )
 from faultquad.envs import actions, faults
 from faultquad.envs import env as fq_env
-from faultquad.training import runs
+from faultquad.training import loop, runs
 
 Array = jax.Array
 Method = Literal["grbal", "rebal"]
@@ -520,100 +519,34 @@ def validate(config: MBTrainConfig) -> MBTrainer:
     return MBTrainer.build(config)
 
 
-def _resumed_wall_s(extra: dict[str, Any], logger: runs.MetricsLogger, start: int) -> float:
-    """Wall-clock seconds of a resumed run up to its checkpoint (see
-    faultquad.agents.pearl.train)."""
-    if start == 0:
-        return 0.0
-    if isinstance(extra.get("wall_s"), int | float):
-        return float(extra["wall_s"])
-    last = logger.last_record
-    if last is not None and last.get("step") == start and "wall_s" in last:
-        return float(last["wall_s"])
-    return 0.0
+class _Spec:
+    """This trainer for :func:`faultquad.training.loop.train`: an iteration collects (uniform
+    random actions in the first ``random_iterations``) and refits the model; one process."""
 
+    config_class = MBTrainConfig
+    multi_process = False
+    init_early = False
 
-def train(
-    config: MBTrainConfig | None,
-    resume: str | None = None,
-    quiet: bool = False,
-    iterations: int | None = None,
-) -> Path:
-    """Run a new training (``config``) or continue one (``resume`` = its run directory).
+    def validate(self, config: MBTrainConfig) -> MBTrainer:
+        return validate(config)
 
-    A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
-    the checkpointed steps). As :func:`faultquad.agents.pearl.train.train`: checks before
-    anything is written, one writer per run directory, Ctrl-C checkpoints and raises
-    :class:`faultquad.training.runs.TrainingInterrupted`.
-    """
-    if resume:
-        path = Path(resume)
-        if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
-        run_dir = runs.RunDir(path.parent, path.name, resume=True)
-    else:
-        if config is None:
-            raise ValueError("train() needs a config for a new run")
-        validate(config)
-        runs.check_run_root(config.run_root)
-        name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-        run_dir = runs.RunDir(config.run_root, name)
-    with runs.training_session(run_dir, quiet) as session:
-        if resume:
-            stored = run_dir.load_config(MBTrainConfig)
-            config = stored
-            if iterations is not None:
-                config = dataclasses.replace(config, iterations=iterations)
-        session.say(f"run directory: {run_dir.path}")
-        trainer = validate(config)
-        store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
-        start, state, extra = 0, None, {}
-        if resume:
-            restored = store.restore_latest(trainer.abstract_state())
-            if restored is not None:
-                start, state, extra = restored
-            runs.check_resume_iterations(config.iterations, start, run_dir.path)
-            if config != stored:
-                runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
-            session.say(
-                f"resumed from step {start} (of {config.iterations})"
-                if start
-                else "no checkpoint yet: starting from step 0"
-            )
-        else:
-            run_dir.write_config(config)
-        if state is None:
-            state = trainer.init(config.seed)
-        logger = run_dir.metrics(
-            tensorboard=config.tensorboard, truncate_after=start if resume else None
-        )
-        try:
-            run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
-            stop, step = _loop(
-                config, trainer, state, start, store, logger, session,
-                _resumed_wall_s(extra, logger, start),
-            )  # fmt: skip
-        finally:
-            logger.close()
-        if stop == "interrupted":
-            raise runs.TrainingInterrupted(step, run_dir.path)
-    return run_dir.path
+    def init(self, config: MBTrainConfig, trainer: MBTrainer) -> MBState:
+        return trainer.init(config.seed)
 
+    def abstract_state(self, trainer: MBTrainer) -> MBState:
+        return trainer.abstract_state()
 
-def _loop(
-    config: MBTrainConfig,
-    trainer: MBTrainer,
-    state: MBState,
-    start: int,
-    store: runs.CheckpointStore,
-    logger: runs.MetricsLogger,
-    session: runs.TrainingSession,
-    wall0: float,
-) -> tuple[str, int]:
-    """Iterations ``start..config.iterations``: why it stopped (``"done"``, ``"time"``,
-    ``"interrupted"``, the last two after a checkpoint) and the last step."""
-    t_start = time.time()  # wall_s and the time limit count the compilation
-    if start < config.iterations:
+    def place(self, trainer: MBTrainer, state: MBState) -> MBState:
+        return state
+
+    def manifest(self, config: MBTrainConfig) -> dict[str, Any]:
+        return manifest_for(config)
+
+    def compile_ahead(
+        self, config: MBTrainConfig, trainer: MBTrainer, state: MBState, start: int
+    ) -> tuple[str, Callable[[], object]] | None:
+        if start >= config.iterations:
+            return None
 
         def compile_all() -> None:
             trainer.collect.lower(state, jnp.asarray(True)).compile()
@@ -623,60 +556,60 @@ def _loop(
                 obs, key = state.env_state.obs, jax.random.key(0)
                 trainer.act_jit.lower(params, state.memory, obs, key).compile()
 
-        runs.print_compile_time(session.say, "collection and model fit", compile_all)
-    if session.stop_requested:
-        raise KeyboardInterrupt
-    progress = runs.ProgressTracker(
-        config.iterations, start_step=start,
-        time_left_s=config.time_limit_s - (time.time() - t_start) if config.time_limit_s > 0
-        else None,
-    )  # fmt: skip
-    steps_per_it = config.num_envs * config.steps_per_iteration
-    stop, step = "done", start
-    for it in range(start, config.iterations):
-        random_actions = it < config.random_iterations
-        t0 = time.perf_counter()
-        state, metrics = trainer.collect(state, jnp.asarray(random_actions))
-        jax.block_until_ready(state.env_steps)
-        t1 = time.perf_counter()
-        state, fit_metrics = trainer.fit(state)
-        jax.block_until_ready(state.iteration)
-        t2 = time.perf_counter()
-        host = _host(metrics)
-        host.update(_host(fit_metrics))
-        host.update(
-            iteration=it + 1,
-            env_steps=int(state.env_steps),
-            random_actions=float(random_actions),
-            env_steps_per_s=steps_per_it / (t1 - t0),
-            collect_ms_per_step=1e3 * (t1 - t0) / config.steps_per_iteration,
-            collect_s=t1 - t0,
-            fit_s=t2 - t1,
-            wall_s=wall0 + time.time() - t_start,
-        )
-        if not random_actions:
-            host["plan_ms_per_step"] = trainer.time_planning(state)
-        logger.log(it + 1, host)
-        if not session.quiet:
-            loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
-            shown = {k: host[k] for k in ("episode_return", "fall_rate", loss_key) if k in host}
-            line = progress.line(it + 1, {"env steps/s": host["env_steps_per_s"], **shown})
-            print(line, flush=True)
-        out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
-        interrupted = session.stop_requested
-        step = it + 1
-        last = step == config.iterations
-        if step % config.checkpoint_every == 0 or last or out_of_time or interrupted:
-            extra = {"iteration": step, "env_steps": host["env_steps"], "wall_s": host["wall_s"]}
-            store.save(step, state, extra)
-        if interrupted and not last:
-            stop = "interrupted"
-            break
-        if out_of_time:
-            session.say(f"time limit {config.time_limit_s} s reached after {step} iterations")
-            stop = "time"
-            break
-    return stop, step
+        return "collection and model fit", compile_all
+
+    def iteration(self, config: MBTrainConfig, trainer: MBTrainer) -> loop.Step:
+        steps_per_it = config.num_envs * config.steps_per_iteration
+
+        def step(state: MBState, it: int) -> tuple[MBState, dict[str, float]]:
+            random_actions = it < config.random_iterations
+            t0 = time.perf_counter()
+            state, metrics = trainer.collect(state, jnp.asarray(random_actions))
+            jax.block_until_ready(state.env_steps)
+            t1 = time.perf_counter()
+            state, fit_metrics = trainer.fit(state)
+            jax.block_until_ready(state.iteration)
+            t2 = time.perf_counter()
+            host = _host(metrics)
+            host.update(_host(fit_metrics))
+            host.update(
+                iteration=it + 1,
+                env_steps=int(state.env_steps),
+                random_actions=float(random_actions),
+                env_steps_per_s=steps_per_it / (t1 - t0),
+                collect_ms_per_step=1e3 * (t1 - t0) / config.steps_per_iteration,
+                collect_s=t1 - t0,
+                fit_s=t2 - t1,
+            )
+            return state, host
+
+        return step
+
+    def late_metrics(
+        self, config: MBTrainConfig, trainer: MBTrainer, state: MBState, it: int
+    ) -> dict[str, float]:
+        """The planning time of the policy (after the random-action iterations)."""
+        if it < config.random_iterations:
+            return {}
+        return {"plan_ms_per_step": trainer.time_planning(state)}
+
+    def progress_keys(self, config: MBTrainConfig) -> tuple[str, ...]:
+        loss_key = "model/meta_loss" if config.method == "grbal" else "model/loss"
+        return ("episode_return", "fall_rate", loss_key)
+
+
+SPEC = _Spec()
+
+
+def train(
+    config: MBTrainConfig | None,
+    resume: str | None = None,
+    quiet: bool = False,
+    iterations: int | None = None,
+) -> Path:
+    """Run a new training (``config``) or continue one (``resume`` = its run directory): the
+    loop of :func:`faultquad.training.loop.train` with this trainer."""
+    return loop.train(SPEC, config, resume=resume, quiet=quiet, iterations=iterations)
 
 
 # --------------------------------------------------------------------------- evaluation hook

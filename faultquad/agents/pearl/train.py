@@ -12,6 +12,7 @@ import dataclasses
 import functools
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -20,10 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
-from faultquad import __version__
 from faultquad.agents.pearl import losses
 from faultquad.agents.pearl import networks as nets
 from faultquad.agents.pearl.replay import (
@@ -42,7 +41,7 @@ from faultquad.agents.pearl.replay import (
 from faultquad.common import fields
 from faultquad.envs import actions, faults
 from faultquad.envs import env as fq_env
-from faultquad.training import distributed, runs
+from faultquad.training import distributed, loop, runs
 
 Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
 Collection = Literal["explore", "episode", "iteration"]
@@ -785,206 +784,84 @@ def validate(config: TrainConfig) -> Trainer:
     return trainer
 
 
+class _Spec:
+    """This trainer for :func:`faultquad.training.loop.train`: warm-up iterations collect with
+    uniform random actions and take no gradient steps; sharded over devices; multi-process."""
+
+    config_class = TrainConfig
+    multi_process = True
+    init_early = True
+
+    def validate(self, config: TrainConfig) -> Trainer:
+        return validate(config)
+
+    def init(self, config: TrainConfig, trainer: Trainer) -> TrainState:
+        return trainer.init()
+
+    def abstract_state(self, trainer: Trainer) -> TrainState:
+        return _abstract_state(trainer)
+
+    def place(self, trainer: Trainer, state: TrainState) -> TrainState:
+        return trainer.place(state)
+
+    def manifest(self, config: TrainConfig) -> dict[str, Any]:
+        return manifest_for(config)
+
+    def compile_ahead(
+        self, config: TrainConfig, trainer: Trainer, state: TrainState, start: int
+    ) -> tuple[str, Callable[[], object]] | None:
+        """The iteration functions the remaining iterations use (the jit cache keeps them)."""
+        needed = []
+        if start < config.warmup_iterations:
+            needed.append(trainer.iteration_fn(warmup=True))
+        if config.iterations > max(start, config.warmup_iterations):
+            needed.append(trainer.iteration_fn(warmup=False))
+        if not needed:
+            return None
+        return "the training iteration", lambda: [fn.lower(state).compile() for fn in needed]
+
+    def iteration(self, config: TrainConfig, trainer: Trainer) -> loop.Step:
+        warm_fn = trainer.iteration_fn(warmup=True)
+        learn_fn = trainer.iteration_fn(warmup=False)
+        steps_per_it = config.num_seeds * config.num_envs * config.env_steps_per_iteration
+
+        def step(state: TrainState, it: int) -> tuple[TrainState, dict[str, float]]:
+            t0 = time.time()
+            fn = warm_fn if it < config.warmup_iterations else learn_fn
+            state, metrics = fn(state)
+            jax.block_until_ready(state.iteration)
+            dt = time.time() - t0
+            host = _host_metrics(metrics)
+            grad_steps = 0 if it < config.warmup_iterations else config.grad_steps_per_iteration
+            host.update(
+                iteration=it + 1,
+                env_steps=int(np.asarray(state.env_steps).sum()),
+                env_steps_per_s=steps_per_it / dt,
+                grad_steps_per_s=config.num_seeds * grad_steps / dt,
+                iteration_s=dt,
+            )
+            return state, host
+
+        return step
+
+    def late_metrics(
+        self, config: TrainConfig, trainer: Trainer, state: TrainState, it: int
+    ) -> dict[str, float]:
+        return {}
+
+    def progress_keys(self, config: TrainConfig) -> tuple[str, ...]:
+        return ("episode_return", "fall_rate", "loss/critic", "kl")
+
+
+SPEC = _Spec()
+
+
 def train(
     config: TrainConfig | None,
     resume: str | None = None,
     quiet: bool = False,
     iterations: int | None = None,
 ) -> Path:
-    """Run a new training (``config``) or continue one (``resume`` = its run directory).
-
-    A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
-    the checkpointed steps). Every check runs before anything is written; the run directory
-    has one writer (:class:`faultquad.training.runs.RunLock`); Ctrl-C checkpoints and raises
-    :class:`faultquad.training.runs.TrainingInterrupted`. Multi-process runs
-    (:func:`faultquad.training.distributed.maybe_initialize_distributed`): every process
-    computes, only process 0 writes the run directory (give ``--name`` so all processes agree on
-    it).
-    """
-    main = distributed.is_main_process()
-    if resume:
-        path = Path(resume)
-        if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
-        run_dir = runs.RunDir(path.parent, path.name, resume=True)
-    else:
-        if config is None:
-            raise ValueError("train() needs a config for a new run")
-        validate(config)
-        name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-        if not main:  # process 0 alone creates and writes the run directory
-            return _train_worker(config, None, Path(config.run_root) / name)
-        runs.check_run_root(config.run_root)
-        run_dir = runs.RunDir(config.run_root, name)
-    if not main:
-        config = run_dir.load_config(TrainConfig)
-        if iterations is not None:
-            config = dataclasses.replace(config, iterations=iterations)
-        return _train_worker(config, run_dir.path / "checkpoints", run_dir.path)
-    with runs.training_session(run_dir, quiet) as session:
-        if resume:
-            stored = run_dir.load_config(TrainConfig)
-            config = stored
-            if iterations is not None:
-                config = dataclasses.replace(config, iterations=iterations)
-        session.say(f"run directory: {run_dir.path}")
-        trainer = validate(config)
-        store = run_dir.checkpoints(max_to_keep=config.keep_checkpoints)
-        start, state, extra = _initial_state(trainer, store if resume else None)
-        if resume:
-            runs.check_resume_iterations(config.iterations, start, run_dir.path)
-            if config != stored:  # the stored config, with more iterations
-                runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
-            session.say(
-                f"resumed from step {start} (of {config.iterations})"
-                if start
-                else "no checkpoint yet: starting from step 0"
-            )
-        else:
-            run_dir.write_config(config)
-        logger = run_dir.metrics(
-            tensorboard=config.tensorboard, truncate_after=start if resume else None
-        )
-        try:
-            run_dir.write_json("manifest.json", {**manifest_for(config), "version": __version__})
-            wall0 = _resumed_wall_s(extra, logger, start)
-            stop, step = _loop(config, trainer, state, start, store, logger, session, wall0)
-        finally:
-            logger.close()
-        if stop == "interrupted":
-            raise runs.TrainingInterrupted(step, run_dir.path)
-    return run_dir.path
-
-
-def _resumed_wall_s(extra: dict[str, Any], logger: Any, start: int) -> float:
-    """Wall-clock seconds a resumed run had spent up to its checkpoint (0 for a new run): the
-    checkpoint's ``wall_s``, else (older checkpoints) that of the metrics record at its step."""
-    if start == 0:
-        return 0.0
-    if isinstance(extra.get("wall_s"), int | float):
-        return float(extra["wall_s"])
-    last = logger.last_record if logger is not None else None
-    if last is not None and last.get("step") == start and "wall_s" in last:
-        return float(last["wall_s"])
-    return 0.0
-
-
-def _initial_state(
-    trainer: Trainer, store: runs.CheckpointStore | None
-) -> tuple[int, TrainState, dict[str, Any]]:
-    """(start iteration, state on the run's devices, the checkpoint's extra JSON): the newest
-    checkpoint or a fresh init."""
-    if store is not None:
-        restored = store.restore_latest(_abstract_state(trainer))
-        if restored is not None:
-            start, state, extra = restored
-            return start, trainer.place(state), extra
-    return 0, trainer.init(), {}
-
-
-def _train_worker(config: TrainConfig, checkpoints: Path | None, path: Path) -> Path:
-    """A non-zero process of a multi-process run: same computation, writes nothing."""
-    trainer = Trainer.build(config)
-    store = None
-    if checkpoints is not None and checkpoints.is_dir():
-        store = runs.CheckpointStore(checkpoints, max_to_keep=None, create=False)
-    start, state, _ = _initial_state(trainer, store)
-    with runs.training_session(None, quiet=True) as session:
-        _loop(config, trainer, state, start, None, None, session, 0.0)
-    return path
-
-
-def _compile(
-    config: TrainConfig, trainer: Trainer, state: TrainState, start: int, say: Any
-) -> None:
-    """Compile ahead of time the iteration functions the remaining iterations use (the jit
-    cache keeps them), with a line before and after."""
-    needed = []
-    if start < config.warmup_iterations:
-        needed.append(trainer.iteration_fn(warmup=True))
-    if config.iterations > max(start, config.warmup_iterations):
-        needed.append(trainer.iteration_fn(warmup=False))
-    if needed:
-        runs.print_compile_time(
-            say, "the training iteration", lambda: [fn.lower(state).compile() for fn in needed]
-        )
-
-
-def _loop(
-    config: TrainConfig,
-    trainer: Trainer,
-    state: TrainState,
-    start: int,
-    store: runs.CheckpointStore | None,
-    logger: Any,
-    session: runs.TrainingSession,
-    wall0: float,
-) -> tuple[str, int]:
-    """Iterations ``start..config.iterations``; ``store`` / ``logger`` None on other processes
-    than 0 (they still take part in the collective gather of a checkpoint). Returns why it
-    stopped (``"done"``, ``"time"``: the time limit, ``"interrupted"``: Ctrl-C; the last two
-    after a checkpoint) and the last step. ``wall0``: wall-clock seconds of the run before
-    ``start``. Ctrl-C before the first iteration raises KeyboardInterrupt."""
-    warm_fn = trainer.iteration_fn(warmup=True)
-    learn_fn = trainer.iteration_fn(warmup=False)
-    t_start = time.time()  # wall_s and the time limit count the compilation
-    _compile(config, trainer, state, start, session.say)
-    if session.stop_requested and jax.process_count() == 1:
-        raise KeyboardInterrupt
-    progress = runs.ProgressTracker(
-        config.iterations, start_step=start,
-        time_left_s=config.time_limit_s - (time.time() - t_start) if config.time_limit_s > 0
-        else None,
-    )  # fmt: skip
-    steps_per_it = config.num_seeds * config.num_envs * config.env_steps_per_iteration
-    stop, step = "done", start
-    for it in range(start, config.iterations):
-        t0 = time.time()
-        fn = warm_fn if it < config.warmup_iterations else learn_fn
-        state, metrics = fn(state)
-        jax.block_until_ready(state.iteration)
-        dt = time.time() - t0
-        host = _host_metrics(metrics)
-        grad_steps = 0 if it < config.warmup_iterations else config.grad_steps_per_iteration
-        host.update(
-            iteration=it + 1,
-            env_steps=int(np.asarray(state.env_steps).sum()),
-            env_steps_per_s=steps_per_it / dt,
-            grad_steps_per_s=config.num_seeds * grad_steps / dt,
-            iteration_s=dt,
-            wall_s=wall0 + time.time() - t_start,
-        )
-        if logger is not None:
-            logger.log(it + 1, host)
-        if not session.quiet:
-            shown = {
-                k: host[k]
-                for k in ("episode_return", "fall_rate", "loss/critic", "kl")
-                if k in host
-            }
-            line = progress.line(it + 1, {"env steps/s": host["env_steps_per_s"], **shown})
-            print(line, flush=True)
-        out_of_time = config.time_limit_s > 0 and time.time() - t_start > config.time_limit_s
-        flags = np.asarray([out_of_time, session.stop_requested])
-        if jax.process_count() > 1:  # every process must stop at the same iteration
-            flags = np.asarray(multihost_utils.broadcast_one_to_all(flags))
-        out_of_time, interrupted = bool(flags[0]), bool(flags[1])
-        step = it + 1
-        last = step == config.iterations
-        if step % config.checkpoint_every == 0 or last or out_of_time or interrupted:
-            host_state = distributed.to_host(state)  # collective when multi-process
-            if store is not None:
-                extra = {
-                    "iteration": step,
-                    "env_steps": host["env_steps"],
-                    "wall_s": host["wall_s"],  # a resumed run's wall clock goes on from here
-                }
-                store.save(step, host_state, extra)
-        if interrupted and not last:
-            stop = "interrupted"
-            break
-        if out_of_time:
-            session.say(f"time limit {config.time_limit_s} s reached after {step} iterations")
-            stop = "time"
-            break
-    return stop, step
+    """Run a new training (``config``) or continue one (``resume`` = its run directory): the
+    loop of :func:`faultquad.training.loop.train` with this trainer."""
+    return loop.train(SPEC, config, resume=resume, quiet=quiet, iterations=iterations)
