@@ -1,85 +1,200 @@
 """``python -m faultquad.train``: the training command line.
 
-The PEARL/SAC trainer is :mod:`faultquad.agents.pearl.train`, GrBAL/ReBAL's
-:mod:`faultquad.agents.mb.train`; ``--method grbal|rebal`` (or their runs) go to the latter.
+:data:`METHODS` registers every method it trains: ref_metarl, ref_sac, noref_sac and
+noref_metarl are presets of the PEARL/SAC trainer (:mod:`faultquad.agents.pearl.train`), grbal
+and rebal use the model-based one (:mod:`faultquad.agents.mb.train`). :func:`main` resolves the
+method of a command line (:func:`resolve_method`) and parses it once with that method's parser.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import textwrap
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
+from faultquad.agents.mb import train as mb_train
 from faultquad.agents.pearl import train as pearl_train
 from faultquad.envs import faults
 from faultquad.training import distributed, runs
 
-CLI_DESCRIPTION = """\
+PROG = "python -m faultquad.train"
+DEFAULT_METHOD = "ref_metarl"
+
+
+_HELP_HEAD = """\
 Train a fault-tolerant quadruped policy. The defaults are a short CPU run of the method;
 experiments/configs/gpu_ref_metarl.toml is the GPU configuration (--config FILE).
 
 Methods (--method):
-  ref_metarl    reference gait + residual SAC with a context encoder, trained on the front-leg
-                locks (the method)
-  ref_sac       reference gait + residual SAC, no context, locks drawn from all 8
-  noref_sac     absolute joint targets around the standing pose, SAC, locks from all 8
-  noref_metarl  absolute joint targets, context encoder, front-leg locks
-  grbal         learned dynamics adapted by one gradient step + MPC (own options: --method
-                grbal --help)
-  rebal         recurrent dynamics model + MPC (own options: --method rebal --help)
-
+"""
+_HELP_TAIL = """\
 Every run writes runs/<name>/ (config, metrics, TensorBoard, checkpoints); --resume RUN_DIR
 continues a killed run. Reward terms, collection modes and departures from the paper:
 docs/training.md.
 """
+# (name, summary in --help) of the PEARL/SAC trainer's presets and of the model-based methods
+_PEARL_METHODS = (
+    (
+        "ref_metarl",
+        "reference gait + residual SAC with a context encoder, trained on the front-leg locks "
+        "(the method)",
+    ),
+    ("ref_sac", "reference gait + residual SAC, no context, locks drawn from all 8"),
+    ("noref_sac", "absolute joint targets around the standing pose, SAC, locks from all 8"),
+    ("noref_metarl", "absolute joint targets, context encoder, front-leg locks"),
+)
+_MB_METHODS = (
+    (
+        "grbal",
+        "learned dynamics adapted by one gradient step + MPC (own options: --method grbal --help)",
+    ),
+    ("rebal", "recurrent dynamics model + MPC (own options: --method rebal --help)"),
+)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    # the model-based baselines have their own config
-    from faultquad.agents.mb import train as mb_train
+def _help_entry(name: str, summary: str) -> str:
+    return textwrap.fill(
+        summary, 95, initial_indent=f"  {name:<14}", subsequent_indent=" " * 16,
+        break_on_hyphens=False,
+    )  # fmt: skip
 
-    if mb_train.handles(argv):
-        return mb_train.main(argv)
-    # multi-host launchers (faultquad.training.distributed)
-    distributed.maybe_initialize_distributed()
+
+CLI_DESCRIPTION = (
+    _HELP_HEAD
+    + "".join(_help_entry(*m) + "\n" for m in _PEARL_METHODS + _MB_METHODS)
+    + "\n"
+    + _HELP_TAIL
+)
+
+
+@dataclass(frozen=True)
+class Method:
+    """One ``--method`` of the command line: its trainer and how its options are parsed."""
+
+    name: str
+    summary: str  # its entry in --help
+    config_class: type  # the trainer's config: the command line accepts exactly its fields
+    presets: Mapping[str, Mapping[str, Any]]  # the trainer's presets by method name ({}: none)
+    train_fn: Callable[..., Path]  # train_fn(config | None, resume=, quiet=, iterations=)
+    prog: str  # the parser's name (usage errors show it)
+    description: str | None  # of --help
+    formatter_class: type[argparse.HelpFormatter]  # of --help
+    resume_flags: tuple[str, ...]  # the flags --resume accepts
+    multi_process: bool  # joins a multi-process launch (faultquad.training.distributed)
+
+
+def _pearl(name: str, summary: str) -> Method:
+    return Method(
+        name, summary, pearl_train.TrainConfig, pearl_train.PRESETS, pearl_train.train, PROG,
+        CLI_DESCRIPTION, argparse.RawDescriptionHelpFormatter,
+        resume_flags=("--resume", "--quiet", "--iterations", "--preset"), multi_process=True,
+    )  # fmt: skip
+
+
+def _mb(name: str, summary: str) -> Method:
+    return Method(
+        name, summary, mb_train.MBTrainConfig, {}, mb_train.train, f"{PROG} --method grbal|rebal",
+        mb_train.__doc__.split("\n\n")[0] if mb_train.__doc__ else None, argparse.HelpFormatter,
+        resume_flags=("--resume", "--quiet", "--iterations", "--method"), multi_process=False,
+    )  # fmt: skip
+
+
+METHODS: dict[str, Method] = {
+    **{name: _pearl(name, summary) for name, summary in _PEARL_METHODS},
+    **{name: _mb(name, summary) for name, summary in _MB_METHODS},
+}
+
+
+def _pre_parser() -> argparse.ArgumentParser:
+    """The flags that choose the method and its preset. A flag given without a value reads as
+    "" (given, no method); the method's parser reports it."""
+    pre = runs.ArgumentParser(prog=PROG, add_help=False, allow_abbrev=False)
+    for flag in ("--method", "--preset", "--config", "--resume"):
+        pre.add_argument(flag, nargs="?", const="", default=None)
+    return pre
+
+
+def _run_method(run_dir: str) -> str | None:
+    """The method stored in ``run_dir``'s config.json; None where there is none."""
+    try:
+        method = json.loads((Path(run_dir) / "config.json").read_text()).get("method")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return method if isinstance(method, str) else None
+
+
+def _resolve(pre: argparse.ArgumentParser, argv: Sequence[str]) -> tuple[Any, argparse.Namespace]:
+    given, _ = pre.parse_known_args(argv)
+    if given.method is not None:
+        return given.method, given
+    stored = _run_method(given.resume) if given.resume else None
+    if stored in METHODS:
+        return stored, given
+    if given.config:
+        try:
+            data = runs.load_config_file(given.config)
+        except (OSError, ValueError) as e:
+            pre.error(f"--config {given.config}: {e}")
+        return data.get("method", DEFAULT_METHOD), given
+    return DEFAULT_METHOD, given
+
+
+def resolve_method(argv: Sequence[str]) -> Any:
+    """The method a command line trains: ``--method``, else the one of the ``--resume`` run,
+    else the ``--config`` file's ``method``, else ref_metarl. A name :data:`METHODS` lacks is
+    trained (and refused) by ref_metarl's parser; an unreadable config file exits (status 2)."""
+    return _resolve(_pre_parser(), argv)[0]
+
+
+def _parser(method: Method) -> argparse.ArgumentParser:
     parser = runs.ArgumentParser(
-        prog="python -m faultquad.train",
-        description=CLI_DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog=method.prog,
+        description=method.description,
+        formatter_class=method.formatter_class,
         allow_abbrev=False,
     )
     parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    # --method selects the matching preset unless --preset is given explicitly.
-    pre = runs.ArgumentParser(prog=parser.prog, add_help=False, allow_abbrev=False)
-    pre.add_argument("--method", default="ref_metarl")
-    pre.add_argument("--preset", default=None)
-    pre.add_argument("--config", default=None)
-    known, _ = pre.parse_known_args(argv)
-    method_flag = any(a == "--method" or a.startswith("--method=") for a in argv)
-    if known.config and not method_flag:
-        try:  # a config file's method picks the preset too
-            known.method = runs.load_config_file(known.config).get("method", known.method)
-        except (OSError, ValueError) as e:
-            parser.error(f"--config {known.config}: {e}")
-    if known.preset is None and known.method in pearl_train.PRESETS:
-        argv = argv + ["--preset", known.method]
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    name, given = _resolve(_pre_parser(), argv)
+    method = METHODS.get(name, METHODS[DEFAULT_METHOD])
+    if method.multi_process:
+        distributed.maybe_initialize_distributed()  # multi-host launchers
+    parser = _parser(method)
+    if given.preset is None and name in method.presets:  # the method's preset, unless --preset
+        argv = argv + ["--preset", name]
     try:
         config, ns = runs.parse_args_and_config(
-            pearl_train.TrainConfig, argv, pearl_train.PRESETS, parser=parser
+            method.config_class, argv, method.presets, parser=parser
         )
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
-    preset_method = pearl_train.PRESETS[ns.preset]["method"] if ns.preset else None
+    preset = getattr(ns, "preset", None)
+    preset_method = method.presets[preset]["method"] if preset else None
     if preset_method is not None and config.method != preset_method and not ns.resume:
-        source = f"--method {config.method}" if method_flag else f"--config {ns.config}"
+        source = (
+            f"--method {config.method}" if given.method is not None else f"--config {ns.config}"
+        )
         parser.error(
             f"--preset {ns.preset} trains the {preset_method} method but {source} names "
             f"method {config.method}; give one of them (--method alone selects its preset)"
         )
     if ns.resume:
-        runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--preset"))
-    return runs.run_training_cli(pearl_train.train, config, ns, argv)
+        runs.check_resume_flags(parser, argv, method.resume_flags)
+        stored = _run_method(ns.resume)
+        same_trainer = stored in METHODS and METHODS[stored].train_fn is method.train_fn
+        if given.method is not None and same_trainer and stored != config.method:
+            parser.error(f"--method {config.method} differs from the run's method {stored}")
+    return runs.run_training_cli(method.train_fn, config, ns, argv)
 
 
 if __name__ == "__main__":

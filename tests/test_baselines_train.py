@@ -23,8 +23,10 @@ import numpy as np
 import pytest
 
 from faultquad import evaluate, play
+from faultquad import train as train_cli
 from faultquad.agents.mb import Transitions, sample_segments
 from faultquad.agents.mb import train as tmb
+from faultquad.agents.pearl.train import TrainConfig
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults, robot
 from faultquad.eval import metrics
@@ -44,7 +46,7 @@ TINY = [
 def _run(root, method: str, name: str, iterations: int, *extra: str):
     argv = ["--method", method, "--run-root", str(root), "--name", name]
     argv += ["--iterations", str(iterations), *TINY, *extra]
-    assert tmb.main(argv) == 0
+    assert train_cli.main(argv) == 0
     return root / name
 
 
@@ -132,9 +134,10 @@ def test_bad_config_values_name_the_field(capsys):
         tmb.MBTrainConfig(steps_per_iteration=10)  # < grbal.past_m + future_k = 32
     with pytest.raises(ValueError, match="steps_per_iteration"):
         tmb.MBTrainConfig(method="rebal", steps_per_iteration=20)  # < rebal.seq_len = 32
+    with pytest.raises(ValueError, match="method"):
+        tmb.MBTrainConfig(method="pets")
     cases = [
         (["--num-envs", "0"], "num_envs"),
-        (["--method", "pets"], "method"),
         (["--grbal.past-m", "0"], "past_m"),
         (["--rebal.online-mode", "bogus"], "online_mode"),
         (["--mpc.horizon", "-1"], "horizon"),
@@ -144,7 +147,7 @@ def test_bad_config_values_name_the_field(capsys):
     ]
     for argv, field in cases:
         with pytest.raises(SystemExit) as e:
-            tmb.main(argv)
+            train_cli.main(["--method", "grbal", *argv])
         assert e.value.code == 2
         assert field in capsys.readouterr().err, argv
 
@@ -157,30 +160,60 @@ def test_default_action_mode_is_absolute():
 
 def test_resume_refuses_config_flags(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        tmb.main(["--resume", str(tmp_path), "--num-envs", "8"])
+        train_cli.main(["--method", "grbal", "--resume", str(tmp_path), "--num-envs", "8"])
     assert "only --iterations" in capsys.readouterr().err
 
 
-def test_dispatch_helpers(tmp_path):
-    run = tmp_path / "r"
-    run.mkdir()
-    (run / "config.json").write_text(json.dumps({"method": "rebal"}))
-    other = tmp_path / "o"
-    other.mkdir()
-    (other / "config.json").write_text(json.dumps({"method": "ref_metarl"}))
-    assert tmb.handles(["--method", "grbal", "--num-envs", "4"])
-    assert tmb.handles(["--method=rebal"])
-    assert tmb.handles(["--resume", str(run)]) and tmb.is_mb_run(run)
-    assert not tmb.handles(["--resume", str(other)]) and not tmb.is_mb_run(other)
-    assert not tmb.handles(["--method", "ref_sac"]) and not tmb.handles([])
-    assert not tmb.is_mb_run(tmp_path / "missing")
+def test_method_resolution(tmp_path, capsys):
+    """The CLI's method: --method, else the --resume run's, else the --config file's, else
+    ref_metarl; the method picks the trainer (and its preset, its parser)."""
+    resolve = train_cli.resolve_method
+    mb, pearl = tmp_path / "mb", tmp_path / "pearl"
+    for run, method in ((mb, "rebal"), (pearl, "noref_sac")):
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"method": method}))
     (tmp_path / "g.toml").write_text('method = "grbal"\nnum_envs = 8\n')
-    (tmp_path / "s.toml").write_text('method = "ref_sac"\n')
-    assert tmb.handles(["--config", str(tmp_path / "g.toml"), "--num-envs", "4"])
-    assert tmb.handles([f"--config={tmp_path / 'g.toml'}"])
-    assert not tmb.handles(["--config", str(tmp_path / "s.toml")])
-    assert not tmb.handles(["--config", str(tmp_path / "g.toml"), "--method", "ref_sac"])
-    assert not tmb.handles(["--config", str(tmp_path / "missing.toml")])
+    assert resolve(["--method", "grbal", "--num-envs", "4"]) == "grbal"
+    assert resolve(["--method=rebal"]) == "rebal"
+    assert resolve(["--resume", str(mb)]) == "rebal" and tmb.is_mb_run(mb)
+    assert resolve(["--resume", str(pearl), "--iterations", "3"]) == "noref_sac"
+    assert not tmb.is_mb_run(pearl) and not tmb.is_mb_run(tmp_path / "missing")
+    assert resolve(["--resume", str(tmp_path / "missing")]) == "ref_metarl"
+    assert resolve(["--config", str(tmp_path / "g.toml"), "--num-envs", "4"]) == "grbal"
+    assert resolve([f"--config={tmp_path / 'g.toml'}"]) == "grbal"
+    assert resolve(["--config", str(tmp_path / "g.toml"), "--method", "ref_sac"]) == "ref_sac"
+    assert resolve([]) == "ref_metarl"
+    assert {m.name: m.config_class for m in train_cli.METHODS.values()} == {
+        **dict.fromkeys(("ref_metarl", "ref_sac", "noref_sac", "noref_metarl"), TrainConfig),
+        **dict.fromkeys(("grbal", "rebal"), tmb.MBTrainConfig),
+    }
+    missing = tmp_path / "missing.toml"
+    for call in (resolve, train_cli.main):
+        with pytest.raises(SystemExit) as e:
+            call(["--config", str(missing)])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert f"error: --config {missing}: config file '{missing}': cannot read it" in err
+    # --resume of a run with another model-based method than --method names
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(["--resume", str(mb), "--method", "grbal"])
+    assert e.value.code == 2
+    assert "--method grbal differs from the run's method rebal" in capsys.readouterr().err
+
+
+def test_help_lists_every_method_and_each_trainers_options(capsys):
+    with pytest.raises(SystemExit):
+        train_cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert train_cli.CLI_DESCRIPTION.splitlines()[0] in out
+    for name in train_cli.METHODS:
+        assert f"\n  {name} " in out, name
+    assert "--agent.batch-size" in out and "--grbal.past-m" not in out
+    with pytest.raises(SystemExit):
+        train_cli.main(["--method", "grbal", "--help"])
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m faultquad.train --method grbal|rebal")
+    assert "--grbal.past-m" in out and "--rebal.online-mode" in out and "--agent." not in out
 
 
 def test_episode_hooks_match_batched_controller():
@@ -256,7 +289,7 @@ def test_cli_rebal_end_to_end(rebal_run):
 def test_resume_matches_uninterrupted_run(grbal_run, tmp_path):
     root = grbal_run.parent
     part = _run(root, "grbal", "grbal-b", 1)
-    assert tmb.main(["--resume", str(part), "--iterations", "2", "--quiet"]) == 0
+    assert train_cli.main(["--resume", str(part), "--iterations", "2", "--quiet"]) == 0
     a, b = _restore(grbal_run, 2), _restore(part, 2)
     la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
     assert len(la) == len(lb)

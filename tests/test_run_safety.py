@@ -183,7 +183,7 @@ def test_mb_trainer_checks_before_writing_and_locks(
     ("main", "argv"),
     [
         (train_cli.main, ["--num-envs"]),
-        (train_mb.main, ["--num-envs", "x"]),
+        (train_cli.main, ["--method", "grbal", "--num-envs", "x"]),
         (evaluate.main, ["reference"]),
         (export.main, []),
         (play.main, ["--seconds", "x"]),

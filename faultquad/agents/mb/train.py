@@ -60,7 +60,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -681,53 +680,3 @@ def is_mb_run(run_dir: str | Path) -> bool:
         return json.loads(path.read_text()).get("method") in METHODS
     except (OSError, ValueError, AttributeError):
         return False
-
-
-def handles(argv: list[str]) -> bool:
-    """Whether a ``python -m faultquad.train`` command line is for this trainer.
-
-    True for ``--method grbal|rebal`` (also ``--method=...``), for ``--config FILE`` whose
-    ``method`` is one of them (unless ``--method`` names another), and for ``--resume RUN_DIR``
-    of a GrBAL/ReBAL run, so ``faultquad.train.main`` can dispatch before parsing its own config.
-    An unreadable config file is left to the parser that reports it.
-    """
-    given: dict[str, str] = {}
-    for i, a in enumerate(argv):
-        key, eq, val = a.partition("=")
-        if key in ("--method", "--resume", "--config"):
-            given[key] = val if eq else (argv[i + 1] if i + 1 < len(argv) else "")
-    if "--method" in given:
-        return given["--method"] in METHODS
-    if given.get("--resume") and is_mb_run(given["--resume"]):
-        return True
-    if given.get("--config"):
-        try:
-            return runs.load_config_file(given["--config"]).get("method") in METHODS
-        except (runs.ConfigError, AttributeError):
-            return False
-    return False
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = runs.ArgumentParser(
-        prog="python -m faultquad.train --method grbal|rebal",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
-        allow_abbrev=False,
-    )
-    parser.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue a killed run")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    try:
-        config, ns = runs.parse_args_and_config(MBTrainConfig, argv, parser=parser)
-    except (ValueError, faults.FaultSpecError) as e:
-        parser.error(str(e))
-    if ns.resume:
-        runs.check_resume_flags(parser, argv, ("--resume", "--quiet", "--iterations", "--method"))
-        if any(a.split("=")[0] == "--method" for a in argv) and is_mb_run(ns.resume):
-            stored = json.loads((Path(ns.resume) / "config.json").read_text())["method"]
-            if stored != config.method:
-                parser.error(f"--method {config.method} differs from the run's method {stored}")
-    return runs.run_training_cli(train, config, ns, argv)
