@@ -832,28 +832,20 @@ class RunDir:
 
 
 class _TBWriter:
-    """Minimal TF-free TensorBoard scalar writer on top of tensorboard's EventFileWriter."""
+    """TensorBoard scalars through tensorboardX's public ``SummaryWriter`` (no TensorFlow)."""
 
     def __init__(self, logdir: Path, purge_step: int | None = None) -> None:
         """``purge_step``: TensorBoard drops the events of earlier files at steps >= it (a
-        resumed run's steps after its checkpoint), as a `SessionLog.START` at that step says."""
-        from tensorboard.compat.proto import event_pb2, summary_pb2
-        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+        resumed run's steps after its checkpoint), as the writer's `SessionLog.START` at that
+        step says."""
+        from tensorboardX import SummaryWriter
 
-        self._event_pb2, self._summary_pb2 = event_pb2, summary_pb2
-        self._writer = EventFileWriter(str(logdir))
-        if purge_step is not None:
-            start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
-            self._writer.add_event(
-                event_pb2.Event(wall_time=time.time(), step=purge_step, session_log=start)
-            )
-            self._writer.flush()
+        self._writer = SummaryWriter(logdir=str(logdir), purge_step=purge_step)
+        self._writer.flush()
 
     def scalars(self, step: int, values: Mapping[str, float], wall_time: float) -> None:
-        s = self._summary_pb2
-        vals = [s.Summary.Value(tag=k, simple_value=v) for k, v in values.items()]
-        event = self._event_pb2.Event(wall_time=wall_time, step=step, summary=s.Summary(value=vals))
-        self._writer.add_event(event)
+        for tag, value in values.items():
+            self._writer.add_scalar(tag, value, global_step=step, walltime=wall_time)
         self._writer.flush()
 
     def close(self) -> None:
