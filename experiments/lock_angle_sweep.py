@@ -15,16 +15,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from faultquad import evaluate
 from faultquad.envs import faults, robot
+from faultquad.eval.sources import PolicySource, load_source
+from faultquad.eval.sweep import evaluate_source
 
 
 def posture(
-    source: evaluate.PolicySource, joints: list[str], episodes: int
+    source: PolicySource, joints: list[str], episodes: int
 ) -> tuple[dict[str, float], float]:
     """Mean measured angle (rad) of each joint over the healthy episodes' steps, and the mean
     of sum_j (q_j - J_init_j)^2 (rad^2, the unweighted ``pose`` reward term, negated)."""
-    res = evaluate.evaluate_source(
+    res = evaluate_source(
         source, faults.parse_fault_set("none"), seeds=1, episodes=episodes, record_qpos=True
     )
     q = res.records["qpos"][0, 0, :, 1:, 7:]  # (E, T, 12), steps after the reset
@@ -61,9 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         "| --- | --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
     ]
     for export in args.exports:
-        source = evaluate.load_source(export)
+        source = load_source(export)
         own, pose = posture(source, joints, args.episodes)
-        res = evaluate.evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
+        res = evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:
             cells = []
             for a in angles:

@@ -19,11 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad import evaluate
 from faultquad.agents.pearl import networks as nets
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
 from faultquad.eval import metrics
+from faultquad.eval.agents import run_episode
+from faultquad.eval.sources import load_export_source
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,12 +37,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     args = p.parse_args(argv)
-    src = evaluate.load_export_source(args.export)
+    src = load_export_source(args.export)
     if src.latent_size == 0:
         p.error(f"{args.export}: no encoder (latent size 0)")
     env = fq_env.FaultQuadEnv(src.env_config)
-    actor = jax.tree.map(lambda x: x[0], src.actor)
-    offset, scale = jnp.asarray(src.obs_offset), jnp.asarray(src.obs_scale)
+    networks = src.agent.networks
+    actor = jax.tree.map(lambda x: x[0], src.params.actor)
+    offset, scale = jnp.asarray(src.params.obs_offset), jnp.asarray(src.params.obs_scale)
     with np.load(args.latents) as lat:
         means = {k.split("/", 1)[1]: lat[k][args.seed_index].mean(0) for k in lat.files}
     pos, vel = fq_env.OBS_SLICES["joint_pos"], fq_env.OBS_SLICES["joint_vel"]
@@ -54,13 +56,13 @@ def main(argv: list[str] | None = None) -> int:
             ref = state.info["q_ref"]
             obs = state.obs.at[pos].set(jnp.where(masked, ref, state.obs[pos]))
             obs = obs.at[vel].set(jnp.where(masked, (ref - prev_ref) / dt, obs[vel]))
-            return nets.policy_deterministic(src.networks, actor, (obs - offset) * scale, z)
+            return nets.policy_deterministic(networks, actor, (obs - offset) * scale, z)
 
         def observe(prev_ref, state, action, stepped, valid):
             return state.info["q_ref"], None
 
         state0 = env.reset(key, fault)
-        rec, _ = evaluate.run_episode(
+        rec, _ = run_episode(
             env, state0, env.episode_steps, act, observe, state0.info["q_ref"], key
         )
         return rec

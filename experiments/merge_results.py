@@ -24,9 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from faultquad import evaluate
 from faultquad.agents.mb import train as train_mb
-from faultquad.eval import figures, metrics
+from faultquad.eval import figures, metrics, report
 
 # The paper's method names for ours (the comparison table pairs them).
 PAPER_NAMES = {
@@ -102,7 +101,7 @@ def curves(job_dirs: list[Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]
     for job in job_dirs:
         for run in sorted(job.glob("run_*")):
             if (run / "metrics.jsonl").is_file() and not train_mb.is_mb_run(run):
-                out[run.name.removeprefix("run_")] = evaluate.reward_curves(run)
+                out[run.name.removeprefix("run_")] = report.reward_curves(run)
     return out
 
 

@@ -5,7 +5,7 @@ Runs the pure trot reference pi_G (``residual`` action mode, zero action) in the
 (``faults.ALL8_LOCKS``) — and prints a Markdown table of the Table III criteria per condition
 (mean ± std over episodes): x-distance (m), cos θ, mean |yaw| (rad), fall rate.
 
-All conditions and episodes form one batch, rolled out by :func:`faultquad.evaluate.
+All conditions and episodes form one batch, rolled out by :func:`faultquad.eval.sweep.
 evaluate_source` with the ``reference`` source: ``jax.vmap`` over (fault, episode rng) of a
 ``lax.scan`` over control steps calling ``FaultQuadEnv.step`` directly (no VecEnv, so no
 auto-reset). Each episode is frozen at its first ``done`` (the state and the recorded base
@@ -26,10 +26,11 @@ from pathlib import Path
 
 import jax
 
-from faultquad import evaluate
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
 from faultquad.eval import metrics
+from faultquad.eval.sources import reference_source
+from faultquad.eval.sweep import evaluate_source
 
 CONDITIONS: tuple[str, ...] = ("none",) + faults.ALL8_LOCKS
 
@@ -76,10 +77,10 @@ def main(argv=None) -> str:
     args = parse_args(argv)
     cfg = fq_env.EnvConfig(episode_length_s=args.episode_length)
     fault_set = faults.parse_fault_set(args.conditions)
-    # One rollout implementation: faultquad.evaluate's batched, frozen-at-done sweep. Its one
+    # One rollout implementation: faultquad.eval.sweep's batched, frozen-at-done sweep. Its one
     # "seed" slot holds all episodes, so the stats below are over episodes.
-    res = evaluate.evaluate_source(
-        evaluate.reference_source(cfg), fault_set, seeds=1, episodes=args.episodes, seed=args.seed
+    res = evaluate_source(
+        reference_source(cfg), fault_set, seeds=1, episodes=args.episodes, seed=args.seed
     )
     names = list(res.locks)
     stats = {

@@ -18,11 +18,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from faultquad import evaluate
 from faultquad.agents.pearl import networks as nets
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
 from faultquad.eval import metrics
+from faultquad.eval.agents import run_episode
+from faultquad.eval.sources import load_export_source
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,24 +36,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     args = p.parse_args(argv)
-    src = evaluate.load_export_source(args.export)
+    src = load_export_source(args.export)
     if src.latent_size == 0:
         p.error(f"{args.export}: no encoder (latent size 0)")
     env = fq_env.FaultQuadEnv(src.env_config)
-    actor = jax.tree.map(lambda x: x[0], src.actor)
-    offset, scale = jnp.asarray(src.obs_offset), jnp.asarray(src.obs_scale)
+    networks = src.agent.networks
+    actor = jax.tree.map(lambda x: x[0], src.params.actor)
+    offset, scale = jnp.asarray(src.params.obs_offset), jnp.asarray(src.params.obs_scale)
     with np.load(args.latents) as lat:
         method = lat.files[0].split("/")[0]
         means = {k.split("/", 1)[1]: lat[k][args.seed_index].mean(0) for k in lat.files}
 
+    def no_observe(carry, state, action, stepped, valid):
+        return carry, None
+
     def episode(fault, z, key):
         def act(carry, state, k):
-            return nets.policy_deterministic(src.networks, actor, (state.obs - offset) * scale, z)
+            return nets.policy_deterministic(networks, actor, (state.obs - offset) * scale, z)
 
         state0 = env.reset(key, fault)
-        rec, _ = evaluate.run_episode(
-            env, state0, env.episode_steps, act, evaluate._no_observe, None, key
-        )
+        rec, _ = run_episode(env, state0, env.episode_steps, act, no_observe, None, key)
         return rec
 
     run = jax.jit(jax.vmap(episode, in_axes=(None, None, 0)))

@@ -11,13 +11,13 @@ foot forces, fall test and reward terms (the :mod:`faultquad.envs.env` functions
 simulator's state; the controller's context needs the reward). The initial state is the env's
 ``reset`` (``--seed``: its key). The episode runs ``--seconds`` continuously (under
 ``explore`` its first ``--explore-steps`` steps explore) and ends at a fall, padded as in
-:mod:`faultquad.evaluate`; the Table III metrics are printed (:mod:`faultquad.eval.metrics`).
+:mod:`faultquad.eval.sweep`; the Table III metrics are printed (:mod:`faultquad.eval.metrics`).
 
 ``--viewer``: MuJoCo's passive viewer in real time (needs a display; ``mjpython`` on macOS);
 the ``9`` key locks ``--key-lock`` at its current angle. ``--video PATH``: an MP4 rendered
 headless (:func:`faultquad.eval.figures.render_video`: EGL, else OSMesa; imageio + imageio-ffmpeg).
 A GrBAL / ReBAL dynamics-model export plays through its MPC (:class:`MPCController`: online
-model adaptation, sampling MPC in JAX), as :mod:`faultquad.evaluate` runs it.
+model adaptation, sampling MPC in JAX), as :mod:`faultquad.eval.agents` runs it.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import importlib.util
 import json
 import os
@@ -312,24 +313,28 @@ class MPCController:
     """A GrBAL / ReBAL dynamics-model export as play's controller, with the step interface of
     :class:`faultquad.export.inference.Controller`: before every step the model adapts online to the
     episode's own transitions (GrBAL's inner step on its last M, ReBAL's recurrent memory) and
-    a sampling MPC plans the action on it (JAX, :func:`faultquad.agents.mb.train.array_hooks`,
-    as :mod:`faultquad.evaluate` runs it); the action mode maps it to joint targets (residual
-    mode adds the numpy trot generator's). No exploration phase; ``reward`` is not needed."""
+    a sampling MPC plans the action on it (JAX,
+    :func:`faultquad.agents.mb.controller.array_hooks`, as :func:`faultquad.eval.agents.mb_agent`
+    runs it); the action mode maps it to joint targets (residual mode adds the numpy trot
+    generator's). No exploration phase; ``reward`` is not needed."""
 
     def __init__(self, export_dir: str | os.PathLike[str], seed: int = 0) -> None:
-        from faultquad import evaluate
-        from faultquad.agents.mb import train as train_mb
+        from faultquad.agents.mb.controller import array_hooks
         from faultquad.envs import actions, gaitcore
+        from faultquad.eval.sources import load_mb_export_source
 
-        src = evaluate.load_mb_export_source(export_dir)
+        src = load_mb_export_source(export_dir)
         cfg = src.env_config
         self.env_config = cfg
         self.ctrl_dt = float(cfg.ctrl_dt)
         self.kp = np.tile(np.asarray(cfg.pd_kp, np.float64), robot.NUM_LEGS)
         self.kd = np.tile(np.asarray(cfg.pd_kd, np.float64), robot.NUM_LEGS)
         self.joint_names = robot.JOINT_NAMES
-        act, observe, self._carry0 = train_mb.array_hooks(src.controller, src.model_params)
-        self._act, self._observe = jax.jit(act), jax.jit(observe)
+        params = jax.tree.map(lambda x: x[0], src.params)  # the one model
+        init, act, observe = array_hooks(src.agent.controller)
+        self._carry0 = init()
+        self._act = jax.jit(functools.partial(act, params))
+        self._observe = jax.jit(functools.partial(observe, params))
         self._targets = jax.jit(lambda a, q_ref: actions.joint_targets(a, q_ref, cfg.action))
         self._residual = cfg.action.mode == "residual"
         self.generator = gaitcore.ReferenceGenerator(cfg.gait)
@@ -377,8 +382,9 @@ def load(
 ) -> tuple[inf.Controller | MPCController, fq_env.EnvConfig]:
     """The export's controller (numpy :class:`~faultquad.export.inference.Controller`, or
     :class:`MPCController` for a GrBAL/ReBAL export) and the env config it was trained in (as
-    :mod:`faultquad.evaluate` reads it); PlayError for what play cannot run."""
-    from faultquad import evaluate
+    :mod:`faultquad.eval.sources` reads it); PlayError for what play cannot run."""
+    from faultquad.eval.agents import EvaluationError
+    from faultquad.eval.sources import load_export_source
 
     d = inf.resolve_export_dir(export)
     manifest = json.loads((d / inf.MANIFEST_NAME).read_text(encoding="utf-8"))
@@ -390,14 +396,14 @@ def load(
             )
         try:
             mpc = MPCController(d)
-        except evaluate.EvaluationError as e:
+        except EvaluationError as e:
             raise PlayError(str(e)) from e
         return mpc, mpc.env_config
     try:
         controller = inf.Controller.load(d, protocol, explore_steps, online_context)
     except ValueError as e:  # ExportFormatError, bad protocol options
         raise PlayError(str(e)) from e
-    cfg = evaluate.load_export_source(d).env_config
+    cfg = load_export_source(d).env_config
     kp = np.tile(cfg.pd_kp, robot.NUM_LEGS)
     if controller.ctrl_dt != cfg.ctrl_dt or not np.allclose(controller.kp, kp):
         raise PlayError(f"{d}: the controller's ctrl_dt / PD gains differ from its env config's")

@@ -27,7 +27,7 @@ from faultquad.agents.mb import Transitions, sample_segments
 from faultquad.agents.mb import train as tmb
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults, robot
-from faultquad.eval import metrics
+from faultquad.eval import agents, metrics, sources, sweep
 from faultquad.export import export, inference
 
 TINY = [
@@ -183,7 +183,7 @@ def test_dispatch_helpers(tmp_path):
     assert not tmb.handles(["--config", str(tmp_path / "missing.toml")])
 
 
-def test_episode_hooks_match_batched_controller():
+def test_mb_agent_matches_batched_controller():
     from types import SimpleNamespace
 
     from faultquad.agents.mb import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
@@ -197,14 +197,16 @@ def test_episode_hooks_match_batched_controller():
     data = Transitions.make(jnp.ones((2, 4, 37)), jnp.zeros((2, 4, 12)), jnp.ones((2, 4, 37)))
     model = init_model_state(jax.random.key(0), data, g)
     params = tmb.MBParams(model.params, model.norm)
-    act, observe, carry = tmb.episode_hooks(ctl, params)
+    agent = agents.mb_agent(ctl)
+    carry, extras = agent.init(params, None, ())
+    assert extras == {} and agent.finish(params, carry) == {}
     obs = 0.1 * jax.random.normal(jax.random.key(1), (2, 37))
     state = SimpleNamespace(obs=obs[0])
     stepped = SimpleNamespace(obs=obs[1], info={"next_obs": obs[1]})
-    a = act(carry, state, jax.random.key(2))
+    a = agent.act(params, carry, state, jax.random.key(2))
     a_ref, _ = ctl.act(params, ctl.init(1), obs[:1], jax.random.key(2))
     np.testing.assert_array_equal(a, a_ref[0])
-    carry, _ = observe(carry, state, a, stepped, jnp.bool_(True))
+    carry = agent.observe(params, carry, state, a, stepped, jnp.bool_(True))
     np.testing.assert_array_equal(carry.valid, [[0.0, 1.0]])
     np.testing.assert_array_equal(carry.next_obs[0, -1], obs[1])
 
@@ -351,7 +353,7 @@ def mb_sweep(sharded_proc, grbal_run, rebal_run, mb_export, tmp_path_factory):
 @pytest.mark.slow
 def test_mb_sources_keys_and_options(grbal_run, rebal_run, mb_export, capsys):
     """Loading (no sweep, no compile): kinds, cache keys, planner override, option errors."""
-    g, r, x = (evaluate.load_source(str(p)) for p in (grbal_run, rebal_run, mb_export))
+    g, r, x = (sources.load_source(str(p)) for p in (grbal_run, rebal_run, mb_export))
     assert (g.kind, r.kind, x.kind) == ("mb", "mb", "mb_export")
     assert (g.name, r.name, x.name) == ("grbal", "rebal", "grbal")
     assert g.env_config.action.mode == "absolute" and g.num_trained_seeds == 1
@@ -359,11 +361,13 @@ def test_mb_sources_keys_and_options(grbal_run, rebal_run, mb_export, capsys):
     assert (g.info["mpc_num_candidates"], g.info["mpc_horizon"]) == (16, 3)
     assert g.info["mpc_cem_iterations"] == 0 and r.info["context_len"] == 2
     # a run and its export share one compiled sweep; methods and planner sizes do not
-    assert evaluate._spec_key(g) == evaluate._spec_key(x) != evaluate._spec_key(r)
-    small = evaluate.with_mpc(g, num_candidates=8)
-    assert small.mb.mpc.num_candidates == 8 and small.info["mpc_num_candidates"] == 8
-    assert evaluate._spec_key(small) != evaluate._spec_key(g)
-    assert evaluate.protocol_meta(evaluate.Protocol(), r)["kind"] == "online model adaptation"
+    proto = agents.Protocol()
+    assert g.agent.program_key(proto) == x.agent.program_key(proto) != r.agent.program_key(proto)
+    small = sources.with_mpc(g, num_candidates=8)
+    assert small.agent.mpc.num_candidates == 8 and small.info["mpc_num_candidates"] == 8
+    assert small.agent.program_key(proto) != g.agent.program_key(proto)
+    assert small.agent.controller is not g.agent.controller
+    assert r.agent.adaptation(proto)["kind"] == "online model adaptation"
     out = str(grbal_run.parent / "never")
     assert evaluate.main(["reference", "--mpc-candidates", "8", "--out", out]) == 2
     assert "only to GrBAL/ReBAL" in capsys.readouterr().err
@@ -412,22 +416,30 @@ def test_mb_sweep_outputs(mb_sweep):
 
 @pytest.mark.slow
 def test_mb_sweep_equals_direct_run_episode(grbal_run, mb_sweep):
-    """One (lock, seed, episode) of the sweep, recomputed by run_episode + episode_hooks."""
+    """One (lock, seed, episode) of the sweep, recomputed by run_episode + the MB agent."""
     controller, params, _ = tmb.load_mb_controller(grbal_run)
     env_cfg = dataclasses.replace(runs_config(grbal_run).env, episode_length_s=0.1)
     env = fq_env.FaultQuadEnv(env_cfg)
-    act, observe, carry0 = tmb.episode_hooks(controller, params)
+    agent = agents.mb_agent(controller)
+    carry0, _ = agent.init(params, None, ())
+
+    def act(carry, state, key):
+        return agent.act(params, carry, state, key)
+
+    def observe(carry, state, action, stepped, valid):
+        return agent.observe(params, carry, state, action, stepped, valid), None
+
     lock, li, s, e = "HR_knee", 1, 1, 0
     fault = jax.tree.map(lambda x: x[li], faults.parse_fault_set(EVAL_LOCKS).faults)
     # episode_keys: fold_in(fold_in(PRNGKey(--seed), s), e); split in 5: [3] reset, [4] steps
     key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(0), s), e)
-    np.testing.assert_array_equal(key, evaluate.episode_keys(0, 2, 1)[s, e])
+    np.testing.assert_array_equal(key, sweep.episode_keys(0, 2, 1)[s, e])
     k = jax.random.split(key, 5)
 
     @jax.jit
     def episode(fault, k_reset, k_steps):
         s0 = env.reset(k_reset, fault)
-        return evaluate.run_episode(env, s0, env.episode_steps, act, observe, carry0, k_steps)
+        return agents.run_episode(env, s0, env.episode_steps, act, observe, carry0, k_steps)
 
     rec, mem = episode(fault, k[3], k[4])
     assert rec["xy"].shape == (6, 2) and float(jnp.sum(mem.valid)) == 2  # history M=2 full
@@ -491,7 +503,7 @@ def test_mb_rebal_export_manifest(rebal_run, tmp_path):
     head = m["model"]["head"]["layers"]
     assert [(ly["in"], ly["out"]) for ly in head] == [(16 + 37 + 12, 16), (16, 37)]
     assert m["model"]["arrays"]["params/cell/hi/kernel"] == [16, 16]
-    src = evaluate.load_source(str(out))
+    src = sources.load_source(str(out))
     assert src.kind == "mb_export" and src.name == "rebal"
 
 

@@ -19,10 +19,11 @@ import numpy as np
 import pytest
 from tiny_exports import RecordingController, tiny_policy_export
 
-from faultquad import evaluate, play
+from faultquad import play
 from faultquad.agents.pearl import networks as pn
 from faultquad.agents.pearl.replay import transition_to_context
 from faultquad.envs import actions, gait, robot
+from faultquad.eval.sources import load_export_source
 from faultquad.export import inference
 
 EXPLORE_STEPS = 10
@@ -44,11 +45,11 @@ def _random_inputs(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.nd
 def _jax_q_des(exported: Path, log: list[dict], protocol: str, k_online: int) -> np.ndarray:
     """q_des of every logged step by the JAX path: the env's generator sequence, evaluate's
     posterior (infer_posterior of the context rows), the deterministic actor, the action map."""
-    src = evaluate.load_export_source(exported)
-    net, cfg = src.networks, src.env_config
-    actor = jax.tree.map(lambda x: x[0], src.actor)
-    encoder = jax.tree.map(lambda x: x[0], src.encoder)
-    offset, scale = jnp.asarray(src.obs_offset), jnp.asarray(src.obs_scale)
+    src = load_export_source(exported)
+    net, cfg = src.agent.networks, src.env_config
+    actor = jax.tree.map(lambda x: x[0], src.params.actor)
+    encoder = jax.tree.map(lambda x: x[0], src.params.encoder)
+    offset, scale = jnp.asarray(src.params.obs_offset), jnp.asarray(src.params.obs_scale)
 
     @jax.jit
     def act_step(state, lock, t, force, obs, z):
@@ -89,7 +90,7 @@ def test_controller_matches_the_jax_policy_path(exported: Path, protocol: str):
     ctl = RecordingController(
         inference.Policy.load(exported), protocol, explore_steps=EXPLORE_STEPS
     )
-    cfg = evaluate.load_export_source(exported).env_config
+    cfg = load_export_source(exported).env_config
     sim = play.MujocoSim(cfg, play.parse_lock(LOCK))
     result = play.rollout(ctl, sim, seconds=0.8)
     assert result.steps_run == 40 and not result.fallen.any()

@@ -1,4 +1,5 @@
-"""faultquad.evaluate: batched sweeps end to end, adaptation protocols, export round trip.
+"""faultquad.evaluate and faultquad.eval (agents, sources, sweep, report): batched sweeps end
+to end, the agent protocol, adaptation protocols, export round trip.
 
 One tiny two-seed ref_metarl run is trained once per module; the CLI sweeps share compiled
 programs (a run and its export hit the same cached sweep).
@@ -21,7 +22,9 @@ from faultquad.agents.pearl import networks as pn
 from faultquad.agents.pearl import train
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
+from faultquad.eval import agents, report, sources
 from faultquad.eval import metrics as fq_metrics
+from faultquad.eval import sweep as fq_sweep
 from faultquad.export import export, inference
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -115,7 +118,7 @@ class _FakeEnv:
 def _fake_run(env: _FakeEnv, n: int = 8):
     act = lambda c, s, k: jnp.zeros(1)  # noqa: E731
     observe = lambda c, s, a, st, v: (c + v.astype(jnp.int32), v)  # noqa: E731
-    rec, count = evaluate.run_episode(
+    rec, count = agents.run_episode(
         env, env.reset(), n, act, observe, jnp.int32(0), jax.random.PRNGKey(0)
     )
     return jax.tree.map(np.asarray, rec), int(count)
@@ -140,18 +143,45 @@ def test_run_episode_explosion_keeps_pre_explosion_state() -> None:
     assert rec["nan_reset"].sum() == 1 and count == 3
 
 
+class _FakeResetEnv(_FakeEnv):
+    """_FakeEnv with the env's ``reset(key, fault)`` and a 5-step episode."""
+
+    episode_steps = 5
+
+    def reset(self, key: jax.Array | None = None, fault: object = None) -> fq_env.State:
+        return super().reset()
+
+
+def test_episode_fn_runs_any_agent() -> None:
+    """The scored episode drives any Agent the same way: init gets the three adaptation keys,
+    the carry threads through observe (which sees each step's validity) to finish, and the
+    extras of init and finish join the record."""
+    agent = agents.Agent(
+        init=lambda p, fault, keys: (jnp.int32(0), {"init_keys": jnp.stack(keys)}),
+        act=lambda p, c, state, k: jnp.full(1, p),
+        observe=lambda p, c, state, a, stepped, valid: c + valid.astype(jnp.int32),
+        finish=lambda p, c: {"valid_steps": c},
+    )
+    episode = jax.jit(fq_sweep.make_episode_fn(agent, _FakeResetEnv(fall_at=3)))
+    key = jax.random.PRNGKey(0)
+    rec = jax.tree.map(np.asarray, episode(jnp.float32(0.5), None, key))
+    np.testing.assert_array_equal(rec["init_keys"], jax.random.split(key, 5)[:3])
+    assert int(rec["valid_steps"]) == 3 and rec["xy"].shape == (6, 2)
+    assert "valid" not in rec and "out" not in rec
+
+
 def test_episode_keys_shared_and_distinct() -> None:
-    k = np.asarray(evaluate.episode_keys(0, 2, 3))
+    k = np.asarray(fq_sweep.episode_keys(0, 2, 3))
     assert k.shape[:2] == (2, 3)
     assert len({tuple(x) for x in k.reshape(6, -1)}) == 6
-    np.testing.assert_array_equal(np.asarray(evaluate.episode_keys(0, 1, 3)), k[:1])
+    np.testing.assert_array_equal(np.asarray(fq_sweep.episode_keys(0, 1, 3)), k[:1])
 
 
 def test_protocol_and_source_errors(tmp_path: Path, capsys) -> None:
-    with pytest.raises(evaluate.EvaluationError, match="protocol"):
-        evaluate.Protocol(kind="magic")
-    with pytest.raises(evaluate.EvaluationError, match="explore_steps"):
-        evaluate.Protocol(explore_steps=0)
+    with pytest.raises(agents.EvaluationError, match="protocol"):
+        agents.Protocol(kind="magic")
+    with pytest.raises(agents.EvaluationError, match="explore_steps"):
+        agents.Protocol(explore_steps=0)
     assert evaluate.main([str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "neither 'reference' nor an existing directory" in capsys.readouterr().err
     (tmp_path / "junk").mkdir()
@@ -168,7 +198,7 @@ def test_protocol_and_source_errors(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "afile").read_text() == "keep"
 
 
-def _fake_sweep(source, fault_set, seeds, episodes, *args, **kwargs) -> evaluate.SweepResult:
+def _fake_sweep(source, fault_set, seeds, episodes, *args, **kwargs) -> fq_sweep.SweepResult:
     """A SweepResult of straight walks, in place of the compiled sweep."""
     shape, steps = (fault_set.size, seeds, episodes), 10
     xy = np.zeros((*shape, steps, 2))
@@ -179,7 +209,7 @@ def _fake_sweep(source, fault_set, seeds, episodes, *args, **kwargs) -> evaluate
         lock: {crit: v[i] for crit, v in per_ep.items()} for i, lock in enumerate(fault_set.names)
     }
     records = {"xy": xy, "yaw": yaw, "fallen": fallen, "nan_reset": np.zeros(shape)}
-    return evaluate.SweepResult(
+    return fq_sweep.SweepResult(
         source=source, locks=tuple(fault_set.names), records=records, per_episode=per_episode,
         num_seeds=seeds, episodes=episodes, n_steps=steps, duration=1.0, v_d=0.5, wall_s=0.1,
         seed_axis="evaluation rng seeds",
@@ -207,7 +237,7 @@ def test_out_must_be_new_or_empty_and_overwrite_replaces_only_its_files(
     assert "fig3_rewards.png" not in names  # no stale figure beside the new table
     assert (out / "notes.txt").read_text() == "mine"
     assert (out / "table.md").read_text() != "old table"
-    assert names - {"notes.txt"} <= set(evaluate.OUTPUT_NAMES)
+    assert names - {"notes.txt"} <= set(report.OUTPUT_NAMES)
 
 
 def test_inference_normalization_from_manifest(tmp_path: Path) -> None:
@@ -291,8 +321,8 @@ def test_export_evaluates_like_run(sweep: Path) -> None:
 @pytest.mark.slow
 def test_numpy_policy_matches_jax(run_dir: Path, export_dir: Path, tmp_path: Path) -> None:
     actor, encoder, manifest = train.load_run_policy(run_dir, 0)
-    src = evaluate.load_run_source(run_dir)
-    nets = src.networks
+    src = sources.load_run_source(run_dir)
+    nets = src.agent.networks
     env = fq_env.FaultQuadEnv(src.env_config)
     fs = faults.parse_fault_set("none,HR_knee,FL_hip")
     reset = jax.jit(jax.vmap(env.reset))
@@ -386,8 +416,8 @@ def test_online_protocol_mid_episode_onset(run_dir: Path, tmp_path: Path) -> Non
 def test_freeze_at_done_real_env() -> None:
     # A fall height above the standing torso: every episode ends (falls) on its first step.
     cfg = fq_env.EnvConfig(fall_height=1.0, episode_length_s=0.2)
-    res = evaluate.evaluate_source(
-        evaluate.reference_source(cfg), faults.parse_fault_set("none"), seeds=1, episodes=2
+    res = fq_sweep.evaluate_source(
+        sources.reference_source(cfg), faults.parse_fault_set("none"), seeds=1, episodes=2
     )
     xy, fallen = res.records["xy"], res.records["fallen"]
     assert xy.shape == (1, 1, 2, 11, 2)

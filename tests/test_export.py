@@ -186,6 +186,22 @@ def _run(code: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
 
 
+def test_manifest_layout_is_the_env_layout(exported: Path) -> None:
+    """The manifest's observation layout is the env's (faultquad.envs.layout), in the stored
+    format, and the export module reads it without importing jax."""
+    from faultquad.envs import env as fq_env
+
+    layout = json.loads((exported / "manifest.json").read_text())["observation"]["layout"]
+    assert [f["name"] for f in layout] == [
+        "base_lin_vel", "roll_pitch_yaw", "base_ang_vel", "joint_pos", "joint_vel", "foot_contact"
+    ]  # fmt: skip
+    spans = [slice(f["start"], f["stop"]) for f in layout]
+    assert spans == list(fq_env.OBS_SLICES.values()) and spans[-1].stop == fq_env.OBS_SIZE
+    assert layout[0]["frame"] == "base" and layout[-1]["order"] == "FL FR HL HR"
+    r = _run("import sys, faultquad.export.export; print('jax' in sys.modules)")
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr
+
+
 def test_inference_does_not_import_jax(exported: Path, tmp_path: Path) -> None:
     code = textwrap.dedent(f"""
         import sys

@@ -46,7 +46,7 @@ def test_reward_curves(tmp_path: Path) -> None:
 def test_reward_curves_of_vmapped_seeds_use_each_seeds_steps(tmp_path: Path) -> None:
     import json
 
-    from faultquad import evaluate
+    from faultquad.eval import report
 
     recs = [
         {
@@ -57,7 +57,7 @@ def test_reward_curves_of_vmapped_seeds_use_each_seeds_steps(tmp_path: Path) -> 
         for i in (1, 2)
     ]
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
-    curves = evaluate.reward_curves(tmp_path)
+    curves = report.reward_curves(tmp_path)
     assert len(curves) == 3
     for k, (x, y) in enumerate(curves):
         np.testing.assert_array_equal(x, [100.0, 200.0])  # the total over 3 seeds / 3
@@ -65,7 +65,7 @@ def test_reward_curves_of_vmapped_seeds_use_each_seeds_steps(tmp_path: Path) -> 
     (tmp_path / "metrics.jsonl").write_text(
         json.dumps({"step": 1, "env_steps": 50, "episode_return": 2.0})
     )
-    ((x, y),) = evaluate.reward_curves(tmp_path)
+    ((x, y),) = report.reward_curves(tmp_path)
     assert x.tolist() == [50.0] and y.tolist() == [2.0]
 
 

@@ -1,5 +1,5 @@
 """faultquad.play: the CLI, its refusals, play's MuJoCo-C step against the MJX env's, and the
-numpy controller in MuJoCo C against the JAX policy in MJX (faultquad.evaluate), same export.
+numpy controller in MuJoCo C against the JAX policy in MJX (faultquad.eval.sweep), same export.
 
 The export has random 16-unit networks (tests/tiny_exports.py) and no initial joint noise, so
 play's reset and evaluate's are the same state whatever their rng keys.
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from tiny_exports import RecordingController, tiny_policy_export
 
-from faultquad import evaluate, play
+from faultquad import play
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
-from faultquad.eval import figures
+from faultquad.eval import agents, figures, sources, sweep
 from faultquad.export import inference
 
 LOCK = "FL_knee:0.5"  # a lock mid-episode: the reference leg switches FL -> FR
@@ -128,7 +128,7 @@ def test_viewer_key_locks_the_motor_mid_run(exported: Path, monkeypatch, capsys)
 def test_play_steps_like_the_mjx_env(exported: Path):
     """play's actions replayed in the MJX env: the same observations, foot forces, rewards (each
     term) and reference targets at every step (the env's reward terms, generator and locks)."""
-    src = evaluate.load_export_source(exported)
+    src = sources.load_export_source(exported)
     fault = play.parse_lock(LOCK)
     ctl = RecordingController(inference.Policy.load(exported), "online")
     res = play.rollout(ctl, play.MujocoSim(src.env_config, fault), seconds=1.0)
@@ -148,7 +148,7 @@ def test_play_steps_like_the_mjx_env(exported: Path):
     @jax.jit
     def replay(key):
         s0 = env.reset(key, fault)
-        return evaluate.run_episode(env, s0, n, lambda k, s, _: acts[k], observe, 0, key)[0]
+        return agents.run_episode(env, s0, n, lambda k, s, _: acts[k], observe, 0, key)[0]
 
     out = jax.tree.map(np.asarray, replay(jax.random.PRNGKey(0))["out"])
     nxt = log[1:]  # what the controller got after each step (the last step's is not logged)
@@ -172,14 +172,14 @@ def test_numpy_controller_in_mujoco_matches_jax_policy_in_mjx(exported: Path, lo
     JAX policy in MJX (evaluate's sweep) walk the same way, healthy, under a training lock that
     strikes at 0.5 s and under a test lock."""
     seconds = 2.0
-    src = evaluate.load_export_source(exported)
-    sweep = evaluate.evaluate_source(
+    src = sources.load_export_source(exported)
+    result = sweep.evaluate_source(
         src, faults.parse_fault_set(lock), seeds=1, episodes=1,
-        protocol=evaluate.Protocol("online"), episode_length=seconds,
+        protocol=agents.Protocol("online"), episode_length=seconds,
     )  # fmt: skip
-    mjx = {k: float(v[0, 0]) for k, v in sweep.per_episode[lock].items()}
+    mjx = {k: float(v[0, 0]) for k, v in result.per_episode[lock].items()}
     res, c = play.play(exported, lock=lock, seconds=seconds, protocol="online")
     assert mjx["x_distance"] > 0.3 and mjx["fall_rate"] == c["fall_rate"] == 0.0
     assert abs(c["x_distance"] - mjx["x_distance"]) < X_TOLERANCE
     assert abs(c["yaw"] - mjx["yaw"]) < X_TOLERANCE
-    np.testing.assert_allclose(res.xy, sweep.records["xy"][0, 0, 0], atol=X_TOLERANCE)
+    np.testing.assert_allclose(res.xy, result.records["xy"][0, 0, 0], atol=X_TOLERANCE)

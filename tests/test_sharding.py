@@ -36,7 +36,7 @@ SCRIPT = textwrap.dedent(
     import dataclasses, json, time
     import jax, jax.numpy as jnp, numpy as np
     from jax.sharding import PartitionSpec as P
-    from faultquad import evaluate
+    from faultquad.eval import agents, sources, sweep
     from faultquad.agents.pearl import losses, train
     from faultquad.agents.pearl.replay import Transition
     from faultquad.envs import env as fq_env
@@ -141,16 +141,18 @@ SCRIPT = textwrap.dedent(
     env_cfg = fq_env.EnvConfig(episode_length_s=0.1)
     pnets = losses.make_networks_from_config(37, 12, dataclasses.replace(agent, latent_size=2))
     params = jax.tree.map(lambda x: x[None], pnets.init_params(jax.random.PRNGKey(4)))
-    src = evaluate.PolicySource(
-        name="tiny", kind="export", path=None, env_config=env_cfg, networks=pnets,
-        actor=params.actor, encoder=params.encoder, num_trained_seeds=1,
-        obs_offset=train.OBS_OFFSET, obs_scale=train.OBS_SCALE, context_size=4,
+    src = sources.PolicySource(
+        name="tiny", kind="export", path=None, env_config=env_cfg,
+        agent=agents.PearlSpec(pnets, context_size=4),
+        params=agents.PearlParams(
+            params.actor, params.encoder, train.OBS_OFFSET, train.OBS_SCALE
+        ),
     )
     fs = faults.parse_fault_set("HL_hip,HR_knee")
-    proto = evaluate.Protocol(explore_steps=3)
+    proto = agents.Protocol(explore_steps=3)
     kw = dict(seeds=2, episodes=3, protocol=proto, seed=5)
-    r1 = evaluate.evaluate_source(src, fs, **kw)
-    r4 = evaluate.evaluate_source(src, fs, num_devices=4, **kw)
+    r1 = sweep.evaluate_source(src, fs, **kw)
+    r4 = sweep.evaluate_source(src, fs, num_devices=4, **kw)
     out["eval_keys"] = sorted(r1.records) == sorted(r4.records)
     out["eval"] = bool(out["eval_keys"] and all(
         r1.records[k].shape == r4.records[k].shape

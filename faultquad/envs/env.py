@@ -15,7 +15,7 @@ Functional API in the style of Brax / MuJoCo Playground:
   driving direction) runs at every physics step.
 * Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
   base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
-  (12, rad/s), foot contacts (4, 0/1) — docs/architecture.md.
+  (12, rad/s), foot contacts (4, 0/1) — :data:`OBS_SLICES` (:mod:`faultquad.envs.layout`).
 * Reward: the paper's six terms (§III-A; (1) and (3) in a tracking form by default, the first
   capped forms kept for stored runs), our ``heading`` (-yaw^2) and ``overspeed`` (off by
   default) terms, each a small function below, weighted by :class:`RewardConfig` and logged as
@@ -42,17 +42,9 @@ from mujoco.mjx._src import support as mjx_support
 from faultquad.common import fields
 from faultquad.envs import actions, gait, robot
 from faultquad.envs.faults import Fault, FaultSet
+from faultquad.envs.layout import OBS_SIZE, OBS_SLICES
 
-OBS_SIZE = 37
 ACTION_SIZE = robot.NUM_JOINTS
-OBS_SLICES: dict[str, slice] = {
-    "base_lin_vel": slice(0, 3),
-    "rpy": slice(3, 6),
-    "base_ang_vel": slice(6, 9),
-    "joint_pos": slice(9, 21),
-    "joint_vel": slice(21, 33),
-    "foot_contact": slice(33, 37),
-}
 REWARD_TERMS: tuple[str, ...] = (
     "velocity_tracking",
     "forward_velocity",

@@ -1,1 +1,2 @@
-"""Evaluation helpers: the Table III metrics and the figures."""
+"""Evaluation: the agent protocol (``agents``), sources (``sources``), batched sweeps
+(``sweep``), outputs (``report``), the Table III metrics and the figures."""

@@ -56,6 +56,7 @@ import numpy as np
 from faultquad import __version__
 from faultquad.common.cli import ArgumentParser
 from faultquad.envs import robot
+from faultquad.envs.layout import OBS_SIZE, OBSERVATION_LAYOUT
 from faultquad.export.inference import (
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -68,15 +69,6 @@ from faultquad.export.inference import (
     resolve_export_dir,
 )
 
-OBSERVATION_LAYOUT: tuple[dict[str, Any], ...] = (
-    {"name": "base_lin_vel", "start": 0, "stop": 3, "unit": "m/s", "frame": "base"},
-    {"name": "roll_pitch_yaw", "start": 3, "stop": 6, "unit": "rad"},
-    {"name": "base_ang_vel", "start": 6, "stop": 9, "unit": "rad/s", "frame": "base"},
-    {"name": "joint_pos", "start": 9, "stop": 21, "unit": "rad"},
-    {"name": "joint_vel", "start": 21, "stop": 33, "unit": "rad/s"},
-    {"name": "foot_contact", "start": 33, "stop": 37, "unit": "0/1", "order": "FL FR HL HR"},
-)
-OBS_SIZE = 37
 DEFAULT_MIN_VAR = 1e-6  # faultquad.agents.pearl.networks.ContextEncoder.min_var default
 
 

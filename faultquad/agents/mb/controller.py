@@ -3,7 +3,8 @@
 :func:`grbal_act` / :func:`rebal_act` adapt + plan for ``N`` envs at once (pure, batched,
 ``params``/``norm`` as arguments so one compiled program survives model updates);
 :func:`_push_all` records real transitions into per-env history FIFOs. The controller built on
-them is :func:`faultquad.agents.mb.train.make_mb_controller`.
+them is :func:`faultquad.agents.mb.train.make_mb_controller`; :func:`array_hooks` runs it on one
+unbatched env (evaluation, play).
 
 Training: :func:`init_model_state` makes a fresh model state and :func:`fit_iteration` refits
 on a data set of trajectories ``(num_traj, T, ...)``.
@@ -11,6 +12,7 @@ on a data set of trajectories ``(num_traj, T, ...)``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -120,6 +122,33 @@ def rebal_act(
         return a
 
     return jax.vmap(one)(memory, obs, jax.random.split(rng, obs.shape[0]))
+
+
+# ------------------------------------------------------------------------------- one env
+def array_hooks(
+    controller: Any,
+) -> tuple[Callable[[], Any], Callable[..., Array], Callable[..., Any]]:
+    """``(init, act, observe)`` of a controller (``faultquad.agents.mb.train.MBController``)
+    for one unbatched env, its params (``MBParams``) as arguments: ``init() -> carry`` the
+    empty memory; ``act(params, carry, obs, key) -> action (A,)``; ``observe(params, carry,
+    obs, action, next_obs, valid) -> carry`` records the transition (skipped where ``valid``
+    is False). The evaluation agent :func:`faultquad.eval.agents.mb_agent` and
+    ``faultquad.play``'s ``MPCController`` run on them."""
+
+    def init() -> Any:
+        return controller.init(1)
+
+    def act(params: Any, carry: Any, obs: Array, key: Array) -> Array:
+        return controller.act(params, carry, obs[None], key)[0][0]
+
+    def observe(
+        params: Any, carry: Any, obs: Array, action: Array, next_obs: Array, valid: Array
+    ) -> Any:
+        v = jnp.asarray(valid, jnp.float32)[None]
+        done = jnp.zeros_like(v)  # one episode: nothing to forget
+        return controller.update(params, carry, obs[None], action[None], next_obs[None], done, v)
+
+    return init, act, observe
 
 
 # ------------------------------------------------------------------------------- data / fit

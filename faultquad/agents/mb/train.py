@@ -47,8 +47,8 @@ re-adapts from the meta-trained prior on the last ``grbal.past_m`` transitions a
 from a zero LSTM carry (``online_mode="window"``, default) or carries its hidden state
 (``"stream"``). ``params`` is an :class:`MBParams` pytree (pass it as a jit argument);
 ``controller`` is static (close over it).
-:func:`episode_hooks` adapts them to ``faultquad.evaluate.run_episode``'s unbatched
-``act(carry, state, key)`` / ``observe(carry, state, action, stepped, valid)``.
+:func:`faultquad.agents.mb.controller.array_hooks` runs it on one unbatched env (the evaluation
+agent :func:`faultquad.eval.agents.mb_agent`, ``faultquad.play``).
 
 Checkpoints hold the whole :class:`MBState` (model params, optimiser state, normaliser, ring
 data set, env state, controller memory, rng, counters); ``--resume RUN_DIR`` continues a run
@@ -93,6 +93,7 @@ Method = Literal["grbal", "rebal"]
 METHODS: tuple[str, ...] = ("grbal", "rebal")
 OBS_DIM = fq_env.OBS_SIZE
 ACT_DIM = fq_env.ACTION_SIZE
+_FORWARD_VEL = fq_env.OBS_SLICES["base_lin_vel"].start  # base-frame x velocity
 
 
 def _default_env() -> fq_env.EnvConfig:
@@ -406,7 +407,7 @@ class MBTrainer:
                     "nan_resets": jnp.sum(nxt.info["nan_reset"]),
                     "reward": jnp.mean(nxt.reward),
                     "mpc_reward": jnp.mean(valid * mpc_reward(obs, action, next_obs)),
-                    "forward_velocity": jnp.mean(next_obs[:, 0]),
+                    "forward_velocity": jnp.mean(next_obs[:, _FORWARD_VEL]),
                 },
             }
             return (nxt, mem, jnp.where(ended, 0.0, ep_ret)), out
@@ -704,41 +705,6 @@ def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dic
     manifest = manifest_for(config)
     manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
     return trainer.controller, params, manifest
-
-
-def array_hooks(
-    controller: MBController, params: MBParams
-) -> tuple[Callable[..., Array], Callable[..., Any], Any]:
-    """``(act, observe, carry0)`` on plain arrays for one unbatched env: ``act(carry, obs, key)
-    -> action (A,)``; ``observe(carry, obs, action, next_obs, valid) -> carry`` records the
-    transition (skipped where ``valid`` is False); ``carry0`` is the empty memory."""
-
-    def act(carry: Any, obs: Array, key: Array) -> Array:
-        return controller.act(params, carry, obs[None], key)[0][0]
-
-    def observe(carry: Any, obs: Array, action: Array, next_obs: Array, valid: Array) -> Any:
-        v = jnp.asarray(valid, jnp.float32)[None]
-        done = jnp.zeros_like(v)  # one episode: nothing to forget
-        return controller.update(params, carry, obs[None], action[None], next_obs[None], done, v)
-
-    return act, observe, controller.init(1)
-
-
-def episode_hooks(
-    controller: MBController, params: MBParams
-) -> tuple[Callable[..., Array], Callable[..., tuple[Any, None]], Any]:
-    """``(act, observe, carry0)`` for ``faultquad.evaluate.run_episode`` (one unbatched env):
-    :func:`array_hooks` on env states, ``observe`` recording ``(state.obs, action,
-    stepped.info["next_obs"])``. Vmap-safe."""
-    act_obs, observe_obs, carry0 = array_hooks(controller, params)
-
-    def act(carry: Any, state: Any, key: Array) -> Array:
-        return act_obs(carry, state.obs, key)
-
-    def observe(carry: Any, state: Any, action: Array, stepped: Any, valid: Array):
-        return observe_obs(carry, state.obs, action, stepped.info["next_obs"], valid), None
-
-    return act, observe, carry0
 
 
 def is_mb_run(run_dir: str | Path) -> bool:

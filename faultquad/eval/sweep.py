@@ -1,0 +1,224 @@
+"""One source's whole sweep — every lock x seed x episode — as one jitted program (or one
+sharded over devices), and the Table III criteria of its episodes.
+
+The scored episode (:func:`make_episode_fn`) runs any :class:`~faultquad.eval.agents.Agent`
+the same way; docs/architecture.md (Evaluation) describes the keys, seeds and protocols.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.eval import metrics
+from faultquad.eval.agents import Agent, EvaluationError, Protocol, run_episode
+from faultquad.eval.sources import PolicySource
+from faultquad.training import distributed
+
+_SWEEP_CACHE: dict[Hashable, tuple[fq_env.FaultQuadEnv, Callable[..., Any]]] = {}
+
+
+def make_episode_fn(
+    agent: Agent, env: Any, record_qpos: bool = False
+) -> Callable[[Any, Any, jax.Array], dict[str, jax.Array]]:
+    """``(params, fault, key) -> record`` of one scored episode of ``agent``, with the
+    adaptation its ``init`` does first.
+
+    ``jax.random.split(key, 5)``: the first three keys go to ``agent.init`` (an exploration
+    episode's reset, z and steps), the fourth resets the scored episode, the fifth steps it."""
+    n_steps = env.episode_steps
+
+    def episode(params: Any, fault: Any, key: jax.Array) -> dict[str, jax.Array]:
+        *k_init, k_reset, k_scored = jax.random.split(key, 5)
+        carry, extras = agent.init(params, fault, k_init)
+
+        def act(c, state, k):
+            return agent.act(params, c, state, k)
+
+        def observe(c, state, action, stepped, valid):
+            return agent.observe(params, c, state, action, stepped, valid), None
+
+        s0 = env.reset(k_reset, fault)
+        rec, last = run_episode(env, s0, n_steps, act, observe, carry, k_scored, record_qpos)
+        rec.pop("out")
+        rec.pop("valid")
+        rec.update(extras)
+        rec.update(agent.finish(params, last))
+        return rec
+
+    return episode
+
+
+def _build(
+    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
+    env = fq_env.FaultQuadEnv(env_config)
+    return env, make_episode_fn(source.agent.make_agent(env, protocol), env, record_qpos)
+
+
+def sweep_fn(
+    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
+    """``(env, sweep)``, the jitted sweep ``(params, faults (L, 12), keys (S, E))`` -> records
+    ``(L, S, E, ...)``: a vmap over (lock, seed, episode) of :func:`make_episode_fn` (``params``
+    with a leading seed axis on ``source.agent.seed_axes``). Cached on what it depends on
+    (``agent.program_key``), so a run and its export share one compiled program."""
+    key = (source.agent.program_key(protocol), env_config, record_qpos)
+    if key not in _SWEEP_CACHE:
+        env, ep = _build(source, env_config, protocol, record_qpos)
+        over_e = jax.vmap(ep, in_axes=(None, None, 0))
+        over_s = jax.vmap(over_e, in_axes=(source.agent.seed_axes, None, 0))
+        over_l = jax.vmap(over_s, in_axes=(None, 0, None))
+        _SWEEP_CACHE[key] = (env, jax.jit(over_l))
+    return _SWEEP_CACHE[key]
+
+
+def sharded_sweep_fn(
+    source: PolicySource,
+    env_config: fq_env.EnvConfig,
+    protocol: Protocol,
+    record_qpos: bool,
+    num_devices: int,
+) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
+    """:func:`sweep_fn` with the (lock x episode) batch sharded over ``num_devices`` devices.
+
+    Same signature and result ``(L, S, E, ...)``; inside, a vmap over seeds of a vmap over the
+    flattened, padded lock x episode axis, jitted with that axis split over the mesh (params
+    replicated)."""
+    key = ("sharded", num_devices, source.agent.program_key(protocol), env_config, record_qpos)
+    if key not in _SWEEP_CACHE:
+        env, ep = _build(source, env_config, protocol, record_qpos)
+        mesh = distributed.make_mesh(num_devices)
+        over_m = jax.vmap(ep, in_axes=(None, 0, 0))
+        over_s = jax.vmap(over_m, in_axes=(source.agent.seed_axes, None, 0))
+        rep = distributed.replicated_sharding(mesh)
+        items = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(0))
+        per_seed = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(1))
+        jitted = jax.jit(over_s, in_shardings=(rep, items, per_seed), out_shardings=per_seed)
+
+        def run(params: Any, fault: Any, keys: jax.Array) -> dict[str, np.ndarray]:
+            num_locks = jax.tree.leaves(fault)[0].shape[0]
+            num_seeds, episodes = keys.shape[:2]
+            m = num_locks * episodes
+            pad = distributed.pad_to_multiple(m, num_devices)
+            idx = np.minimum(np.arange(pad), m - 1)  # padding repeats the last item
+            lock_idx, ep_idx = idx // episodes, idx % episodes
+            fault_m = jax.tree.map(lambda x: jnp.asarray(x)[lock_idx], fault)
+            keys_m = jnp.asarray(keys)[:, ep_idx]
+            out = distributed.to_host(jitted(params, fault_m, keys_m))
+
+            def unflatten(x):
+                x = np.asarray(x)[:, :m].reshape((num_seeds, num_locks, episodes) + x.shape[2:])
+                return np.swapaxes(x, 0, 1)
+
+            return jax.tree.map(unflatten, out)
+
+        _SWEEP_CACHE[key] = (env, run)
+    return _SWEEP_CACHE[key]
+
+
+def episode_keys(seed: int, num_seeds: int, episodes: int) -> jax.Array:
+    """``(S, E)`` keys: ``fold_in(fold_in(PRNGKey(seed), s), e)`` (shared by locks, sources)."""
+    base = jax.random.PRNGKey(seed)
+    return jnp.stack(
+        [
+            jnp.stack([jax.random.fold_in(jax.random.fold_in(base, s), e) for e in range(episodes)])
+            for s in range(num_seeds)
+        ]
+    )
+
+
+def seed_params(source: PolicySource, num_seeds: int) -> Any:
+    """The source's params for ``num_seeds`` seed slots: its first trained seeds, or (one
+    trained seed) that one broadcast; shared leaves (``seed_axes`` None) as they are."""
+    if source.num_trained_seeds > 1:
+        take = lambda x: jnp.asarray(x)[:num_seeds]  # noqa: E731
+    else:
+        take = lambda x: jnp.broadcast_to(jnp.asarray(x)[:1], (num_seeds,) + x.shape[1:])  # noqa: E731
+
+    def one(axis: int | None, tree: Any) -> Any:
+        return jax.tree.map(jnp.asarray if axis is None else take, tree)
+
+    return jax.tree.map(one, source.agent.seed_axes, source.params, is_leaf=lambda x: x is None)
+
+
+@dataclass
+class SweepResult:
+    """Everything one source's sweep produced (numpy arrays, axes (lock, seed, episode, ...))."""
+
+    source: PolicySource
+    locks: tuple[str, ...]
+    records: dict[str, np.ndarray]
+    per_episode: dict[str, dict[str, np.ndarray]]  # {lock: {criterion: (S, E)}}
+    num_seeds: int
+    episodes: int
+    n_steps: int
+    duration: float
+    v_d: float
+    wall_s: float
+    seed_axis: str
+
+
+def evaluate_source(
+    source: PolicySource,
+    fault_set: faults.FaultSet,
+    seeds: int = 3,
+    episodes: int = 64,
+    protocol: Protocol | None = None,
+    episode_length: float | None = None,
+    seed: int = 0,
+    record_qpos: bool = False,
+    num_devices: int = 1,
+) -> SweepResult:
+    """Run one source's whole sweep (one jitted call) and compute the Table III criteria.
+
+    ``num_devices`` > 1 (0: all) shards the sweep (:func:`sharded_sweep_fn`)."""
+    if seeds < 1 or episodes < 1:
+        raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
+    protocol = protocol or Protocol()
+    env_config = source.env_config
+    if episode_length is not None:
+        env_config = dataclasses.replace(env_config, episode_length_s=float(episode_length))
+    t0 = time.time()
+    try:
+        num_devices = distributed.resolve_num_devices(num_devices)
+    except ValueError as e:
+        raise EvaluationError(f"--devices: {e}") from None
+    if num_devices > 1:
+        env, fn = sharded_sweep_fn(source, env_config, protocol, record_qpos, num_devices)
+    else:
+        env, fn = sweep_fn(source, env_config, protocol, record_qpos)
+    if source.num_trained_seeds > 1:
+        n_seeds = min(seeds, source.num_trained_seeds)
+        seed_axis = f"trained seeds 0..{n_seeds - 1}"
+    else:
+        n_seeds = seeds
+        seed_axis = f"evaluation rng seeds (one {source.agent.noun})"
+    params = seed_params(source, n_seeds)
+    keys = episode_keys(seed, n_seeds, episodes)
+    out = fn(params, fault_set.faults, keys)
+    records = {k: np.asarray(v) for k, v in jax.block_until_ready(out).items()}
+    n_steps = env.episode_steps
+    duration = n_steps * env_config.ctrl_dt
+    v_d = env_config.target_velocity
+    per_ep = metrics.episode_metrics(
+        records["xy"], records["yaw"], records["fallen"], v_d=v_d, duration=duration
+    )
+    per_episode = {
+        lock: {crit: np.asarray(v[i]) for crit, v in per_ep.items()}
+        for i, lock in enumerate(fault_set.names)
+    }
+    return SweepResult(
+        source=source, locks=tuple(fault_set.names), records=records, per_episode=per_episode,
+        num_seeds=n_seeds, episodes=episodes, n_steps=n_steps, duration=duration, v_d=v_d,
+        wall_s=time.time() - t0, seed_axis=seed_axis,
+    )  # fmt: skip
