@@ -1,20 +1,9 @@
 """Motor-lock faults as per-environment data (docs/method.md §3).
 
-A :class:`Fault` says, per motor (12, in :data:`faultquad.envs.robot.JOINT_NAMES` order), whether it
-is locked, at which angle (rad) and from which time in the episode (s). It is a pytree of fixed
-shape, so a batch of environments with different faults runs in one compiled program and
-changing the fault never recompiles.
-
-Fault specs (strings, as the CLI takes them):
-
-* a motor name, ``HR_knee``: that motor locked at its default angle (hip -0.9 rad, knee 1.8 rad,
-  abduction 0 rad) from t = 0;
-* ``HR_knee@1.2``: locked at 1.2 rad; ``HR_knee@1.2:2.5`` or ``HR_knee:2.5``: the lock strikes at
-  t = 2.5 s (onset);
-* ``FL_hip+HR_knee``: several motors locked in one fault;
-* a named set, ``none`` (healthy), ``train``, ``test``, ``all8``, ``all12``: a list of faults,
-  one single lock each (``none`` is the one healthy fault);
-* a comma-separated list of any of the above: ``train,none`` or ``FL_hip,HR_knee@1.2``.
+:class:`Fault` (per motor: lock mask, angle, onset), :class:`FaultSet` (a task set, its index the
+task id; :meth:`FaultSet.sample`) and the spec parsers :func:`parse_fault` and
+:func:`parse_fault_set` (``HR_knee``, ``HR_knee@1.2:2.5``, ``FL_hip+HR_knee``, ``train,none``).
+Spec syntax and named sets: docs/architecture.md ("Faults").
 """
 
 from __future__ import annotations

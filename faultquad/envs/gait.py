@@ -1,35 +1,10 @@
 """Trot reference action generator pi_G (paper §II-B, eq. 3-10; docs/method.md §4), JAX API.
 
-The maths is written once, against an array namespace, in :mod:`faultquad.envs.gaitcore` (which
-numpy-only code such as :mod:`faultquad.export.inference` runs with numpy); the functions here
-are its ``jax.numpy`` form with a :class:`GaitState` pytree. Pure JAX, jit- and vmap-safe, no Python
-control flow on traced values.
-
-Pipeline:
-
-1. :func:`update_clock` — the reference leg's clock ``t_elapse`` (s) since its last accepted
-   touch-down event, saturating at ``T_stride`` (eq. 3-4).
-2. :func:`leg_clocks` — per-leg clocks ``t_i = t_elapse - dS_i * T_stride`` (eq. 5) with the
-   trot offsets of eq. 6 (FL reference) or eq. 7 (FR reference).
-3. :func:`normalized_phase` — eq. 8: swing ``S in [0, 1)``, stance ``S in [1, 2)``.
-4. :func:`foot_targets` — eq. 9: Bezier swing curve / sinusoidal stance curve, as offsets (m)
-   from each leg's nominal standing foot position in the torso frame.
-5. :func:`legs_ik` — eq. 10: closed-form leg inverse kinematics to joint targets (rad).
-
-:func:`reference_targets` chains all of it: ``(GaitState, time, foot_force_z) -> q_ref (12,)``.
-
-Phase convention. ``t_elapse = 0`` is the instant the reference foot touches down, so the
-reference leg (dS = 0) is at stance start ``S = 1`` and a leg with dS = 0.5 is (for duty 0.5)
-at swing start ``S = 0``. Stance moves the foot from ``x = +L_span`` to ``-L_span`` (the body
-moves forward at ``v_d``); swing brings it back from ``-L_span`` to ``+L_span``.
-
-Touch-down event (docs/method.md §4). The paper's eq. 4 (``t_TD = t while TD = 1``) would freeze the
-clock during stance. We use the rising edge of the reference foot's contact (vertical force
-above ``contact_threshold``), accepted only once ``t_elapse > T_st + td_accept_frac * T_sw``
-(i.e. while the reference leg is in swing). A rising edge earlier in the cycle is ignored, and
-continued contact never resets the clock. If the clock saturates at ``T_stride`` while the
-reference foot is already in contact (it never left the ground, so no rising edge can come),
-``restart_on_saturated_contact`` restarts the cycle, which avoids a dead-lock.
+The ``jax.numpy`` form of the maths of :mod:`faultquad.envs.gaitcore`, on a :class:`GaitState`
+pytree; pure, jit- and vmap-safe. :func:`reference_targets` chains it all,
+``(GaitState, time, foot_force_z) -> (GaitState, q_ref (12,))``; :func:`init_gait_state` starts a
+state and :func:`set_reference_leg` re-picks the reference leg after a fault onset. Pipeline,
+phase convention and touch-down event: docs/architecture.md ("Reference gait").
 """
 
 from __future__ import annotations

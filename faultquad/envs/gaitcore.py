@@ -1,19 +1,10 @@
-"""The trot reference generator's maths (paper eq. 3-10) against an array namespace.
+"""The trot reference generator's maths (paper eq. 3-10), written once against an array namespace.
 
-Every function takes ``xp``, the array module it computes with: ``numpy`` (the default; what
-:mod:`faultquad.export.inference` uses, without JAX) or ``jax.numpy`` (what
-:mod:`faultquad.envs.gait` passes; its public JAX API wraps these functions, jit- and vmap-safe, and
-vmaps the one-leg kinematics over the legs where :func:`legs_fk` / :func:`legs_ik` broadcast, so it
-traces the program it always has). This is the one copy of the generator's maths: it uses only
-operations the two namespaces share with the same meaning (no ``lax.cond``, no ``.at[].set``, no
-Python control flow on array values), and it imports nothing but numpy and the robot constants of
-:mod:`faultquad.envs.robot` (numpy-only at import time). :class:`ReferenceGenerator` steps it with
-numpy state the way :mod:`faultquad.envs.env` drives :mod:`faultquad.envs.gait` every control step.
-
-The generator state is three arrays, passed and returned as a tuple: ``t_touchdown`` (s,
-float32), ``prev_contact`` (bool) and ``ref_leg`` (int32, 0 = FL, 1 = FR); see
-:class:`faultquad.envs.gait.GaitState`. The phase convention, the touch-down event and the curves
-are described in :mod:`faultquad.envs.gait`.
+Every function takes ``xp``: ``numpy`` (the default; :mod:`faultquad.export.inference`) or
+``jax.numpy`` (:mod:`faultquad.envs.gait`); only numpy and :mod:`faultquad.envs.robot` are
+imported. :class:`GaitConfig` holds the parameters, :func:`reference_targets` is pi_G end to end,
+:class:`ReferenceGenerator` steps it with numpy state as :mod:`faultquad.envs.env` steps it.
+Design notes: docs/architecture.md ("Reference gait").
 """
 
 from __future__ import annotations

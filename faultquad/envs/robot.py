@@ -1,19 +1,10 @@
 """Robot constants of the Lite3-class quadruped (docs/method.md §1) and the MJCF loader.
 
-Everything here is a plain constant or a pure function of constants: the joint order, the
-joint ranges (rad), torque limits (N·m), speed limits (rad/s), the leg geometry (m) used by the
-kinematics in :mod:`faultquad.envs.gait`, the PD gains, and the standing pose ``J_INIT``.
-
-Joint order everywhere: legs FL, FR, HL, HR; inside a leg (abd, hip, knee). A joint's index is
-``3 * leg + kind`` with ``kind`` 0 = abd, 1 = hip, 2 = knee.
-
-Sign convention (the paper's, J_init = (0, -0.9, 1.8) per leg): abduction turns about +x
-(positive moves the foot to +y); hip and knee turn about -y, so a negative hip angle swings the
-thigh backwards-down and a positive knee angle swings the shank forwards: the knee points back.
-
-Only numpy is imported at import time (``load_model`` imports mujoco when called), so numpy-only
-code — :mod:`faultquad.envs.gaitcore`, the controller of :mod:`faultquad.export.inference` — can
-use these constants without MuJoCo or JAX.
+Plain constants and pure functions of them: the joint order (:data:`JOINT_NAMES`), joint ranges,
+torque and speed limits, leg geometry, PD gains and the standing pose :data:`J_INIT`;
+:func:`leg_foot_position` (numpy forward kinematics), :func:`mjcf_path` and :func:`load_model`.
+Only numpy is imported at import time (mujoco by :func:`load_model`, when called). Conventions:
+docs/architecture.md ("Robot and MJCF").
 """
 
 from __future__ import annotations

@@ -1,39 +1,10 @@
 """numpy-only inference for exported policies (see :mod:`faultquad.export.export`).
 
-This module imports nothing but the standard library and numpy — no jax, flax or mujoco — so
-:class:`Policy` can be copied next to an export and used on a robot's computer as a standalone
-file. :class:`Controller` (generator + policy + adaptation) also needs the trot generator's
-maths, :mod:`faultquad.envs.gaitcore` (numpy-only too, with :mod:`faultquad.envs.robot`'s
-constants), which it imports when it is built; so it wants the faultquad package installed, not its
-JAX dependencies at run time.
-
-An export is a directory with ``params.npz`` (flattened parameter arrays, keys like
-``actor/params/mlp/hidden_0/kernel``) and ``manifest.json`` (observation layout, joint order,
-action mode and bounds, network layer lists, latent size; see ``faultquad.export.export``).
-GrBAL / ReBAL exports (``format`` ``faultquad-dynamics-model``) hold a dynamics model for MPC,
-not a policy: :class:`Policy` refuses them (``faultquad.evaluate`` runs them).
-
-Maths (docs/method.md §5): the actor is an MLP with ReLU hidden layers on ``concat(obs, z)``; its
-output splits into (mean, log_std) of a tanh-Gaussian and the deterministic action is
-``tanh(mean)``. The context encoder maps each transition ``c_n`` to ``(mu_n, var_n)`` with
-``var_n = softplus(raw) + min_var``; the posterior is the product of Gaussians (eq. 11),
-``var = 1 / sum(1 / var_n)``, ``mu = var * sum(mu_n / var_n)``, and its mean is used as z.
-Observations are normalised before the networks with the manifest's
-``observation_normalization`` (``(obs - offset) * scale``, as in training): :meth:`Policy.act`
-takes raw observations, :meth:`Policy.context` builds encoder input from raw transitions.
-
-Usage::
-
-    policy = Policy.load("export_dir")
-    ctx = policy.context(obs, act, rew, next_obs)  # raw (N, ...) transitions -> (N, context_dim)
-    z = policy.infer_latent(ctx)             # (N, context_dim) -> (latent_size,)
-    a = policy.act(obs, z)                   # raw (37,) or (B, 37) -> in [-1, 1]
-    q_des = policy.joint_targets(a, q_ref)   # rad, per the manifest's action mode
-
-    ctl = Controller.load("export_dir", protocol="explore")  # or "online"
-    ctl.reset(lock_hint="HR_knee")           # None when healthy / unknown
-    q_des = ctl.step(obs, foot_force)        # every control step; from the second one on pass
-    q_des = ctl.step(obs, foot_force, reward=r)  # r: the previous step's reward
+Imports only the standard library and numpy (no jax, flax or mujoco): :class:`Policy` (actor and
+context encoder) works as a standalone copy of this file; :class:`Controller` (trot generator +
+policy + adaptation, ``step(obs, foot_force, reward) -> q_des``) also needs the faultquad package
+(:mod:`faultquad.envs.gaitcore`), but not its JAX dependencies. Export format, maths and usage:
+docs/architecture.md ("Deployment runtime (inference)").
 """
 
 from __future__ import annotations

@@ -1,37 +1,10 @@
 """Device mesh, multi-host start-up and pytree placement for sharded training and evaluation.
 
-One code path for 1…N devices: a 1-D :class:`jax.sharding.Mesh` with the axis ``"d"``
-(:data:`AXIS`). With one device nothing is sharded and the programs are exactly the unsharded
-ones of :mod:`faultquad.agents.pearl.train` / :mod:`faultquad.evaluate`; with N devices
-
-* training (``TrainConfig.num_devices``) runs its jitted iteration under ``jax.shard_map``:
-  environments (axis 1 of every ``env_state`` leaf, and ``episode_return``) and the per-task
-  replay (axis 2 = capacity of the ``(seed, task, capacity, ...)`` data; the per-device ring
-  pointers ``insert_pos`` / ``size`` are stored device-major as ``(seed, devices * tasks)``) are
-  split over the devices — each device's replay holds the transitions of its own envs, and
-  it samples its own training batch (``batch_size / N`` per task) and its own contexts; the
-  network parameters, optimizer states, rng, counters are replicated (``P()``), and gradients
-  and metrics are averaged across devices (``jax.lax.pmean`` inside ``losses.sgd_step``), so
-  the parameters stay identical on every device;
-* evaluation (``evaluate --devices``) shards the flattened lock x episode batch of a sweep over
-  the devices (padded to a multiple of N; the padding is dropped again).
-
-Multi-host: :func:`maybe_initialize_distributed` calls ``jax.distributed.initialize()`` when a
-launcher's variables are present — either explicitly ``JAX_COORDINATOR_ADDRESS`` (``host:port``
-of process 0), ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` (and optionally
-``JAX_LOCAL_DEVICE_IDS``, comma-separated), or a SLURM job step with several tasks
-(``SLURM_NTASKS`` > 1 under ``srun``) or an Open MPI job (``OMPI_COMM_WORLD_SIZE`` > 1 under
-``mpirun``), for which JAX detects the cluster itself. Only process 0 (:func:`is_main_process`)
-logs, checkpoints and writes results.
-
-Launch (README, "Several devices")::
-
-    # one host, all its GPUs
-    python -m faultquad.train --method ref_metarl --num-devices 0 --num-envs 1024
-    # two hosts, 8 GPUs each (run on every host, same command, its own process id)
-    JAX_COORDINATOR_ADDRESS=host0:12345 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=<0|1> \\
-        python -m faultquad.train --num-devices 0 --num-envs 2048
-    # or under SLURM: srun --nodes=2 --ntasks-per-node=1 python -m faultquad.train ...
+One code path for 1…N devices: a 1-D mesh on the axis :data:`AXIS` (:func:`make_mesh`; with one
+device the programs are exactly the unsharded ones), :func:`place` / :func:`to_host` for global
+pytrees, :func:`maybe_initialize_distributed` and :func:`is_main_process` for multi-host runs.
+What is sharded, the launcher variables and launch examples: docs/architecture.md
+("Multi-device and multi-host").
 """
 
 from __future__ import annotations
@@ -63,9 +36,9 @@ def _launcher() -> str | None:
 
 
 def maybe_initialize_distributed() -> bool:
-    """``jax.distributed.initialize()`` if a multi-process launcher is detected (module
-    docstring); idempotent. Call it before anything touches a JAX device. True when a
-    multi-process runtime was (or already had been) started."""
+    """``jax.distributed.initialize()`` if a multi-process launcher is detected (the variables:
+    docs/architecture.md, "Multi-device and multi-host"); idempotent. Call it before anything
+    touches a JAX device. True when a multi-process runtime was (or already had been) started."""
     global _INITIALIZED
     if _INITIALIZED:
         return True

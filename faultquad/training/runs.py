@@ -1,22 +1,10 @@
-"""Run infrastructure: typed config <-> CLI, run directories, metric logs, checkpoints, seeding.
+"""Run infrastructure, independent of the RL algorithm.
 
-Independent of the RL algorithm. Sections:
-
-* **Config <-> CLI** (`add_dataclass_arguments`, `parse_config`, `config_to_dict`,
-  `config_from_dict`, `config_to_argv`, `load_config_file`). A frozen dataclass is the single
-  source of truth; field `num_envs` is the flag `--num-envs`, nested field `agent.batch_size` is
-  `--agent.batch-size` (each path component hyphenated, components joined by `.`). Config files
-  and presets use the Python field names (`{"agent": {"batch_size": 64}}` or the dotted key
-  `"agent.batch_size"`). Precedence: dataclass defaults < `--preset` < `--config FILE` < flags.
-* **Run directory** (`RunDir`, `MetricsLogger`, `ProgressTracker`, `format_progress`,
-  `atomic_write_json`).
-* **Checkpoints** (`CheckpointStore`, `latest_valid_checkpoint`, `restore_checkpoint`): Orbax
-  saves plus our own integrity manifest, written after Orbax finalises the step; a step without a
-  manifest that verifies is never loaded.
-* **Seeding** (`seed_everything`, `host_rng`).
-* **Training CLIs** (`ArgumentParser`, `RunLock`, `training_session`, `run_training_cli`): one
-  writer per run directory, checks before anything is written, Ctrl-C as "checkpoint and stop",
-  library noise into the run's `train.log`.
+Typed config <-> CLI (:func:`parse_config`, :func:`config_to_dict`, :func:`config_from_dict`),
+run directories and metric logs (:class:`RunDir`, :class:`MetricsLogger`), Orbax checkpoints
+(:class:`CheckpointStore`), seeding (:func:`seed_everything`, :func:`host_rng`) and the training
+CLIs' session (:class:`RunLock`, :func:`training_session`, :func:`run_training_cli`).
+Conventions and guarantees: docs/architecture.md ("Run directories and checkpoints").
 """
 
 from __future__ import annotations

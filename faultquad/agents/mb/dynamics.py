@@ -1,18 +1,9 @@
 """Learned dynamics models shared by the GrBAL and ReBAL baselines.
 
-Conventions (all pure JAX, jittable, batched by broadcasting over leading axes):
-
-* ``s`` is an observation ``(..., S)``, ``a`` an action ``(..., A)``, ``Δs = s' - s``.
-* The MLP maps normalised ``(s, a)`` to normalised ``Δs``; :func:`predict_next` undoes the
-  normalisation and returns ``s' = s + Δs``.
-* Data live in :class:`Trajectories`: arrays of shape ``(num_traj, T, ...)`` plus a ``valid``
-  mask ``(num_traj, T)``. Every row is assumed to come from a *single task* (one fault);
-  ``valid = 0`` marks transitions to ignore (e.g. across an auto-reset, or padding).
-* Optionally a row may hold several episodes (tasks) back to back: ``episode (num_traj, T)``
-  int32 numbers them within the row (e.g. the number of auto-resets before each step).
-  :func:`sample_segments` then keeps, in each segment, only the transitions of the episode of
-  its first transition (so every segment is still one task) and draws rows only among those
-  holding a valid transition (unfilled rows of a fixed-size ring data set are skipped).
+:class:`DynamicsMLP` (normalised ``(s, a)`` -> normalised ``Δs``), :func:`predict_next`,
+:func:`rollout`, the :class:`Normalizer`, :func:`dynamics_loss`, and the trajectory data set
+(:class:`Transitions` / :data:`Trajectories`) with its segment sampler :func:`sample_segments`.
+Data conventions: docs/architecture.md ("Model-based baselines").
 """
 
 from __future__ import annotations
@@ -35,8 +26,8 @@ MIN_STD = 1e-3
 class Transitions:
     """A batch of transitions ``(..., S)``, ``(..., A)``, ``(..., S)`` and a ``(...)`` mask.
 
-    ``episode`` (optional, ``(...)`` int32): episode number within a trajectory row (see the
-    module docstring); ``None`` means each row is one episode.
+    ``episode`` (optional, ``(...)`` int32): episode number within a trajectory row (see
+    :func:`sample_segments`); ``None`` means each row is one episode.
     """
 
     obs: Array

@@ -1,13 +1,9 @@
 """GrBAL: gradient-based adaptive learner (Nagabandi et al. 2019), MAML on a dynamics MLP.
 
-* Prior ``θ`` is meta-trained so that ONE SGD step (lr ``inner_lr``) on the MSE of normalised
-  ``Δs`` over ``M`` past transitions yields params ``θ'`` that predict the following ``K``
-  transitions well (:func:`meta_loss`).
-* The outer Adam step differentiates *through* the inner step (``jax.grad`` of a function that
-  itself calls ``jax.grad``): full **second-order** MAML by default. ``first_order=True``
-  stops the gradient through the inner gradient (FOMAML) as an option.
-* At test time the model is re-adapted from the prior on the last ``M`` real transitions at
-  every control step (:func:`adapt_online`), never accumulating adaptations.
+:class:`GrBALConfig`; meta-training of the prior (:func:`grbal_fit_iteration`,
+:func:`meta_train_step`, :func:`meta_loss`: adapt on M past transitions, score on the next K);
+:func:`adapt_online` (test time: one step from the prior on the last M real transitions, at every
+control step). Details: docs/architecture.md ("Model-based baselines").
 """
 
 from __future__ import annotations

@@ -1,17 +1,10 @@
 """ReBAL: recurrence-based adaptive learner (Nagabandi et al. 2019), an LSTM dynamics model.
 
-* A one-layer LSTM (``nn.OptimizedLSTMCell``, 256 units) *reads* transitions
-  ``x_t = [norm(s_t), norm(a_t), norm(Δs_t)]``; an MLP head predicts normalised ``Δs`` for a
-  query ``(s, a)`` from ``[h, norm(s), norm(a)]``. The hidden state is the task estimate.
-* Training (:func:`rebal_train_step`): truncated BPTT over random segments of ``seq_len``
-  transitions, each starting from a zero carry; at position ``t`` the model predicts
-  transition ``t`` having read transitions ``0..t-1`` (so it learns to adapt from scratch).
-* Online: the controller re-reads the last ``context_len`` (< ``seq_len``) real transitions
-  from a zero carry at every control step (``"window"`` mode, matching the training
-  distribution), or streams with :func:`rebal_update_state` (``"stream"`` mode).
-* MPC rollouts: by default the hidden state is **held fixed** at the value after the last real
-  transition (the task estimate should not drift on the model's own imagined transitions);
-  ``propagate_hidden=True`` instead feeds predicted transitions back (:func:`rebal_step`).
+:class:`ReBALConfig`; training by truncated BPTT (:func:`rebal_fit_iteration`,
+:func:`rebal_train_step`); online, the hidden state as the task estimate
+(:func:`rebal_read_history`, :func:`rebal_update_state`); prediction for MPC rollouts
+(:func:`rebal_predict`, :func:`rebal_step`). The model and its modes: docs/architecture.md
+("Model-based baselines").
 """
 
 from __future__ import annotations

@@ -1,58 +1,10 @@
-"""``python -m faultquad.train --method grbal|rebal``: GrBAL / ReBAL training (Nagabandi et al.
+"""``python -m faultquad.train --method grbal|rebal``: the GrBAL / ReBAL trainer (Nagabandi et al.
 2019).
 
-Model-based loop (docs/method.md §6), one iteration =
-
-1. **collect** ``steps_per_iteration`` control steps in each of ``num_envs`` auto-resetting envs
-   (:class:`faultquad.envs.env.VecEnv`, faults drawn from ``train_locks``) with the current MPC
-   controller (uniform random actions in the first ``random_iterations`` iterations), adapting
-   online at every step exactly as at test time;
-2. write the iteration's trajectories ``(num_envs, T, ...)`` into a fixed-size ring data set of
-   the last ``dataset_iterations`` iterations (``num_envs * dataset_iterations`` rows of ``T``
-   transitions; shapes stay static, one compiled program for the whole run);
-3. **refit** the model (:func:`faultquad.agents.mb.fit_iteration`: MAML outer steps for
-   GrBAL, truncated BPTT for ReBAL) on the whole ring.
-
-Data set rows and tasks. A row is one env over one iteration. An auto-reset inside a row draws a
-new fault, so rows carry ``episode`` numbers (auto-resets before each step) and the segment
-sampler keeps only transitions of a segment's first episode (every training segment is one
-task, nothing is thrown away). ``valid = 0`` marks transitions that must not be learnt from:
-``info["nan_reset"]`` (the physics blew up; the stored next obs is a reset obs) and unfilled
-ring rows. ``next_obs`` is always the pre-reset observation ``info["next_obs"]``.
-
-Action space. The paper's baselines act in joint space like NoRef, so the default env action
-mode is ``absolute`` (joint targets ``J_init + bound * a``, ``a`` in ``[-1, 1]^12``, docs/method.md
-§6); MPC samples ``a`` uniformly in ``[mpc.action_low, mpc.action_high]``. ``--env.action.mode``
-may change it (the run's manifest records the mode; evaluation must use the same).
-
-MPC reward: :func:`env_reward_fn` wraps :func:`faultquad.envs.env.reward_from_obs` (terms 1, 2 and
-6 of the env reward, with the env's weights; the others need simulator state) into the
-``(s, a, s_next) -> r`` signature of :mod:`faultquad.agents.mb.mpc`, broadcast over any leading
-axes (candidates).
-
-Evaluation hook (for ``faultquad.evaluate``)::
-
-    controller, params, manifest = load_mb_controller(run_dir)
-    mem = controller.init(num_envs)                         # empty per-env memory
-    # inside a lax.scan over control steps (all functions pure, batched over envs):
-    action, mem = controller.act(params, mem, obs, rng)     # adapt + plan; obs (N, 37)
-    state = env.step(state, action)                         # env built from manifest["env"]
-    mem = controller.update(params, mem, obs, action, next_obs, done, valid)
-
-``next_obs`` is the pre-reset next observation (``info["next_obs"]`` of ``VecEnv``, or
-``state.obs`` of an env without auto-reset), ``done`` (N,) clears the memory of envs whose
-episode ended, ``valid`` (N,) = 0 skips a transition (e.g. ``info["nan_reset"]``). GrBAL
-re-adapts from the meta-trained prior on the last ``grbal.past_m`` transitions at every
-``act`` (never chaining adaptations); ReBAL re-reads its last ``rebal.context_len`` transitions
-from a zero LSTM carry (``online_mode="window"``, default) or carries its hidden state
-(``"stream"``). ``params`` is an :class:`MBParams` pytree (pass it as a jit argument);
-``controller`` is static (close over it).
-:func:`episode_hooks` adapts them to ``faultquad.evaluate.run_episode``'s unbatched
-``act(carry, state, key)`` / ``observe(carry, state, action, stepped, valid)``.
-
-Checkpoints hold the whole :class:`MBState` (model params, optimiser state, normaliser, ring
-data set, env state, controller memory, rng, counters); ``--resume RUN_DIR`` continues a run
-bit-identically (same seed, same device).
+Entry points: :class:`MBTrainConfig` (exactly what the CLI accepts), :class:`MBTrainer` (the
+jitted collection and model fit), :func:`train`, :func:`env_reward_fn` (the MPC's reward) and,
+for evaluation, :func:`load_mb_controller` and :func:`episode_hooks`. The iteration, its data
+set, the action space and the evaluation hook: docs/architecture.md ("Model-based baselines").
 """
 
 from __future__ import annotations
@@ -207,7 +159,7 @@ class MBParams:
 
 
 class MBController(NamedTuple):
-    """Static, pure, batched controller functions (see the module docstring).
+    """Static, pure, batched controller functions (docs/architecture.md, "Model-based baselines").
 
     * ``init(num_envs) -> mem``
     * ``act(params, mem, obs (N, S), rng) -> (action (N, A), mem)``
@@ -630,7 +582,8 @@ def load_run(run_dir: str | Path) -> tuple[MBTrainConfig, MBTrainer, MBState, in
 
 
 def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dict[str, Any]]:
-    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run (module docstring)."""
+    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run (its use: the evaluation
+    hook of docs/architecture.md, "Model-based baselines")."""
     config, trainer, state, step = load_run(run_dir)
     params = MBParams(state.model.params, state.model.norm)
     manifest = manifest_for(config)

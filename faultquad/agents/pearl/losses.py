@@ -1,25 +1,10 @@
 """PEARL's SAC variant (paper eq. 12-14; docs/method.md §5): losses and a jittable ``sgd_step``.
 
-Per gradient step, for T tasks (meta-batch):
-
-* context ``(T, N, context_dim)`` -> q(z | c) (eq. 11) -> one reparameterised z per task,
-  broadcast over that task's batch of ``B`` transitions.
-* critic (eq. 13): 0.5 * (Q_i(s, a, z) - y)^2 summed over the twin heads i = 1, 2, with
-  y = reward_scale * r + gamma * (1 - terminated) * V-bar(s', z-bar) (target value net).
-  The encoder gets its gradient only from this loss (z is *not* stopped here) plus the KL.
-* encoder (eq. 12): L_critic + kl_beta * KL(q(z | c) || N(0, I)); KL summed over latent dims,
-  averaged over tasks. Optional linear warm-up of beta (``kl_warmup_steps``, default 0 = off).
-  Balance note: the KL does not scale with rewards but the critic loss scales with
-  reward_scale^2 * |r|^2; with small per-step rewards beta = 1 can collapse q(z|c) to the prior
-  (watch ``kl`` and ``z/mu_task_std``).
-* value: 0.5 * (V(s, z-bar) - stop_grad(min_i Q_i(s, a~pi, z-bar) - alpha log pi))^2.
-* actor (eq. 14): alpha log pi(a | s, z-bar) - min_i Q_i(s, a, z-bar), a ~ pi reparameterised;
-  plus PEARL's small regulariser on the pre-tanh mean and log_std.
-* V-bar <- tau V + (1 - tau) V-bar (Polyak).
-
-All losses are evaluated at the parameters from the start of the step (Brax style); the
-value and actor losses share one action sample. ``latent_size == 0`` gives plain SAC
-(no encoder, no KL).
+:class:`AgentConfig` (hyper-parameters; ``latent_size == 0`` is plain SAC),
+:func:`init_training_state`, and :func:`sgd_step`: one gradient step on every network for a
+meta-batch of tasks, plus the Polyak update of the target value network. The losses as
+implemented: docs/architecture.md ("PEARL agent"); where they depart from PEARL and why:
+docs/training.md ("Losses").
 """
 
 from __future__ import annotations

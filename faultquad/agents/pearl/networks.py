@@ -1,18 +1,9 @@
 """Networks and posterior maths of the context-encoder SAC (paper §II-C, eq. 11; Table I).
 
-Everything here is a flax.linen module definition or a pure function over parameter pytrees
-(Brax style): no Python-side state, static shapes, safe under ``jit`` / ``vmap`` / ``lax.scan``.
-
-Shapes (leading dims ``...`` are arbitrary batch dims):
-
-* context transition ``c_n = (s, a, r[, s'])``: ``(..., context_dim)`` with
-  ``context_dim = obs + action + 1 (+ obs if use_next_obs_in_context)``.
-* encoder: ``(..., N, context_dim) -> mu, var: (..., N, L)``; posterior ``(..., L)``.
-* actor: ``obs (..., obs), z (..., L) -> mean, log_std (..., action)``.
-* critic: ``obs, action, z -> (..., 2)`` (twin Q); value: ``obs, z -> (...)``.
-
-With ``latent_size == 0`` there is no encoder and the networks take plain ``s`` (plain SAC);
-``z`` may then be ``None`` or a ``(..., 0)`` array.
+flax.linen modules (:class:`ContextEncoder`, :class:`Actor`, :class:`Critic`, :class:`Value`),
+built by :func:`make_networks`, and pure functions over their parameters
+(:func:`infer_posterior`, :func:`product_of_gaussians`, :func:`policy_sample`, :func:`q_values`,
+...), safe under ``jit`` / ``vmap`` / ``lax.scan``. Shapes: docs/architecture.md ("PEARL agent").
 """
 
 from __future__ import annotations

@@ -1,18 +1,9 @@
-"""On-device replay buffers keyed by task, and the recent-context sampler S_c (docs/method.md §5).
+"""On-device replay buffers keyed by task, and the context sampler S_c (docs/method.md §5).
 
-One ring buffer per task, stored as arrays shaped ``(num_tasks, capacity, ...)``. Every function
-is pure and jittable with static shapes (capacity and sizes come from array shapes).
-
-Slot layout: each task writes slots 0, 1, 2, ... in order and wraps at ``capacity``; the filled
-part is always ``[0, size)`` and the newest transition sits at ``(insert_pos - 1) % capacity``.
-
-S_c (the encoder's context sampler), two forms:
-
-* windows (the default collection): a second per-task ring buffer whose items are whole
-  :class:`Window` s, the first transitions of one environment's episode collected with a prior z
-  (the shape of the context at test time); the encoder's context is one such window.
-* recent: the context is drawn from the ``recent_window`` newest transitions of each task's ring
-  buffer (many environments, prior- and posterior-z data mixed).
+:class:`ReplayBuffer` (one ring buffer per task, of :class:`Transition` s or of exploration
+:class:`Window` s), :func:`replay_insert`, :func:`replay_sample`, and the two forms of S_c,
+:func:`sample_window_context` and :func:`sample_recent_context`. Pure and jittable, with static
+shapes. Slot layout and sampling rules: docs/architecture.md ("Replay and context").
 """
 
 from __future__ import annotations
