@@ -2,7 +2,7 @@
      Primitive geoms only; only the four feet collide (explicit floor pairs, see scene.xml).
      Joint order: FL, FR, HL, HR x (abd, hip, knee). qpos = 0 is the straight-down leg; the
      standing pose J_init = (0, -0.9, 1.8) per leg is the "home" keyframe of scene.xml.
-     Torques come from faultquad's own PD law (faultquad.env) through plain motors. -->
+     Torques come from faultquad's own PD law (faultquad.envs.env) through plain motors. -->
 <mujoco model="lite3">
   <compiler angle="radian" autolimits="true"/>
   <default>
@@ -102,7 +102,7 @@
     <pair geom1="HL_foot" geom2="floor"/>
     <pair geom1="HR_foot" geom2="floor"/>
   </contact>
-  <!-- Motor locks: one joint equality per motor, inactive by default. faultquad.env turns
+  <!-- Motor locks: one joint equality per motor, inactive by default. faultquad.envs.env turns
        them on per environment (data.eq_active) and sets the held angle (eq_data[:, 0], relative
        to qpos0 = 0), so a locked joint is held mechanically, whatever the torque. -->
   <equality>

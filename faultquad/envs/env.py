@@ -17,10 +17,10 @@ Functional API in the style of Brax / MuJoCo Playground:
   base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
   (12, rad/s), foot contacts (4, 0/1) — :data:`OBS_SLICES` (:mod:`faultquad.envs.layout`).
 * Reward: the paper's six terms (§III-A; (1) and (3) in a tracking form by default, the first
-  capped forms kept for stored runs), our ``heading`` (-yaw^2) and ``overspeed`` (off by
-  default) terms, each a small function below, weighted by :class:`RewardConfig` and logged as
+  capped forms kept for stored runs) and our ``heading``, ``overspeed`` (off by default) and
+  ``pose`` terms, each a small function below, weighted by :class:`RewardConfig` and logged as
   ``metrics["reward/<term>"]`` (weighted values; they sum to the reward). The forms and weights
-  are in docs/architecture.md.
+  are in docs/training.md ("Reward").
 * An environment whose state turns non-finite or explodes is reset on that step and flagged
   (``info["nan_reset"] = 1``); no NaN leaves ``step``.
 """
@@ -67,7 +67,7 @@ OBS_REWARD_TERMS: tuple[str, ...] = tuple(
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Weights of the reward terms (docs/architecture.md, "Reward"): the paper's six (§III-A),
+    """Weights of the reward terms (docs/training.md, "Reward"): the paper's six (§III-A),
     terms (1) and (3) each in two forms (the tracking forms are the default), and ``heading`` and
     ``overspeed`` (ours); each term's unit is in its docstring. A field added after runs were
     stored carries the weight those runs had in its ``stored_default`` metadata."""

@@ -343,8 +343,8 @@ class Trainer:
 
     @functools.cache  # noqa: B019
     def state_specs(self) -> TrainState:
-        """PartitionSpecs of the global TrainState (module docstring of
-        faultquad.training.distributed): envs on axis 1, replay capacity on axis 2, device-major
+        """PartitionSpecs of the global TrainState (docs/architecture.md,
+        "Multi-device and multi-host"): envs on axis 1, replay capacity on axis 2, device-major
         ring pointers on axis 1, everything else replicated."""
         abstract = jax.eval_shape(self._global_init_fn(1), self._seed_keys())
         envs, cap, rep = distributed.sharded_spec(1), distributed.sharded_spec(2), P()
