@@ -1,8 +1,16 @@
-"""faultquad: fault-tolerant quadruped locomotion with residual meta-RL on MuJoCo MJX."""
+"""faultquad: fault-tolerant quadruped locomotion with residual meta-RL on MuJoCo MJX.
+
+The public API (imported on first use, so ``import faultquad`` stays light): the env
+(:func:`make_env`, :class:`EnvConfig`, :func:`parse_fault`), training (:class:`TrainConfig`,
+:class:`AgentConfig`, :func:`train_run`), evaluation (:func:`evaluate_sources`,
+:func:`load_source`) and the deployment runtime (:class:`Policy`, :class:`Controller`).
+The command lines are ``python -m faultquad.train | evaluate | export | play``.
+"""
 
 from __future__ import annotations
 
 import builtins
+import importlib
 import importlib.abc
 import importlib.machinery
 import logging
@@ -10,6 +18,38 @@ import sys
 from typing import Any
 
 __version__ = "0.1.0"
+
+# public name -> (module, attribute); resolved by __getattr__ on first use
+_PUBLIC = {
+    "EnvConfig": ("faultquad.envs.env", "EnvConfig"),
+    "FaultQuadEnv": ("faultquad.envs.env", "FaultQuadEnv"),
+    "make_env": ("faultquad.envs.env", "make_env"),
+    "Fault": ("faultquad.envs.faults", "Fault"),
+    "parse_fault": ("faultquad.envs.faults", "parse_fault"),
+    "parse_fault_set": ("faultquad.envs.faults", "parse_fault_set"),
+    "TrainConfig": ("faultquad.agents.pearl.train", "TrainConfig"),
+    "AgentConfig": ("faultquad.agents.pearl.losses", "AgentConfig"),
+    "train_run": ("faultquad.agents.pearl.train", "train"),
+    "evaluate_sources": ("faultquad.evaluate", "evaluate"),
+    "load_source": ("faultquad.eval.sources", "load_source"),
+    "Policy": ("faultquad.export.inference", "Policy"),
+    "Controller": ("faultquad.export.inference", "Controller"),
+}
+__all__ = ["__version__", *_PUBLIC]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _PUBLIC:
+        module, attr = _PUBLIC[name]
+        value = getattr(importlib.import_module(module), attr)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'faultquad' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
 
 # mujoco-mjx's optional Warp backend (``mujoco.mjx.warp``) `print`s "Failed to import warp: ..."
 # and "Failed to import mujoco_warp: ..." when Warp is not installed, which is the normal case

@@ -96,10 +96,17 @@ def _pearl(name: str, summary: str) -> Method:
     )  # fmt: skip
 
 
+MB_DESCRIPTION = (
+    "Train a model-based baseline (Nagabandi et al. 2019): grbal, a dynamics MLP adapted by a "
+    "gradient step on the last transitions, or rebal, a recurrent dynamics model; both plan with "
+    "a sampling MPC. See docs/architecture.md (Model-based baselines)."
+)
+
+
 def _mb(name: str, summary: str) -> Method:
     return Method(
         name, summary, mb_train.MBTrainConfig, {}, mb_train.train, f"{PROG} --method grbal|rebal",
-        mb_train.__doc__.split("\n\n")[0] if mb_train.__doc__ else None, argparse.HelpFormatter,
+        MB_DESCRIPTION, argparse.HelpFormatter,
         resume_flags=("--resume", "--quiet", "--iterations", "--method"), multi_process=False,
     )  # fmt: skip
 

@@ -32,3 +32,23 @@ def test_mjcf_is_mapped_and_found():
         assert Path(robot.mjcf_path(name)) == ROOT / "mjcf" / name
     with pytest.raises(FileNotFoundError, match="nope.xml"):
         robot.mjcf_path("nope.xml")
+
+
+def test_public_api_resolves_and_import_stays_light():
+    """``import faultquad`` imports no jax (the numpy-only runtime relies on it); every public
+    name resolves to the object of the module the table names."""
+    import subprocess
+    import sys
+
+    code = "import sys, faultquad; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.stdout.strip() == "False", out.stderr
+    import importlib
+
+    import faultquad
+
+    for name, (module, attr) in faultquad._PUBLIC.items():
+        assert getattr(faultquad, name) is getattr(importlib.import_module(module), attr)
+    assert set(faultquad.__all__) == {"__version__", *faultquad._PUBLIC}
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        _ = faultquad.nope
