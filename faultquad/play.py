@@ -1,23 +1,9 @@
 """``python -m faultquad.play EXPORT``: an exported controller walking in plain MuJoCo (C).
 
-    python -m faultquad.play EXPORT [--lock HR_knee[@angle][:onset]] [--viewer | --video out.mp4]
-                                    [--seconds 10] [--protocol explore|online]
-
-The export's numpy :class:`faultquad.export.inference.Controller` (generator, encoder, actor,
-adaptation) drives the package's scene in the C simulator ``mujoco`` the way
-:class:`faultquad.envs.env.FaultQuadEnv` runs MJX: its PD law (``pd_torque``) at every physics step,
-a lock as the joint's equality constraint with zero torque on that motor, its observation,
-foot forces, fall test and reward terms (the :mod:`faultquad.envs.env` functions, fed from the
-simulator's state; the controller's context needs the reward). The initial state is the env's
-``reset`` (``--seed``: its key). The episode runs ``--seconds`` continuously (under
-``explore`` its first ``--explore-steps`` steps explore) and ends at a fall, padded as in
-:mod:`faultquad.eval.sweep`; the Table III metrics are printed (:mod:`faultquad.eval.metrics`).
-
-``--viewer``: MuJoCo's passive viewer in real time (needs a display; ``mjpython`` on macOS);
-the ``9`` key locks ``--key-lock`` at its current angle. ``--video PATH``: an MP4 rendered
-headless (:func:`faultquad.eval.figures.render_video`: EGL, else OSMesa; imageio + imageio-ffmpeg).
-A GrBAL / ReBAL dynamics-model export plays through its MPC (:class:`MPCController`: online
-model adaptation, sampling MPC in JAX), as :mod:`faultquad.eval.agents` runs it.
+:func:`play` (the CLI :func:`main`: ``--lock``, ``--viewer`` / ``--video``, ``--seconds``, ...)
+runs the export's numpy :class:`~faultquad.export.inference.Controller` (for a GrBAL / ReBAL
+export, :class:`MPCController`) on :class:`MujocoSim`, the env in the C simulator, and prints the
+Table III metrics. Usage and design: docs/architecture.md ("Playing an export in MuJoCo C").
 """
 
 from __future__ import annotations

@@ -1,14 +1,9 @@
 """Action modes: policy action (12,) in [-1, 1] -> desired joint angles (rad) (docs/method.md §6).
 
-- ``residual`` (Ref+SAC, Ref+MetaRL; eq. 2): ``q = q_ref + residual_bound * clip(a, -1, 1)``
-  with ``q_ref = pi_G(s)`` from :func:`faultquad.envs.gait.reference_targets`.
-- ``absolute`` (NoRef+SAC, NoRef+MetaRL): ``q = J_init + absolute_bound * clip(a, -1, 1)``,
-  the paper's J_final = J_init + J_act with J_act within [+-0.2, +-0.7, +-0.7] per leg.
-- ``joint``: the action *is* the desired joint angles (rad), no scaling (scripted controllers,
-  tests, MPC baselines that plan in joint space).
-
-Every mode clips the result to the joint ranges (``robot.JOINT_RANGE``). A locked motor's
-target is ignored by the env (the lock is mechanical, see ``faultquad.envs.env``), not here.
+:func:`joint_targets` maps an action per :class:`ActionConfig` (``residual``: pi_G + bounded
+residual; ``absolute``: around J_init; ``joint``: the angles themselves), clipped to the joint
+ranges; :func:`reference_policy` is the zero action. The modes: docs/architecture.md ("Env and
+reward terms").
 """
 
 from __future__ import annotations

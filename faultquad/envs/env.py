@@ -1,28 +1,10 @@
 """The MJX quadruped environment with per-environment motor locks (docs/method.md §1-3).
 
-Functional API in the style of Brax / MuJoCo Playground:
-
-* ``env.reset(rng, fault, task_id) -> State`` and ``env.step(state, action) -> State`` act on one
-  environment and are pure; ``jax.vmap`` them for a batch (:class:`VecEnv` does, with auto-reset
-  and a fault distribution).
-* A lock is mechanical: a joint equality constraint per motor (``mjcf/lite3.xml``), switched on per
-  environment through ``data.eq_active`` and holding the fault's angle (``model.eq_data``, set per
-  environment inside the vmapped step), while that motor's torque is zero. The faults are data,
-  so batches with different faults share one compiled program.
-* Control: the policy action (12,) is mapped to joint targets by :mod:`faultquad.envs.actions`
-  (``residual`` adds it to the trot reference pi_G of :mod:`faultquad.envs.gait`), and our PD law
-  ``tau = kp (q* - q) - kd qd`` (clipped to the torque limits, zero beyond the speed limits in the
-  driving direction) runs at every physics step.
-* Observation (37,): base linear velocity in the base frame (3, m/s), roll/pitch/yaw (3, rad),
-  base angular velocity in the base frame (3, rad/s), joint angles (12, rad), joint velocities
-  (12, rad/s), foot contacts (4, 0/1) — :data:`OBS_SLICES` (:mod:`faultquad.envs.layout`).
-* Reward: the paper's six terms (§III-A; (1) and (3) in a tracking form by default, the first
-  capped forms kept for stored runs) and our ``heading``, ``overspeed`` (off by default) and
-  ``pose`` terms, each a small function below, weighted by :class:`RewardConfig` and logged as
-  ``metrics["reward/<term>"]`` (weighted values; they sum to the reward). The forms and weights
-  are in docs/training.md ("Reward").
-* An environment whose state turns non-finite or explodes is reset on that step and flagged
-  (``info["nan_reset"] = 1``); no NaN leaves ``step``.
+:class:`FaultQuadEnv` (:func:`make_env`): pure ``reset(rng, fault, task_id) -> State`` and
+``step(state, action) -> State`` of one environment (``jax.vmap`` them); :class:`VecEnv`: a
+batch with auto-reset and a fault distribution; :func:`reward_terms` and :func:`observe`: the
+reward table and the observation. Design: docs/architecture.md ("Env and reward terms"); the
+reward's forms and weights: docs/training.md ("Reward").
 """
 
 from __future__ import annotations

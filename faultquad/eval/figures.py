@@ -2,12 +2,9 @@
 snapshots (Fig. 4), an optional video, and ours: the inferred latents of every lock (PCA).
 PNG output, matplotlib Agg.
 
-Headless rendering uses ``mujoco.Renderer`` with an off-screen OpenGL backend. The backend is
-chosen by :func:`gl_backend`: ``MUJOCO_GL`` if set, else EGL then OSMesa. Each candidate is
-probed in a subprocess first (PyOpenGL fixes its platform on first import, so a failed backend
-cannot be swapped for another in the same process). On Debian EGL needs ``libegl1`` and
-``libegl-mesa0`` (plus ``libgl1-mesa-dri`` for the software driver without a GPU); OSMesa
-needs ``libosmesa6``.
+Headless rendering (:func:`render_frames`, :func:`render_snapshots`, :func:`render_video`) on
+the off-screen OpenGL backend that :func:`gl_backend` picks: docs/architecture.md ("Figures and
+rendering").
 """
 
 from __future__ import annotations

@@ -1,31 +1,9 @@
 """Table III metrics (paper §III-C; docs/method.md §6) and result tables.
 
-Per-episode metrics are pure functions of batched trajectories. They accept numpy or JAX
-arrays, return the same kind, and are jittable (inside ``jax.jit`` the inputs are tracers,
-which are JAX arrays, so the JAX code path runs). Shapes: base xy positions ``(..., T, 2)`` m,
-yaw ``(..., T)`` rad, fall flags ``(..., T)`` (per step) — ``...`` is any batch (lock, seed,
-episode, ...). Trajectories are expected to cover one episode each, without auto-reset: an
-episode that ends early (a fall) should be padded with its last state.
-
-Definitions (the paper leaves these open; fixed here):
-
-* ``x_distance``: ``x_end - x_start`` (m), higher is better.
-* ``cos_theta`` (``heading_cosine``): cosine of the angle between the start->end displacement
-  and the commanded direction (1, 0). A displacement shorter than ``eps`` (default 1e-6 m) has
-  no direction: its cosine is defined as **0** (neither towards nor away from the target).
-* ``yaw`` (``mean_abs_yaw``): mean over the episode of ``|wrap(yaw_t - target_yaw)|`` (rad)
-  with the commanded heading ``target_yaw = 0`` (episodes start facing +x), wrapped to
-  (-pi, pi]. Relative to the command, not to the episode's first yaw, so an initial
-  heading error counts. Lower is better.
-* ``fall_rate``: per episode 1.0 if the robot fell at any step, else 0.0; averaged over
-  episodes it is the fraction of episodes that fell.
-* ``distance_ratio``: ``x_distance / (v_d * duration)``, 1.0 = the ideal straight walk at the
-  commanded speed (v_d = 0.5 m/s, duration 5 s by default: 2.5 m).
-
-Aggregation (:func:`summarize`): for every lock and criterion, the episodes of one seed are
-averaged first; the table reports the mean and the standard deviation of those per-seed
-values over seeds, with ``ddof=0`` (population std, what ``np.std`` gives) unless told
-otherwise. So the "±" measures the spread between training seeds, not between episodes.
+Per-episode criteria of batched trajectories (:func:`episode_metrics`; numpy or JAX, jittable),
+their mean ± std over seeds (:func:`summarize`), the Table III markdown and results files
+(:func:`table3_markdown`, :func:`write_results`) and the paper's table
+(:func:`load_paper_table3`). Definitions: docs/architecture.md ("Criteria").
 """
 
 from __future__ import annotations

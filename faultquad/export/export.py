@@ -1,40 +1,9 @@
-"""Export trained policy parameters to a portable directory (``params.npz`` + ``manifest.json``)
-that :mod:`faultquad.export.inference` runs with numpy alone.
+"""Export a trained run to a portable directory (``params.npz`` + ``manifest.json``).
 
-``params.npz`` keys are the flax parameter paths joined with ``/`` under a network prefix,
-e.g. ``actor/params/mlp/hidden_0/kernel``. ``manifest.json`` records the observation layout,
-the joint order, the action mode and its per-joint bounds (plus J_init and the joint ranges
-the targets are clipped to), the reference generator's parameters, the latent size, the
-package version, and each network's ordered layer list with activations.
-
-CLI (``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
-npz|onnx]``): loads seed K of the run with ``faultquad.agents.pearl.train.load_run_policy(run_dir,
-seed_index) -> (actor_params, encoder_params | None, manifest)`` (FileNotFoundError when the
-run has no checkpoint; the manifest carries ``observation_normalization``), adds the run's
-encoder / actor settings from its ``config.json`` (``min_var``, ``context_size``,
-``use_next_obs_in_context``, log-std bounds) under ``networks`` and writes the export.
-
-GrBAL / ReBAL runs (:mod:`faultquad.agents.mb.train`) have no policy: the CLI writes a
-**dynamics-model export** instead (:func:`export_mb_model`; manifest ``format``
-``faultquad-dynamics-model``, which :mod:`faultquad.export.inference` refuses): ``params.npz``
-holds the model parameters under ``model/`` (e.g. ``model/params/hidden_0/kernel``) and the
-normaliser under ``norm/`` (``norm/obs_mean`` ... ``norm/delta_std``); ``manifest.json`` the method,
-the model architecture (layer lists, every array's shape), the normaliser's formulas, the MPC and
-method settings, the env / action config, the checkpoint iteration and the versions.
-:func:`load_mb_model` reads it back and ``faultquad.evaluate`` evaluates it like the run.
-
-ONNX (``--format onnx``, :func:`export_onnx`; needs ``pip install "faultquad[deploy]"``): the
-export also gets ``actor.onnx`` (inputs ``obs`` (batch, 37) raw and, for latent > 0, ``z``
-(batch, latent); the graph normalises obs as the manifest says, concatenates z and outputs
-``action`` = tanh(mean), ``mean`` and ``log_std`` clipped to the actor's log-std bounds, as the
-trained network does) and, with an encoder, ``encoder.onnx`` (input ``context`` (batch,
-context_dim): rows exactly as :meth:`faultquad.export.inference.Policy.context` builds them, so the
-observations in them are already normalised; outputs the per-transition ``mu`` and ``var``, as
-:meth:`~faultquad.export.inference.Policy.encode`; the product of Gaussians stays with the
-caller). The graphs are float32 with a dynamic batch dimension, built from the arrays with onnx's
-helper API; manifest ``onnx`` records the opset and each file's inputs and outputs. ``RUN_DIR`` may
-also be an existing policy export: ``--format onnx`` writes a copy of it with the graphs added.
-GrBAL / ReBAL models are not converted (their actions come from sampling MPC, not a network).
+``python -m faultquad.export RUN_OR_EXPORT OUT`` (:func:`main`): a PEARL/SAC run's policy
+(:func:`export_policy`; :mod:`faultquad.export.inference` runs it with numpy alone), a GrBAL /
+ReBAL run's dynamics model (:func:`export_mb_model`, read by :func:`load_mb_model`), optionally
+with ONNX graphs (:func:`export_onnx`). The format: docs/architecture.md ("Export format").
 """
 
 from __future__ import annotations

@@ -1,13 +1,9 @@
 """Glue between the GrBAL / ReBAL models, MPC and the training loop (env-agnostic).
 
-:func:`grbal_act` / :func:`rebal_act` adapt + plan for ``N`` envs at once (pure, batched,
-``params``/``norm`` as arguments so one compiled program survives model updates);
-:func:`_push_all` records real transitions into per-env history FIFOs. The controller built on
-them is :func:`faultquad.agents.mb.train.make_mb_controller`; :func:`array_hooks` runs it on one
-unbatched env (evaluation, play).
-
-Training: :func:`init_model_state` makes a fresh model state and :func:`fit_iteration` refits
-on a data set of trajectories ``(num_traj, T, ...)``.
+:func:`grbal_act` / :func:`rebal_act` adapt + plan for ``N`` envs at once; :func:`array_hooks`
+runs the controller (:func:`faultquad.agents.mb.train.make_mb_controller`) on one unbatched env;
+:func:`init_model_state` and :func:`fit_iteration` serve training. Design: docs/architecture.md
+("Model-based baselines", "Controller").
 """
 
 from __future__ import annotations

@@ -1,15 +1,9 @@
 """Sampling-based MPC on a learned model: random shooting with optional CEM refinement.
 
-Everything is pure and jittable; the model and the reward are parameters:
-
-* ``predict_fn(s (C, S), a (C, A)) -> s_next (C, S)`` (stateless model), or with
-  ``model_carry`` given, ``predict_fn(carry, s, a) -> (carry, s_next)`` where ``carry`` leaves
-  are broadcast to ``(C, ...)`` (a recurrent model propagating its hidden state).
-* ``reward_fn(s, a, s_next) -> r`` over leading batch axes (e.g. ``(C, S), (C, A), (C, S) ->
-  (C,)``). The GrBAL / ReBAL baselines use the env's own reward table,
-  :func:`faultquad.envs.env.reward_from_obs` (see :func:`faultquad.agents.mb.train.env_reward_fn`).
-
-Determinism: the result depends only on the rng key and inputs.
+:func:`plan` (one env) and :func:`plan_batched` (N envs) take the model (``predict_fn``, with an
+optional recurrent ``model_carry``) and the reward (``reward_fn(s, a, s_next)``) as parameters;
+pure, jittable and deterministic given the rng key. Signatures: docs/architecture.md ("MPC and
+its reward").
 """
 
 from __future__ import annotations
