@@ -50,9 +50,10 @@ OBS_REWARD_TERMS: tuple[str, ...] = tuple(
 @dataclass(frozen=True)
 class RewardConfig:
     """Weights of the reward terms (docs/training.md, "Reward"): the paper's six (§III-A),
-    terms (1) and (3) each in two forms (the tracking forms are the default), and ``heading`` and
-    ``overspeed`` (ours); each term's unit is in its docstring. A field added after runs were
-    stored carries the weight those runs had in its ``stored_default`` metadata."""
+    terms (1) and (3) each in two forms (the default forms do not pay for running faster than
+    v_d), and ``heading``, ``overspeed`` and ``pose`` (ours); each term's unit is in its
+    docstring. A field added after runs were stored carries the weight those runs had in its
+    ``stored_default`` metadata."""
 
     velocity_tracking: float = field(
         default=1.0,
@@ -270,8 +271,8 @@ def reward_pose(joint_pos: jax.Array) -> jax.Array:
 
 
 def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.Array:
-    """Ours (not in the paper): -(max(v_x - v_d, 0) / v_d)^2; term (1) is capped at v_d but
-    nothing in the paper's six terms stops the robot from running faster than commanded."""
+    """Ours (not in the paper, weight 0 by default): -(max(v_x - v_d, 0) / v_d)^2, a penalty on
+    running faster than commanded (the capped form of term (1) alone does not stop it)."""
     return -((jnp.maximum(base_vel_world[0] - target_velocity, 0.0) / target_velocity) ** 2)
 
 

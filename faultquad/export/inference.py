@@ -4,7 +4,7 @@ Imports only the standard library and numpy (no jax, flax or mujoco): :class:`Po
 context encoder) works as a standalone copy of this file; :class:`Controller` (trot generator +
 policy + adaptation, ``step(obs, foot_force, reward) -> q_des``) also needs the faultquad package
 (:mod:`faultquad.envs.gaitcore`), but not its JAX dependencies. Export format, maths and usage:
-docs/architecture.md ("Deployment runtime (inference)").
+docs/architecture.md ("Export format", "Deployment runtime (inference)").
 """
 
 from __future__ import annotations

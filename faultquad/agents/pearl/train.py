@@ -470,11 +470,11 @@ class Trainer:
     ) -> tuple[TrainState, dict[str, jax.Array]]:
         """``env_steps_per_iteration`` steps of every env into the replay.
 
-        The z each env acts with follows ``config.collection`` (module docstring); in explore
-        mode an env's exploration window is committed to its task's window buffer when it is
-        full or its episode ends, and the env switches to a z drawn from the posterior of its
-        own window (encoded transition by transition as they arrive, with the parameters of
-        that iteration).
+        The z each env acts with follows ``config.collection`` (docs/architecture.md,
+        "Training"); in explore mode an env's exploration window is committed to its task's
+        window buffer when it is full or its episode ends, and the env switches to a z drawn
+        from the posterior of its own window (encoded transition by transition as they arrive,
+        with the parameters of that iteration).
 
         ``axis_name``: under ``shard_map``, ``ts`` is this device's shard (its envs, its replay
         shard); its randomness is folded with the device index and the metrics are reduced
