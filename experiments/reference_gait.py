@@ -1,4 +1,4 @@
-"""Issue 3 evidence: the reference generator alone (zero residual) walks the robot forward.
+"""The reference generator alone (zero residual) walks the robot forward.
 
 Runs the pure trot reference pi_G (``residual`` action mode, zero action) in the MJX env for
 ``--episodes`` episodes per condition — the healthy robot and each of the 8 hip/knee locks
