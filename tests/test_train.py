@@ -242,3 +242,17 @@ def test_cpu_defaults_and_the_gpu_config_that_sets_pearls_values_back():
     old = runs.config_to_dict(cpu)
     del old["agent"]["initial_log_std"]
     assert runs.config_from_dict(train.TrainConfig, old, stored=True).agent.initial_log_std == 0.0
+
+
+def test_observation_normalisation_follows_the_layout():
+    """The networks' input scaling, part by part of the 37-d observation: velocities ×2, angular
+    rates ×0.5, joint speeds ×0.1, joint angles centred on the standing pose."""
+    from faultquad.envs import robot
+
+    expected_scale = np.concatenate(
+        [np.full(3, 2.0), np.ones(3), np.full(3, 0.5), np.ones(12), np.full(12, 0.1), np.ones(4)]
+    )
+    expected_offset = np.concatenate([np.zeros(9), robot.J_INIT, np.zeros(16)])
+    np.testing.assert_array_equal(train.OBS_SCALE, expected_scale.astype(np.float32))
+    np.testing.assert_array_equal(train.OBS_OFFSET, expected_offset.astype(np.float32))
+    assert train.OBS_SCALE.dtype == train.OBS_OFFSET.dtype == np.float32

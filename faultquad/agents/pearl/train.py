@@ -39,7 +39,7 @@ from faultquad.agents.pearl.replay import (
     windows_init,
 )
 from faultquad.common import fields
-from faultquad.envs import actions, faults
+from faultquad.envs import actions, faults, layout
 from faultquad.envs import env as fq_env
 from faultquad.training import distributed, loop, runs
 
@@ -252,11 +252,17 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # --------------------------------------------------------------------------- observations
 
-# Fixed affine normalisation of the 37-d observation for the networks: (obs - offset) * scale.
-OBS_OFFSET = np.concatenate([np.zeros(9), actions.robot.J_INIT, np.zeros(16)]).astype(np.float32)
-OBS_SCALE = np.concatenate(
-    [np.full(3, 2.0), np.ones(3), np.full(3, 0.5), np.ones(12), np.full(12, 0.1), np.ones(4)]
-).astype(np.float32)
+# Fixed affine normalisation of the observation for the networks: (obs - offset) * scale, per
+# part of the layout (envs/layout.py); the offset centres the joint angles on the standing pose.
+OBS_SCALE_BY_PART = {
+    "base_lin_vel": 2.0, "rpy": 1.0, "base_ang_vel": 0.5,
+    "joint_pos": 1.0, "joint_vel": 0.1, "foot_contact": 1.0,
+}  # fmt: skip
+OBS_OFFSET = np.zeros(layout.OBS_SIZE, np.float32)
+OBS_OFFSET[layout.OBS_SLICES["joint_pos"]] = actions.robot.J_INIT
+OBS_SCALE = np.zeros(layout.OBS_SIZE, np.float32)
+for _part, _scale in OBS_SCALE_BY_PART.items():
+    OBS_SCALE[layout.OBS_SLICES[_part]] = _scale
 
 
 def normalize_obs(obs: jax.Array) -> jax.Array:
