@@ -256,3 +256,16 @@ def test_observation_normalisation_follows_the_layout():
     np.testing.assert_array_equal(train.OBS_SCALE, expected_scale.astype(np.float32))
     np.testing.assert_array_equal(train.OBS_OFFSET, expected_offset.astype(np.float32))
     assert train.OBS_SCALE.dtype == train.OBS_OFFSET.dtype == np.float32
+
+
+def test_every_config_field_has_help_text():
+    """Every leaf option of the training CLIs has a --help line (nested configs are groups)."""
+    from faultquad.agents.mb.train import MBTrainConfig
+    from faultquad.agents.pearl.losses import AgentConfig
+    from faultquad.envs.env import EnvConfig, RewardConfig
+
+    for cls in (train.TrainConfig, MBTrainConfig, AgentConfig, EnvConfig, RewardConfig):
+        instance = cls()
+        for f in dataclasses.fields(cls):
+            if not dataclasses.is_dataclass(getattr(instance, f.name)):
+                assert f.metadata.get("help"), f"{cls.__name__}.{f.name} has no help text"

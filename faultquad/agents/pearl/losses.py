@@ -34,36 +34,91 @@ class AgentConfig:
     argument or close over it.
     """
 
-    latent_size: int = 5
-    encoder_hidden: tuple[int, ...] = (200, 200, 200)
-    actor_hidden: tuple[int, ...] = (300, 300, 300)
-    critic_hidden: tuple[int, ...] = (300, 300, 300)
-    value_hidden: tuple[int, ...] = (300, 300, 300)
-    encoder_lr: float = 3e-4
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    value_lr: float = 3e-4
-    batch_size: int = 256
-    gamma: float = 0.99
-    tau: float = 0.005
-    reward_scale: float = 5.0
-    alpha: float = 1.0
-    learn_alpha: bool = False
-    target_entropy: float | None = None
-    kl_beta: float = 1.0
-    kl_warmup_steps: int = 0
-    context_size: int = 100
-    use_next_obs_in_context: bool = True
-    policy_mean_reg: float = 1e-3
-    policy_std_reg: float = 1e-3
-    min_var: float = 1e-6
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
+    latent_size: int = dataclasses.field(
+        default=5, metadata={"help": "size of the task latent z (0: plain SAC, no encoder)"}
+    )
+    encoder_hidden: tuple[int, ...] = dataclasses.field(
+        default=(200, 200, 200), metadata={"help": "context encoder hidden layer widths"}
+    )
+    actor_hidden: tuple[int, ...] = dataclasses.field(
+        default=(300, 300, 300), metadata={"help": "actor hidden layer widths"}
+    )
+    critic_hidden: tuple[int, ...] = dataclasses.field(
+        default=(300, 300, 300), metadata={"help": "each Q network's hidden layer widths"}
+    )
+    value_hidden: tuple[int, ...] = dataclasses.field(
+        default=(300, 300, 300), metadata={"help": "value network hidden layer widths"}
+    )
+    encoder_lr: float = dataclasses.field(
+        default=3e-4, metadata={"help": "Adam learning rate of the context encoder"}
+    )
+    actor_lr: float = dataclasses.field(
+        default=3e-4, metadata={"help": "Adam learning rate of the actor"}
+    )
+    critic_lr: float = dataclasses.field(
+        default=3e-4, metadata={"help": "Adam learning rate of the two Q networks"}
+    )
+    value_lr: float = dataclasses.field(
+        default=3e-4, metadata={"help": "Adam learning rate of the value network"}
+    )
+    batch_size: int = dataclasses.field(
+        default=256, metadata={"help": "transitions per task in each gradient step"}
+    )
+    gamma: float = dataclasses.field(default=0.99, metadata={"help": "discount factor"})
+    tau: float = dataclasses.field(
+        default=0.005, metadata={"help": "Polyak rate of the target value network"}
+    )
+    reward_scale: float = dataclasses.field(
+        default=5.0, metadata={"help": "reward multiplier in the Q target (PEARL: 5)"}
+    )
+    alpha: float = dataclasses.field(
+        default=1.0, metadata={"help": "entropy weight (the initial one with --agent.learn-alpha)"}
+    )
+    learn_alpha: bool = dataclasses.field(
+        default=False, metadata={"help": "tune the entropy weight towards the target entropy"}
+    )
+    target_entropy: float | None = dataclasses.field(
+        default=None, metadata={"help": "target entropy of learned alpha (none: -action size)"}
+    )
+    kl_beta: float = dataclasses.field(
+        default=1.0, metadata={"help": "weight beta of the KL(q(z|c) || N(0, I)) term (eq. 12)"}
+    )
+    kl_warmup_steps: int = dataclasses.field(
+        default=0,
+        metadata={"help": "gradient steps over which beta ramps linearly from 0 (0: none)"},
+    )
+    context_size: int = dataclasses.field(
+        default=100, metadata={"help": "transitions in each context the encoder reads"}
+    )
+    use_next_obs_in_context: bool = dataclasses.field(
+        default=True, metadata={"help": "context rows hold the next observation too"}
+    )
+    policy_mean_reg: float = dataclasses.field(
+        default=1e-3, metadata={"help": "weight of the actor's mean^2 penalty (PEARL: 1e-3)"}
+    )
+    policy_std_reg: float = dataclasses.field(
+        default=1e-3, metadata={"help": "weight of the actor's log_std^2 penalty (PEARL: 1e-3)"}
+    )
+    min_var: float = dataclasses.field(
+        default=1e-6, metadata={"help": "floor of the encoder's per-transition variance"}
+    )
+    log_std_min: float = dataclasses.field(
+        default=-20.0, metadata={"help": "lower clip of the actor's log std"}
+    )
+    log_std_max: float = dataclasses.field(
+        default=2.0, metadata={"help": "upper clip of the actor's log std"}
+    )
     initial_log_std: float = dataclasses.field(
         default=0.0,
-        metadata={fields.STORED_DEFAULT: 0.0},  # configs stored before the field existed had 0
+        metadata={
+            "help": "initial bias of the actor's log std (pre-tanh std exp(value); 0: std 1)",
+            fields.STORED_DEFAULT: 0.0,  # configs stored before the field existed had 0
+        },
     )
-    max_grad_norm: float | None = None
+    max_grad_norm: float | None = dataclasses.field(
+        default=None,
+        metadata={"help": "clip each network's gradient to this global norm (none: no clip)"},
+    )
 
     def __post_init__(self) -> None:
         def fail(name: str, why: str, allowed: str) -> None:
