@@ -9,7 +9,6 @@ method of a command line (:func:`resolve_method`) and parses it once with that m
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import textwrap
 from collections.abc import Callable, Mapping, Sequence
@@ -126,29 +125,23 @@ def _pre_parser() -> argparse.ArgumentParser:
     return pre
 
 
-def _run_method(run_dir: str) -> str | None:
-    """The method stored in ``run_dir``'s config.json; None where there is none."""
-    try:
-        method = json.loads((Path(run_dir) / "config.json").read_text()).get("method")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return method if isinstance(method, str) else None
-
-
-def _resolve(pre: argparse.ArgumentParser, argv: Sequence[str]) -> tuple[Any, argparse.Namespace]:
+def _resolve(
+    pre: argparse.ArgumentParser, argv: Sequence[str]
+) -> tuple[Any, argparse.Namespace, str | None]:
+    """(method name, the pre-parsed flags, the ``--resume`` run's stored method or None)."""
     given, _ = pre.parse_known_args(argv)
+    stored = runs.stored_method(given.resume) if given.resume else None
     if given.method is not None:
-        return given.method, given
-    stored = _run_method(given.resume) if given.resume else None
+        return given.method, given, stored
     if stored in METHODS:
-        return stored, given
+        return stored, given, stored
     if given.config:
         try:
             data = runs.load_config_file(given.config)
         except (OSError, ValueError) as e:
             pre.error(f"--config {given.config}: {e}")
-        return data.get("method", DEFAULT_METHOD), given
-    return DEFAULT_METHOD, given
+        return data.get("method", DEFAULT_METHOD), given, stored
+    return DEFAULT_METHOD, given, stored
 
 
 def resolve_method(argv: Sequence[str]) -> Any:
@@ -172,7 +165,7 @@ def _parser(method: Method) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    name, given = _resolve(_pre_parser(), argv)
+    name, given, stored = _resolve(_pre_parser(), argv)
     method = METHODS.get(name, METHODS[DEFAULT_METHOD])
     if method.multi_process:
         distributed.maybe_initialize_distributed()  # multi-host launchers
@@ -197,7 +190,6 @@ def main(argv: list[str] | None = None) -> int:
         )
     if ns.resume:
         runs.check_resume_flags(parser, argv, method.resume_flags)
-        stored = _run_method(ns.resume)
         same_trainer = stored in METHODS and METHODS[stored].train_fn is method.train_fn
         if given.method is not None and same_trainer and stored != config.method:
             parser.error(f"--method {config.method} differs from the run's method {stored}")

@@ -558,6 +558,15 @@ def _flatten_dict(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def stored_method(run_dir: str | os.PathLike) -> str | None:
+    """The ``method`` recorded in ``run_dir/config.json``; None where there is no readable one."""
+    try:
+        method = json.loads((Path(run_dir) / "config.json").read_text()).get("method")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return method if isinstance(method, str) else None
+
+
 def load_config_file(path: str | os.PathLike) -> dict[str, Any]:
     """Read a `.json` or `.toml` config file into a dict (raises `ConfigError`)."""
     p = Path(path)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -594,8 +593,4 @@ def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dic
 
 def is_mb_run(run_dir: str | Path) -> bool:
     """Whether ``run_dir`` holds a GrBAL/ReBAL run (its ``config.json`` method)."""
-    path = Path(run_dir) / "config.json"
-    try:
-        return json.loads(path.read_text()).get("method") in METHODS
-    except (OSError, ValueError, AttributeError):
-        return False
+    return runs.stored_method(run_dir) in METHODS
