@@ -16,12 +16,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from faultquad.common.cli import ArgumentParser
 from faultquad.envs import faults
 from faultquad.eval import report
 from faultquad.eval.agents import PROTOCOLS, EvaluationError, MBSpec, Protocol
 from faultquad.eval.sources import PolicySource, load_source, with_mpc
 from faultquad.eval.sweep import SweepResult, evaluate_source
-from faultquad.training import distributed, runs
+from faultquad.training import distributed
+from faultquad.training.checkpoints import CheckpointError
+from faultquad.training.config import ConfigError
 
 
 def _unique_names(sources: list[PolicySource], names: list[str] | None) -> list[str]:
@@ -133,7 +136,7 @@ def evaluate(
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    p = runs.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m faultquad.evaluate",
         description=__doc__.split("\n\n")[0],
         epilog="See docs/architecture.md (Evaluation) for the protocol details.",
@@ -222,8 +225,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         EvaluationError,
         faults.FaultSpecError,
         FileNotFoundError,
-        runs.ConfigError,
-        runs.CheckpointError,
+        ConfigError,
+        CheckpointError,
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

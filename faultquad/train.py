@@ -18,8 +18,16 @@ from typing import Any
 
 from faultquad.agents.mb import train as mb_train
 from faultquad.agents.pearl import train as pearl_train
+from faultquad.common.cli import ArgumentParser
 from faultquad.envs import faults
-from faultquad.training import distributed, runs
+from faultquad.training import distributed
+from faultquad.training.config import (
+    check_resume_flags,
+    load_config_file,
+    parse_args_and_config,
+    stored_method,
+)
+from faultquad.training.rundir import run_training_cli
 
 PROG = "python -m faultquad.train"
 DEFAULT_METHOD = "ref_metarl"
@@ -119,7 +127,7 @@ METHODS: dict[str, Method] = {
 def _pre_parser() -> argparse.ArgumentParser:
     """The flags that choose the method and its preset. A flag given without a value reads as
     "" (given, no method); the method's parser reports it."""
-    pre = runs.ArgumentParser(prog=PROG, add_help=False, allow_abbrev=False)
+    pre = ArgumentParser(prog=PROG, add_help=False, allow_abbrev=False)
     for flag in ("--method", "--preset", "--config", "--resume"):
         pre.add_argument(flag, nargs="?", const="", default=None)
     return pre
@@ -130,14 +138,14 @@ def _resolve(
 ) -> tuple[Any, argparse.Namespace, str | None]:
     """(method name, the pre-parsed flags, the ``--resume`` run's stored method or None)."""
     given, _ = pre.parse_known_args(argv)
-    stored = runs.stored_method(given.resume) if given.resume else None
+    stored = stored_method(given.resume) if given.resume else None
     if given.method is not None:
         return given.method, given, stored
     if stored in METHODS:
         return stored, given, stored
     if given.config:
         try:
-            data = runs.load_config_file(given.config)
+            data = load_config_file(given.config)
         except (OSError, ValueError) as e:
             pre.error(f"--config {given.config}: {e}")
         return data.get("method", DEFAULT_METHOD), given, stored
@@ -152,7 +160,7 @@ def resolve_method(argv: Sequence[str]) -> Any:
 
 
 def _parser(method: Method) -> argparse.ArgumentParser:
-    parser = runs.ArgumentParser(
+    parser = ArgumentParser(
         prog=method.prog,
         description=method.description,
         formatter_class=method.formatter_class,
@@ -173,9 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     if given.preset is None and name in method.presets:  # the method's preset, unless --preset
         argv = argv + ["--preset", name]
     try:
-        config, ns = runs.parse_args_and_config(
-            method.config_class, argv, method.presets, parser=parser
-        )
+        config, ns = parse_args_and_config(method.config_class, argv, method.presets, parser=parser)
     except (ValueError, faults.FaultSpecError) as e:
         parser.error(str(e))
     preset = getattr(ns, "preset", None)
@@ -189,11 +195,11 @@ def main(argv: list[str] | None = None) -> int:
             f"method {config.method}; give one of them (--method alone selects its preset)"
         )
     if ns.resume:
-        runs.check_resume_flags(parser, argv, method.resume_flags)
+        check_resume_flags(parser, argv, method.resume_flags)
         same_trainer = stored in METHODS and METHODS[stored].train_fn is method.train_fn
         if given.method is not None and same_trainer and stored != config.method:
             parser.error(f"--method {config.method} differs from the run's method {stored}")
-    return runs.run_training_cli(method.train_fn, config, ns, argv)
+    return run_training_cli(method.train_fn, config, ns, argv)
 
 
 if __name__ == "__main__":

@@ -58,17 +58,17 @@ def _records(run_dir):
 def _restore(run_dir, step: int):
     config = runs_config(run_dir)
     trainer = tmb.MBTrainer.build(config)
-    from faultquad.training import runs
+    from faultquad.training.checkpoints import CheckpointStore
 
-    store = runs.CheckpointStore(run_dir / "checkpoints", create=False)
+    store = CheckpointStore(run_dir / "checkpoints", create=False)
     state, _ = store.restore(step, trainer.abstract_state())
     return state
 
 
 def runs_config(run_dir) -> tmb.MBTrainConfig:
-    from faultquad.training import runs
+    from faultquad.training.rundir import RunDir
 
-    return runs.RunDir(run_dir.parent, run_dir.name, resume=True).load_config(tmb.MBTrainConfig)
+    return RunDir(run_dir.parent, run_dir.name, resume=True).load_config(tmb.MBTrainConfig)
 
 
 # ------------------------------------------------------------------------------- fast tests

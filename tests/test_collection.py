@@ -16,7 +16,7 @@ from faultquad.agents.pearl import networks as nets
 from faultquad.agents.pearl import train
 from faultquad.agents.pearl.replay import transition_to_context
 from faultquad.envs import env as fq_env
-from faultquad.training import runs
+from faultquad.training.config import config_from_dict, config_to_dict
 
 W = 3
 
@@ -131,9 +131,9 @@ def test_episode_collection_holds_z_between_resets(tmp_path):
 
 def test_stored_runs_keep_the_per_iteration_collection():
     """Runs stored before the collection modes existed load as ``iteration``."""
-    old = runs.config_to_dict(train.TrainConfig())
+    old = config_to_dict(train.TrainConfig())
     del old["collection"]
-    assert runs.config_from_dict(train.TrainConfig, old, stored=True).collection == "iteration"
+    assert config_from_dict(train.TrainConfig, old, stored=True).collection == "iteration"
     assert train.TrainConfig().collection == "explore"
     with pytest.raises(ValueError, match="explore_steps"):
         train.TrainConfig(explore_steps=250)

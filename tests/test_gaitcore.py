@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from faultquad.envs import gait, gaitcore, robot
-from faultquad.training import runs
+from faultquad.training.config import config_to_dict
 
 CFG = gait.GaitConfig()
 DT = 0.02  # s
@@ -109,7 +109,7 @@ def test_numpy_kinematics_match_the_reference_and_round_trip():
 
 def test_config_from_dict_round_trips_and_refuses_unknown_fields():
     cfg = gait.GaitConfig(swing_height=0.08, foot_shift=(-0.04, 0.0, 0.0))
-    stored = runs.config_to_dict(cfg)  # what a manifest's "generator" holds
+    stored = config_to_dict(cfg)  # what a manifest's "generator" holds
     assert gaitcore.config_from_dict(stored) == cfg
     assert gaitcore.config_from_dict({}) == gait.GaitConfig()
     with pytest.raises(ValueError, match="t_swing"):

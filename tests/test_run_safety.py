@@ -29,7 +29,9 @@ from faultquad import train as train_cli
 from faultquad.agents.mb import train as train_mb
 from faultquad.agents.pearl import train
 from faultquad.export import export
-from faultquad.training import runs
+from faultquad.training.checkpoints import CheckpointStore, latest_valid_checkpoint
+from faultquad.training.config import config_to_dict
+from faultquad.training.rundir import RunDir, RunLock
 
 STUB = Path(__file__).with_name("stub_trainer.py")
 
@@ -37,7 +39,7 @@ STUB = Path(__file__).with_name("stub_trainer.py")
 def _config_file(tmp_path: Path, **overrides) -> Path:
     cfg = tiny_train_config(tmp_path / "runs", name="r", **overrides)
     path = tmp_path / "config.json"
-    path.write_text(json.dumps(runs.config_to_dict(cfg)))
+    path.write_text(json.dumps(config_to_dict(cfg)))
     return path
 
 
@@ -91,7 +93,7 @@ def test_second_writer_refused_ctrl_c_checkpoints_resume_continues(
     )
     assert m and m.group(2) == str(run), err
     step = int(m.group(1))
-    assert step >= 2 and runs.latest_valid_checkpoint(run / "checkpoints") == step
+    assert step >= 2 and latest_valid_checkpoint(run / "checkpoints") == step
     assert [r["step"] for r in _records(run)] == list(range(1, step + 1))
     assert (run / ".lock").read_text() == ""  # released
 
@@ -106,7 +108,7 @@ def test_second_writer_refused_ctrl_c_checkpoints_resume_continues(
     assert f"resumed from step {step} (of {step + 2})" in out, out
     recs = _records(run)
     assert [r["step"] for r in recs] == list(range(1, step + 3))
-    store = runs.CheckpointStore(run / "checkpoints", create=False)
+    store = CheckpointStore(run / "checkpoints", create=False)
     target = jax.eval_shape(stub_trainer.StubTrainer(train.load_run(run)[0]).init)
     stored_wall = store.restore(step, target)[1]["wall_s"]
     assert stored_wall == pytest.approx(recs[step - 1]["wall_s"])
@@ -172,9 +174,9 @@ def test_mb_trainer_checks_before_writing_and_locks(
     assert train_cli.main(argv) == 2
     assert "multiple of the physics dt" in capsys.readouterr().err
     assert not root.exists()
-    rd = runs.RunDir(root, "g")
+    rd = RunDir(root, "g")
     rd.write_config(train_mb.MBTrainConfig(run_root=str(root), name="g"))
-    with runs.RunLock(rd.path):
+    with RunLock(rd.path):
         assert train_cli.main(["--resume", str(rd.path)]) == 2
         assert f"in use by process {os.getpid()}" in capsys.readouterr().err
 

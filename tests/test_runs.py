@@ -1,4 +1,5 @@
-"""Tests for faultquad.training.runs: config CLI, run dir, metrics, checkpoints, kill-safety,
+"""Tests for the run infrastructure of faultquad.training (config, rundir, metrics_log,
+checkpoints, seeding, atomic_files): config CLI, run dir, metrics, checkpoints, kill-safety,
 seeding."""
 
 from __future__ import annotations
@@ -22,7 +23,29 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from faultquad.training import runs
+from faultquad.training.atomic_files import atomic_write_json
+from faultquad.training.checkpoints import (
+    _ABANDONED_READS,
+    MANIFEST_NAME,
+    CheckpointCorruptError,
+    CheckpointError,
+    CheckpointMismatchError,
+    CheckpointStore,
+    CheckpointWarning,
+    latest_valid_checkpoint,
+    restore_checkpoint,
+)
+from faultquad.training.config import (
+    ConfigError,
+    config_from_dict,
+    config_to_argv,
+    config_to_dict,
+    parse_args_and_config,
+    parse_config,
+)
+from faultquad.training.metrics_log import MetricsLogger, ProgressTracker, format_progress
+from faultquad.training.rundir import LOCK_NAME, RunDir, RunLock, RunLockedError
+from faultquad.training.seeding import host_rng, seed_everything
 
 # ---------------------------------------------------------------------------------------------
 # Config <-> CLI
@@ -74,21 +97,21 @@ NON_DEFAULT = Cfg(
 
 def _err(capsys: pytest.CaptureFixture[str], argv: list[str], **kw: object) -> str:
     with pytest.raises(SystemExit) as ei:
-        runs.parse_config(Cfg, argv, **kw)
+        parse_config(Cfg, argv, **kw)
     assert ei.value.code == 2
     return capsys.readouterr().err
 
 
 def test_defaults_and_nested_default_factory() -> None:
-    cfg = runs.parse_config(Cfg, [])
+    cfg = parse_config(Cfg, [])
     assert cfg == Cfg()
     assert cfg.agent.batch_size == 128  # parent's default instance, not AgentCfg()
 
 
 def test_cli_round_trip_every_type() -> None:
-    argv = runs.config_to_argv(NON_DEFAULT)
+    argv = config_to_argv(NON_DEFAULT)
     assert "--agent.batch-size=32" in argv and "--no-deterministic" in argv
-    assert runs.parse_config(Cfg, argv) == NON_DEFAULT
+    assert parse_config(Cfg, argv) == NON_DEFAULT
     explicit = [
         "--num-envs",
         "8",
@@ -113,21 +136,21 @@ def test_cli_round_trip_every_type() -> None:
         "--agent.target-entropy",
         "-6",
     ]
-    cfg = runs.parse_config(Cfg, explicit)
+    cfg = parse_config(Cfg, explicit)
     assert cfg == NON_DEFAULT
     assert isinstance(cfg.scales, tuple) and isinstance(cfg.agent.hidden[0], int)
-    assert runs.parse_config(Cfg, ["--max-steps", "none", "--agent.hidden", ""]).agent.hidden == ()
+    assert parse_config(Cfg, ["--max-steps", "none", "--agent.hidden", ""]).agent.hidden == ()
 
 
 def test_dict_round_trip_is_json() -> None:
-    d = runs.config_to_dict(NON_DEFAULT)
-    assert runs.config_from_dict(Cfg, json.loads(json.dumps(d))) == NON_DEFAULT
+    d = config_to_dict(NON_DEFAULT)
+    assert config_from_dict(Cfg, json.loads(json.dumps(d))) == NON_DEFAULT
     assert d["agent"]["hidden"] == [64, 32]
 
 
 def test_help_lists_every_field_with_default(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as ei:
-        runs.parse_config(Cfg, ["--help"], presets={"fast": {"num_envs": 4}})
+        parse_config(Cfg, ["--help"], presets={"fast": {"num_envs": 4}})
     assert ei.value.code == 0
     out = " ".join(capsys.readouterr().out.split())
     for flag, default in [
@@ -158,7 +181,7 @@ def test_precedence_preset_file_flags(tmp_path: Path) -> None:
     jsn.write_text(json.dumps({"env_name": "file", "agent.lr": 0.2, "agent": {"batch_size": 16}}))
     for f in (toml, jsn):
         argv = ["--preset", "small", "--config", str(f), "--agent.batch-size", "2"]
-        cfg = runs.parse_config(Cfg, argv, presets)
+        cfg = parse_config(Cfg, argv, presets)
         assert cfg.num_envs == 4  # preset only
         assert cfg.agent.hidden == (8,)  # preset only
         assert cfg.env_name == "file"  # file beats preset
@@ -169,8 +192,8 @@ def test_precedence_preset_file_flags(tmp_path: Path) -> None:
 
 def test_saved_config_reloads_as_config_file(tmp_path: Path) -> None:
     path = tmp_path / "config.json"
-    runs.atomic_write_json(path, runs.config_to_dict(NON_DEFAULT))
-    assert runs.parse_config(Cfg, ["--config", str(path)]) == NON_DEFAULT
+    atomic_write_json(path, config_to_dict(NON_DEFAULT))
+    assert parse_config(Cfg, ["--config", str(path)]) == NON_DEFAULT
 
 
 @dataclass(frozen=True)
@@ -188,18 +211,18 @@ class OuterCfg:
 def test_stored_configs_take_the_stored_default_of_later_fields(tmp_path: Path) -> None:
     # a user's config file (or no file) gets today's default; a stored config lacking the key,
     # even lacking its whole section, means what it meant before the field existed
-    assert runs.config_from_dict(OuterCfg, {"inner": {"old": 3}}).inner.later == 2.0
-    assert runs.config_from_dict(OuterCfg, {"inner": {"old": 3}}, stored=True).inner == LaterCfg(
+    assert config_from_dict(OuterCfg, {"inner": {"old": 3}}).inner.later == 2.0
+    assert config_from_dict(OuterCfg, {"inner": {"old": 3}}, stored=True).inner == LaterCfg(
         old=3, later=0.0
     )
-    assert runs.config_from_dict(OuterCfg, {}, stored=True).inner.later == 0.0
+    assert config_from_dict(OuterCfg, {}, stored=True).inner.later == 0.0
     stated = {"inner": {"later": 5.0}}
-    assert runs.config_from_dict(OuterCfg, stated, stored=True).inner.later == 5.0
-    assert runs.parse_config(OuterCfg, []).inner.later == 2.0
+    assert config_from_dict(OuterCfg, stated, stored=True).inner.later == 5.0
+    assert parse_config(OuterCfg, []).inner.later == 2.0
     # RunDir.load_config reads config.json as stored
-    run_dir = runs.RunDir(tmp_path, "old")
-    runs.atomic_write_json(run_dir.config_path, {"name": "y", "inner": {"old": 4}})
-    loaded = runs.RunDir(tmp_path, "old", resume=True).load_config(OuterCfg)
+    run_dir = RunDir(tmp_path, "old")
+    atomic_write_json(run_dir.config_path, {"name": "y", "inner": {"old": 4}})
+    loaded = RunDir(tmp_path, "old", resume=True).load_config(OuterCfg)
     assert loaded == OuterCfg(name="y", inner=LaterCfg(old=4, later=0.0))
 
 
@@ -246,8 +269,8 @@ def test_bad_config_file_names_the_key(
     assert "bad.json" in err
     for n in needles:
         assert n in err, (n, err)
-    with pytest.raises(runs.ConfigError):
-        runs.config_from_dict(Cfg, content)
+    with pytest.raises(ConfigError):
+        config_from_dict(Cfg, content)
 
 
 def test_bad_config_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -259,8 +282,8 @@ def test_bad_config_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_bad_preset_is_a_programming_error() -> None:
-    with pytest.raises(runs.ConfigError, match="preset 'p'.*num_envz"):
-        runs.parse_config(Cfg, [], {"p": {"num_envz": 1}})
+    with pytest.raises(ConfigError, match="preset 'p'.*num_envz"):
+        parse_config(Cfg, [], {"p": {"num_envz": 1}})
 
 
 def test_extra_parser_arguments_come_back(tmp_path: Path) -> None:
@@ -268,7 +291,7 @@ def test_extra_parser_arguments_come_back(tmp_path: Path) -> None:
 
     parser = argparse.ArgumentParser(allow_abbrev=False)
     parser.add_argument("--resume", action="store_true")
-    cfg, ns = runs.parse_args_and_config(Cfg, ["--resume", "--num-envs", "2"], parser=parser)
+    cfg, ns = parse_args_and_config(Cfg, ["--resume", "--num-envs", "2"], parser=parser)
     assert ns.resume and cfg.num_envs == 2
     assert not any(k.startswith("cfg:") for k in vars(ns))
 
@@ -279,7 +302,7 @@ def test_unsupported_field_type_rejected_at_build() -> None:
         xs: list[int] = field(default_factory=list)
 
     with pytest.raises(TypeError, match="xs"):
-        runs.parse_config(Bad, [])
+        parse_config(Bad, [])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,24 +311,24 @@ def test_unsupported_field_type_rejected_at_build() -> None:
 
 
 def test_run_dir_refuses_clobber_and_resume_rules(tmp_path: Path) -> None:
-    rd = runs.RunDir(tmp_path, "exp1")
+    rd = RunDir(tmp_path, "exp1")
     rd.write_config(NON_DEFAULT)
-    assert json.loads(rd.config_path.read_text()) == runs.config_to_dict(NON_DEFAULT)
+    assert json.loads(rd.config_path.read_text()) == config_to_dict(NON_DEFAULT)
     with pytest.raises(FileExistsError, match="exp1.*--resume"):
-        runs.RunDir(tmp_path, "exp1")
+        RunDir(tmp_path, "exp1")
     assert rd.config_path.read_text()  # untouched
-    again = runs.RunDir(tmp_path, "exp1", resume=True)
+    again = RunDir(tmp_path, "exp1", resume=True)
     assert again.load_config(Cfg) == NON_DEFAULT
     again.write_config(NON_DEFAULT)  # same config: fine
-    with pytest.raises(runs.ConfigError, match="num_envs: 8 -> 9"):
+    with pytest.raises(ConfigError, match="num_envs: 8 -> 9"):
         again.write_config(Cfg(num_envs=9, agent=NON_DEFAULT.agent))
     with pytest.raises(FileNotFoundError, match="cannot resume"):
-        runs.RunDir(tmp_path, "never-started", resume=True)
+        RunDir(tmp_path, "never-started", resume=True)
     for bad in ("../x", "a/b", ".hidden", ""):
         with pytest.raises(ValueError, match="invalid run name"):
-            runs.RunDir(tmp_path, bad)
+            RunDir(tmp_path, bad)
     (tmp_path / "empty").mkdir()
-    runs.RunDir(tmp_path, "empty")  # an existing empty dir is fine
+    RunDir(tmp_path, "empty")  # an existing empty dir is fine
     assert not list(tmp_path.glob("**/.*tmp*"))
 
 
@@ -315,7 +338,7 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def test_metrics_jsonl_csv_tensorboard(tmp_path: Path) -> None:
-    with runs.MetricsLogger(tmp_path) as log:
+    with MetricsLogger(tmp_path) as log:
         log.log(1, {"loss": 0.5, "ret": np.float32(2.0)})
         log.log(2, {"loss": jnp.asarray(0.25), "ret": 3})
         log.log(3, {"loss": 0.125, "ret": 4.0, "alpha": 0.1})  # new key
@@ -342,14 +365,14 @@ def test_metrics_jsonl_csv_tensorboard(tmp_path: Path) -> None:
 
 
 def test_metrics_resume_truncates_and_repairs(tmp_path: Path) -> None:
-    with runs.MetricsLogger(tmp_path, tensorboard=False) as log:
+    with MetricsLogger(tmp_path, tensorboard=False) as log:
         for s in range(1, 6):
             log.log(s, {"x": float(s)})
     with open(tmp_path / "metrics.jsonl", "a") as fh:
         fh.write('{"step": 6, "x"')  # torn write from a kill
     with (
         pytest.warns(RuntimeWarning, match="incomplete last line"),
-        runs.MetricsLogger(tmp_path, tensorboard=False, truncate_after=3) as log,
+        MetricsLogger(tmp_path, tensorboard=False, truncate_after=3) as log,
     ):
         log.log(4, {"x": 40.0})
     recs = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -360,11 +383,11 @@ def test_metrics_resume_truncates_and_repairs(tmp_path: Path) -> None:
 def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path) -> None:
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    with runs.MetricsLogger(tmp_path) as log:
+    with MetricsLogger(tmp_path) as log:
         for s in range(1, 6):
             log.log(s, {"x": float(s)})
     time.sleep(1.1)  # event files are ordered by their names' second-resolution time
-    with runs.MetricsLogger(tmp_path, truncate_after=3) as log:
+    with MetricsLogger(tmp_path, truncate_after=3) as log:
         assert log.last_record is not None and log.last_record["step"] == 3
         log.log(4, {"x": 40.0})
     acc = EventAccumulator(str(tmp_path / "tb"))
@@ -373,7 +396,7 @@ def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path)
 
 
 def test_progress_line() -> None:
-    line = runs.format_progress(
+    line = format_progress(
         12_000, 1_000_000, steps_per_s=3456.0, elapsed_s=62,
         metrics={"ret": 12.345, "q_loss": 0.0123},
     )  # fmt: skip
@@ -381,7 +404,7 @@ def test_progress_line() -> None:
     assert "3456 it/s" in line and "ret 12.35" in line and "q_loss 0.0123" in line
     assert "sps" not in line  # iterations/s and env steps/s are named apart
     assert "elapsed 00:01:02" in line and "eta 00:04:46" in line
-    tr = runs.ProgressTracker(100, start_step=50)
+    tr = ProgressTracker(100, start_step=50)
     time.sleep(0.01)
     assert "eta" in tr.line(60, {"ret": 1.0})
 
@@ -389,11 +412,11 @@ def test_progress_line() -> None:
 def test_progress_eta_comes_from_the_limit_that_ends_the_run() -> None:
     """Under a wall-clock limit the ETA is the time left, not the iteration cap's (a 5-minute
     run with iterations=100000 showed 'eta 08:00:41')."""
-    tr = runs.ProgressTracker(100_000, start_step=0, time_left_s=300.0)
+    tr = ProgressTracker(100_000, start_step=0, time_left_s=300.0)
     time.sleep(0.02)
     eta = tr.line(1).rsplit("eta ", 1)[1]  # the cap would take 100,000 x 0.02 s
     assert eta in ("00:04:59", "00:05:00")
-    few = runs.ProgressTracker(20, start_step=0, time_left_s=3_600.0)  # the cap ends it first
+    few = ProgressTracker(20, start_step=0, time_left_s=3_600.0)  # the cap ends it first
     time.sleep(0.02)
     h, m, _ = few.line(10).rsplit("eta ", 1)[1].split(":")
     assert (h, m) == ("00", "00")
@@ -446,7 +469,7 @@ def _assert_bit_equal(a: object, b: object) -> None:
 
 
 def test_checkpoint_round_trip_bit_exact(tmp_path: Path) -> None:
-    store = runs.CheckpointStore(tmp_path / "ck", max_to_keep=2)
+    store = CheckpointStore(tmp_path / "ck", max_to_keep=2)
     assert store.restore_latest(_state()) is None
     for step in (10, 20, 30):
         store.save(step, _state(step), {"step": step, "note": "ok"})
@@ -454,7 +477,7 @@ def test_checkpoint_round_trip_bit_exact(tmp_path: Path) -> None:
     step, tree, extra = store.restore_latest(_state())
     assert step == 30 and extra == {"step": 30, "note": "ok"}
     _assert_bit_equal(tree, _state(30))
-    tree20, extra20 = runs.restore_checkpoint(tmp_path / "ck", 20, _state())
+    tree20, extra20 = restore_checkpoint(tmp_path / "ck", 20, _state())
     _assert_bit_equal(tree20, _state(20))
     # abstract targets work too
     abstract = jax.tree_util.tree_map(
@@ -463,29 +486,29 @@ def test_checkpoint_round_trip_bit_exact(tmp_path: Path) -> None:
     )
     t2, _ = store.restore(30, abstract)
     _assert_bit_equal(t2["params"]["w"], _state(30)["params"]["w"])
-    with pytest.raises(runs.CheckpointError, match="valid checkpoint at step 30"):
+    with pytest.raises(CheckpointError, match="valid checkpoint at step 30"):
         store.save(25, _state(), {})
-    assert runs.latest_valid_checkpoint(tmp_path / "ck") == 30
+    assert latest_valid_checkpoint(tmp_path / "ck") == 30
 
 
 def test_checkpoint_target_mismatch_is_clear(tmp_path: Path) -> None:
-    store = runs.CheckpointStore(tmp_path, max_to_keep=None)
+    store = CheckpointStore(tmp_path, max_to_keep=None)
     store.save(1, _state(), {})
     bad_shape = _state()
     bad_shape["params"]["w"] = jnp.zeros((7, 6), jnp.float32)
     want = r"\['params'\]\['w'\].*\(7, 5\).*\(7, 6\)"
-    with pytest.raises(runs.CheckpointMismatchError, match=want):
+    with pytest.raises(CheckpointMismatchError, match=want):
         store.restore_latest(bad_shape)
     bad_dtype = _state()
     bad_dtype["buffer"]["size"] = np.int64(11)
-    with pytest.raises(runs.CheckpointMismatchError, match="size.*int32.*int64"):
+    with pytest.raises(CheckpointMismatchError, match="size.*int32.*int64"):
         store.restore(1, bad_dtype)
     extra_leaf = {**_state(), "new": jnp.zeros(2)}
-    with pytest.raises(runs.CheckpointMismatchError, match=r"missing in checkpoint: \['new'\]"):
+    with pytest.raises(CheckpointMismatchError, match=r"missing in checkpoint: \['new'\]"):
         store.restore(1, extra_leaf)
     fewer = _state()
     del fewer["lr_scale"]
-    with pytest.raises(runs.CheckpointMismatchError, match="not in target: \\['lr_scale'\\]"):
+    with pytest.raises(CheckpointMismatchError, match="not in target: \\['lr_scale'\\]"):
         store.restore(1, fewer)
 
 
@@ -506,10 +529,10 @@ CORRUPTIONS = {
     "truncate_data_file": lambda d: os.truncate(p := _data_files(d)[0], p.stat().st_size // 2),
     "delete_data_file": lambda d: _data_files(d)[0].unlink(),
     "delete_orbax_metadata": lambda d: (d / "state" / "_METADATA").unlink(),
-    "remove_manifest": lambda d: (d / runs.MANIFEST_NAME).unlink(),
-    "truncate_manifest": lambda d: os.truncate(d / runs.MANIFEST_NAME, 50),
-    "edit_manifest_checksum": lambda d: (d / runs.MANIFEST_NAME).write_text(
-        (d / runs.MANIFEST_NAME).read_text().replace('"sha256": "', '"sha256": "0', 1)
+    "remove_manifest": lambda d: (d / MANIFEST_NAME).unlink(),
+    "truncate_manifest": lambda d: os.truncate(d / MANIFEST_NAME, 50),
+    "edit_manifest_checksum": lambda d: (d / MANIFEST_NAME).write_text(
+        (d / MANIFEST_NAME).read_text().replace('"sha256": "', '"sha256": "0', 1)
     ),
     "edit_extra": lambda d: next((d / "extra").glob("metadata")).write_text('{"step": 999}'),
 }
@@ -517,40 +540,40 @@ CORRUPTIONS = {
 
 @pytest.mark.parametrize("how", sorted(CORRUPTIONS))
 def test_corrupt_checkpoint_refused_and_falls_back(tmp_path: Path, how: str) -> None:
-    store = runs.CheckpointStore(tmp_path, max_to_keep=3)
+    store = CheckpointStore(tmp_path, max_to_keep=3)
     big = {"w": jnp.arange(20_000, dtype=jnp.float32), "k": jax.random.key_data(jax.random.key(1))}
     store.save(1, big, {"step": 1})
     store.save(2, jax.tree_util.tree_map(lambda x: x + 1, big), {"step": 2})
     CORRUPTIONS[how](tmp_path / "2")
-    with pytest.raises(runs.CheckpointCorruptError, match="step 2"):
+    with pytest.raises(CheckpointCorruptError, match="step 2"):
         store.verify(2)
     store.verify(1)
-    with pytest.raises(runs.CheckpointCorruptError):
+    with pytest.raises(CheckpointCorruptError):
         store.restore(2, big)
-    with pytest.warns(runs.CheckpointWarning, match="SKIPPED 1.*using step 1.*step 2"):
+    with pytest.warns(CheckpointWarning, match="SKIPPED 1.*using step 1.*step 2"):
         step, tree, extra = store.restore_latest(big)
     assert step == 1 and extra == {"step": 1}
     _assert_bit_equal(tree, big)
     # continuing from step 1 and saving step 2 again moves the bad one aside, loudly
-    with pytest.warns(runs.CheckpointWarning, match="moved invalid checkpoint step 2"):
+    with pytest.warns(CheckpointWarning, match="moved invalid checkpoint step 2"):
         store.save(2, big, {"step": 2})
     assert store.restore_latest(big)[0] == 2
     assert len(list((tmp_path / "quarantine").iterdir())) == 1
 
 
 def test_all_corrupt_raises_instead_of_starting_fresh(tmp_path: Path) -> None:
-    store = runs.CheckpointStore(tmp_path)
+    store = CheckpointStore(tmp_path)
     store.save(5, {"a": jnp.ones(3)}, {})
-    (tmp_path / "5" / runs.MANIFEST_NAME).unlink()
-    with pytest.raises(runs.CheckpointCorruptError, match="no checkpoint.*verifies"):
+    (tmp_path / "5" / MANIFEST_NAME).unlink()
+    with pytest.raises(CheckpointCorruptError, match="no checkpoint.*verifies"):
         store.restore_latest({"a": jnp.ones(3)})
-    with pytest.warns(runs.CheckpointWarning):
-        assert runs.latest_valid_checkpoint(tmp_path) is None
+    with pytest.warns(CheckpointWarning):
+        assert latest_valid_checkpoint(tmp_path) is None
 
 
 def test_interrupted_save_keeps_previous(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Crash after Orbax finalised but before the manifest; with max_to_keep=1."""
-    store = runs.CheckpointStore(tmp_path, max_to_keep=1)
+    store = CheckpointStore(tmp_path, max_to_keep=1)
     store.save(1, {"a": jnp.ones(3)}, {"s": 1})
 
     def boom(*_: object) -> None:
@@ -560,8 +583,8 @@ def test_interrupted_save_keeps_previous(tmp_path: Path, monkeypatch: pytest.Mon
     with pytest.raises(KeyboardInterrupt):
         store.save(2, {"a": jnp.full(3, 2.0)}, {"s": 2})
     assert store.steps() == [1, 2]
-    with pytest.warns(runs.CheckpointWarning, match="step 2: no manifest"):
-        step, tree, extra = runs.CheckpointStore(tmp_path).restore_latest({"a": jnp.ones(3)})
+    with pytest.warns(CheckpointWarning, match="step 2: no manifest"):
+        step, tree, extra = CheckpointStore(tmp_path).restore_latest({"a": jnp.ones(3)})
     assert step == 1 and extra == {"s": 1} and float(tree["a"][0]) == 1.0
 
 
@@ -571,7 +594,7 @@ def test_truncated_checkpoint_fallback_is_one_warning_not_asyncio_noise(tmp_path
     code = textwrap.dedent(
         f"""
         import numpy as np
-        from faultquad.training.runs import CheckpointStore
+        from faultquad.training.checkpoints import CheckpointStore
         rng = np.random.default_rng(0)
         tree = lambda s: {{f"a{{i}}": rng.random(1000 + i, np.float32) for i in range(300)}}
         store = CheckpointStore({str(tmp_path)!r})
@@ -594,7 +617,7 @@ def test_abandoned_read_filter_takes_both_asyncio_reports(tmp_path: Path) -> Non
     """Under load asyncio reports an abandoned read of a damaged checkpoint as "Future
     exception was never retrieved" instead of "Task ..."; both are dropped for our stores'
     paths, any other asyncio record passes."""
-    runs.CheckpointStore(tmp_path)  # registers its path
+    CheckpointStore(tmp_path)  # registers its path
     exc = ValueError(f'OUT_OF_RANGE: Error reading "000146/0" at local file "{tmp_path}/2/state/"')
     other = ValueError('OUT_OF_RANGE: Error reading "0" at local file "/elsewhere/2/state/"')
 
@@ -604,7 +627,7 @@ def test_abandoned_read_filter_takes_both_asyncio_reports(tmp_path: Path) -> Non
             (type(e), e, None),
         )  # fmt: skip
 
-    flt = runs._ABANDONED_READS
+    flt = _ABANDONED_READS
     assert not flt.filter(record("Future exception was never retrieved", exc))
     assert not flt.filter(record("Task exception was never retrieved", exc))
     assert flt.filter(record("Future exception was never retrieved", other))
@@ -612,7 +635,7 @@ def test_abandoned_read_filter_takes_both_asyncio_reports(tmp_path: Path) -> Non
 
 
 def test_bad_save_inputs(tmp_path: Path) -> None:
-    store = runs.CheckpointStore(tmp_path)
+    store = CheckpointStore(tmp_path)
     with pytest.raises(TypeError, match="JSON"):
         store.save(1, {"a": jnp.ones(1)}, {"x": object()})
     with pytest.raises(ValueError, match="non-negative"):
@@ -621,14 +644,14 @@ def test_bad_save_inputs(tmp_path: Path) -> None:
         store.save(1, {"name": np.asarray("abc")}, {})
     assert store.steps() == []
     with pytest.raises(ValueError, match="max_to_keep"):
-        runs.CheckpointStore(tmp_path, max_to_keep=0)
+        CheckpointStore(tmp_path, max_to_keep=0)
 
 
 SAVER = textwrap.dedent(
     """
     import sys, warnings
     import numpy as np, jax, jax.numpy as jnp
-    from faultquad.training.runs import CheckpointStore
+    from faultquad.training.checkpoints import CheckpointStore
 
     def tree(step):
         i = np.arange(300_000, dtype=np.uint32)
@@ -688,9 +711,9 @@ def test_sigkill_at_random_moments_leaves_valid_checkpoint(tmp_path: Path) -> No
                 proc.wait()
         saved = [int(x.split()[1]) for x in (line + out).splitlines() if x.startswith("saved")]
         last_saved = max(saved)
-        store = runs.CheckpointStore(ckdir, max_to_keep=2)
+        store = CheckpointStore(ckdir, max_to_keep=2)
         with __import__("warnings").catch_warnings():
-            __import__("warnings").simplefilter("ignore", runs.CheckpointWarning)
+            __import__("warnings").simplefilter("ignore", CheckpointWarning)
             step, tree, extra = store.restore_latest(ns["tree"](0))
         msg = f"seed={seed} trial={trial} delay={delay:.3f} saved={saved} steps={store.steps()}"
         assert step >= last_saved, msg  # the last confirmed save survived the kill
@@ -704,7 +727,7 @@ def test_sigkill_at_random_moments_leaves_valid_checkpoint(tmp_path: Path) -> No
 # ---------------------------------------------------------------------------------------------
 
 LOCK_HOLDER = (
-    "import sys; from faultquad.training.runs import RunLock; RunLock(sys.argv[1]).acquire(); "
+    "import sys; from faultquad.training.rundir import RunLock; RunLock(sys.argv[1]).acquire(); "
 )
 LOCK_HOLDER += "print('locked', flush=True); sys.stdin.read()"
 
@@ -719,9 +742,9 @@ def test_run_lock_one_writer_and_a_dead_holder_taken_over(tmp_path: Path) -> Non
     try:
         assert proc.stdout.readline().strip() == "locked"
         host = __import__("socket").gethostname()
-        with pytest.raises(runs.RunLockedError, match=f"in use by process {proc.pid} on host"):
-            runs.RunLock(tmp_path).acquire()
-        assert host in json.loads((tmp_path / runs.LOCK_NAME).read_text())["host"]
+        with pytest.raises(RunLockedError, match=f"in use by process {proc.pid} on host"):
+            RunLock(tmp_path).acquire()
+        assert host in json.loads((tmp_path / LOCK_NAME).read_text())["host"]
         os.kill(proc.pid, signal.SIGKILL)  # dies holding it: its record stays behind
         proc.wait(timeout=30)
     finally:
@@ -729,13 +752,13 @@ def test_run_lock_one_writer_and_a_dead_holder_taken_over(tmp_path: Path) -> Non
             proc.kill()
             proc.wait()
     with pytest.warns(RuntimeWarning, match=f"left by process {proc.pid} .* no longer runs"):
-        lock = runs.RunLock(tmp_path).acquire()
-    assert json.loads((tmp_path / runs.LOCK_NAME).read_text())["pid"] == os.getpid()
-    with pytest.raises(runs.RunLockedError, match=f"process {os.getpid()}"):
-        runs.RunLock(tmp_path).acquire()  # one writer, also within a process
+        lock = RunLock(tmp_path).acquire()
+    assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
+    with pytest.raises(RunLockedError, match=f"process {os.getpid()}"):
+        RunLock(tmp_path).acquire()  # one writer, also within a process
     lock.release()
-    assert (tmp_path / runs.LOCK_NAME).read_text() == ""
-    with runs.RunLock(tmp_path):  # released: free again, without a warning
+    assert (tmp_path / LOCK_NAME).read_text() == ""
+    with RunLock(tmp_path):  # released: free again, without a warning
         pass
 
 
@@ -745,12 +768,12 @@ def test_run_lock_one_writer_and_a_dead_holder_taken_over(tmp_path: Path) -> Non
 
 
 def test_seed_everything() -> None:
-    k1, k2 = runs.seed_everything(3), runs.seed_everything(3)
+    k1, k2 = seed_everything(3), seed_everything(3)
     assert np.array_equal(jax.random.key_data(k1), jax.random.key_data(k2))
     a = jax.random.normal(k1, (4,))
-    assert not np.array_equal(a, jax.random.normal(runs.seed_everything(4), (4,)))
-    assert np.array_equal(runs.host_rng(3).random(3), runs.host_rng(3).random(3))
-    assert not np.array_equal(runs.host_rng(3).random(3), runs.host_rng(3, 1).random(3))
+    assert not np.array_equal(a, jax.random.normal(seed_everything(4), (4,)))
+    assert np.array_equal(host_rng(3).random(3), host_rng(3).random(3))
+    assert not np.array_equal(host_rng(3).random(3), host_rng(3, 1).random(3))
     for bad in (-1, 2**32, 1.5, True, "1"):
         with pytest.raises(ValueError, match="seed"):
-            runs.seed_everything(bad)  # type: ignore[arg-type]
+            seed_everything(bad)  # type: ignore[arg-type]

@@ -19,7 +19,9 @@ from tiny_configs import tiny_train_config
 
 from faultquad import train as train_cli
 from faultquad.agents.pearl import train
-from faultquad.training import runs
+from faultquad.training.checkpoints import CheckpointError, CheckpointStore
+from faultquad.training.config import config_from_dict, config_to_dict, parse_args_and_config
+from faultquad.training.metrics_log import MetricsLogger
 
 
 def tiny(tmp_path, **kw) -> train.TrainConfig:
@@ -81,8 +83,8 @@ def test_ctrl_c_checkpoints_exits_130_and_resumes_bit_identically(
 ):
     cfg = tiny(tmp_path, name="sigint", iterations=5, checkpoint_every=10)
     cfg_file = tmp_path / "cfg.json"
-    cfg_file.write_text(json.dumps(runs.config_to_dict(cfg)))
-    log = runs.MetricsLogger.log
+    cfg_file.write_text(json.dumps(config_to_dict(cfg)))
+    log = MetricsLogger.log
 
     def log_then_ctrl_c(self, step, metrics):
         rec = log(self, step, metrics)
@@ -90,13 +92,13 @@ def test_ctrl_c_checkpoints_exits_130_and_resumes_bit_identically(
             os.kill(os.getpid(), signal.SIGINT)  # a real SIGINT, as from the terminal
         return rec
 
-    monkeypatch.setattr(runs.MetricsLogger, "log", log_then_ctrl_c)
+    monkeypatch.setattr(MetricsLogger, "log", log_then_ctrl_c)
     assert train_cli.main(["--config", str(cfg_file), "--quiet"]) == 130
     path = tmp_path / "sigint"
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"interrupted: checkpoint at step 2 written in '{path}'; continue with --resume {path}"
     )
-    monkeypatch.setattr(runs.MetricsLogger, "log", log)
+    monkeypatch.setattr(MetricsLogger, "log", log)
     assert train_cli.main(["--resume", str(path), "--iterations", "3", "--quiet"]) == 0
     _, _, resumed, step = train.load_run(path)
     assert step == 3 and _leaves_equal(resumed, _run(trainer, 3))
@@ -105,7 +107,7 @@ def test_ctrl_c_checkpoints_exits_130_and_resumes_bit_identically(
 @pytest.mark.slow
 def test_corrupt_checkpoint_is_refused_and_previous_used(tmp_path):
     path = train.train(tiny(tmp_path, name="c", iterations=2), quiet=True)
-    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    store = CheckpointStore(path / "checkpoints", create=False)
     assert store.steps() == [1, 2]
     # Flip bytes in the newest checkpoint's largest data file.
     files = [f for f in (path / "checkpoints" / "2").rglob("*") if f.is_file()]
@@ -114,7 +116,7 @@ def test_corrupt_checkpoint_is_refused_and_previous_used(tmp_path):
     for i in range(0, len(data), max(1, len(data) // 50)):
         data[i] ^= 0xFF
     target.write_bytes(bytes(data))
-    with pytest.raises(runs.CheckpointError):
+    with pytest.raises(CheckpointError):
         store.verify(2)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -179,17 +181,17 @@ def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
         assert getattr(TrainConfig().env.reward, term) == default
         assert getattr(train_mb.MBTrainConfig().env.reward, term) == default
         for cls in (TrainConfig, train_mb.MBTrainConfig):
-            old = runs.config_to_dict(cls())
+            old = config_to_dict(cls())
             del old["env"]["reward"][term]
-            assert getattr(runs.config_from_dict(cls, old, stored=True).env.reward, term) == 0.0
-            user = runs.config_from_dict(cls, old).env.reward  # a user's file
+            assert getattr(config_from_dict(cls, old, stored=True).env.reward, term) == 0.0
+            user = config_from_dict(cls, old).env.reward  # a user's file
             assert getattr(user, term) == default
     # an env section stored by the first design: capped terms (1) and (3), no later terms
-    env_section = runs.config_to_dict(TrainConfig().env)
+    env_section = config_to_dict(TrainConfig().env)
     for late in ("heading", "velocity_tracking", "foot_forward", "pose"):
         del env_section["reward"][late]
     env_section["reward"].update(forward_velocity=1.0, foot_direction=0.1)
-    loaded = runs.config_from_dict(fq_env.EnvConfig, env_section, stored=True).reward
+    loaded = config_from_dict(fq_env.EnvConfig, env_section, stored=True).reward
     assert (loaded.heading, loaded.velocity_tracking, loaded.foot_forward) == (0.0, 0.0, 0.0)
     assert loaded.pose == 0.0
     assert (loaded.forward_velocity, loaded.foot_direction) == (1.0, 0.1)
@@ -199,10 +201,10 @@ def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
 
 
 def test_presets_set_the_method_defaults():
-    cfg = runs.config_from_dict(train.TrainConfig, train.PRESETS["noref_sac"])
+    cfg = config_from_dict(train.TrainConfig, train.PRESETS["noref_sac"])
     assert cfg.env.action.mode == "absolute" and cfg.agent.latent_size == 0
     assert cfg.train_locks == "all8"
-    cfg = runs.config_from_dict(train.TrainConfig, train.PRESETS["ref_metarl"])
+    cfg = config_from_dict(train.TrainConfig, train.PRESETS["ref_metarl"])
     assert cfg.env.action.mode == "residual" and cfg.agent.latent_size == 5
     assert cfg.train_locks == "train"
 
@@ -233,15 +235,15 @@ def test_cpu_defaults_and_the_gpu_config_that_sets_pearls_values_back():
     assert (cpu.iterations, cpu.critic_warmup_iterations) == (80, 40)
     assert (cpu.agent.initial_log_std, cpu.agent.policy_mean_reg) == (-1.5, 10.0)
     toml = Path(__file__).resolve().parents[1] / "experiments/configs/gpu_ref_metarl.toml"
-    gpu, _ = runs.parse_args_and_config(
+    gpu, _ = parse_args_and_config(
         train.TrainConfig, ["--config", str(toml), "--preset", "ref_metarl"], train.PRESETS
     )
     assert gpu.critic_warmup_iterations == 0
     assert (gpu.agent.initial_log_std, gpu.agent.policy_mean_reg) == (0.0, 1e-3)
     assert (gpu.agent.reward_scale, gpu.agent.alpha, gpu.agent.learn_alpha) == (20.0, 0.1, True)
-    old = runs.config_to_dict(cpu)
+    old = config_to_dict(cpu)
     del old["agent"]["initial_log_std"]
-    assert runs.config_from_dict(train.TrainConfig, old, stored=True).agent.initial_log_std == 0.0
+    assert config_from_dict(train.TrainConfig, old, stored=True).agent.initial_log_std == 0.0
 
 
 def test_observation_normalisation_follows_the_layout():

@@ -19,7 +19,7 @@ from faultquad.agents.mb.controller import array_hooks
 from faultquad.agents.pearl import networks as nets
 from faultquad.agents.pearl.replay import transition_to_context
 from faultquad.envs import env as fq_env
-from faultquad.training import runs
+from faultquad.training.config import config_from_dict
 
 PROTOCOLS: tuple[str, ...] = ("explore", "online")
 
@@ -457,13 +457,9 @@ class MBSpec(AgentSpec):
         cls = GrBALConfig if method == "grbal" else ReBALConfig
         return MBSpec(
             method=method,
-            model=runs.config_from_dict(
-                cls, manifest.get(method) or {}, source=source, stored=True
-            ),
-            mpc=runs.config_from_dict(
-                MPCConfig, manifest.get("mpc") or {}, source=source, stored=True
-            ),
-            env=runs.config_from_dict(
+            model=config_from_dict(cls, manifest.get(method) or {}, source=source, stored=True),
+            mpc=config_from_dict(MPCConfig, manifest.get("mpc") or {}, source=source, stored=True),
+            env=config_from_dict(
                 fq_env.EnvConfig, manifest.get("env") or {}, source=source, stored=True
             ),
             controller=controller,

@@ -19,7 +19,7 @@ from faultquad.envs import faults
 from faultquad.eval import metrics
 from faultquad.eval.agents import EvaluationError, MBSpec, Protocol
 from faultquad.eval.sweep import SweepResult
-from faultquad.training import runs
+from faultquad.training.rundir import writable_dir_problem
 
 TRAJECTORY_STRIDE = 5  # control steps between the saved trajectory points (0.1 s)
 
@@ -276,7 +276,7 @@ def check_out_dir(out: Path, overwrite: bool = False) -> None:
     directory that is new or empty (or ``overwrite``)."""
     if out.exists() and not out.is_dir():
         raise EvaluationError(f"--out {out}: exists and is not a directory")
-    problem = runs.writable_dir_problem(out)
+    problem = writable_dir_problem(out)
     if problem is not None:
         raise EvaluationError(f"--out {out}: {problem}")
     if out.is_dir() and any(out.iterdir()) and not overwrite:

@@ -25,7 +25,7 @@ from faultquad.eval.agents import (
     PearlSpec,
     ReferenceSpec,
 )
-from faultquad.training import runs
+from faultquad.training.config import config_from_dict
 
 REFERENCE = "reference"
 
@@ -128,7 +128,7 @@ def load_export_source(export_dir: str | Path) -> PolicySource:
             f"{d}: encoder context_dim {context_dim} fits neither (s, a, r) nor (s, a, r, s')"
         )
     add_seed = lambda tree: jax.tree.map(lambda x: x[None], tree)  # noqa: E731
-    env_config = runs.config_from_dict(
+    env_config = config_from_dict(
         fq_env.EnvConfig, manifest.get("env") or {}, source=str(d), stored=True
     )
     mode = manifest["action"]["mode"]

@@ -18,7 +18,20 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from faultquad import __version__
-from faultquad.training import distributed, runs
+from faultquad.training import distributed
+from faultquad.training.atomic_files import atomic_write_json
+from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.config import config_to_dict
+from faultquad.training.metrics_log import MetricsLogger, ProgressTracker
+from faultquad.training.rundir import (
+    RunDir,
+    TrainingInterrupted,
+    TrainingSession,
+    check_resume_iterations,
+    check_run_root,
+    print_compile_time,
+    training_session,
+)
 
 Step = Callable[[Any, int], tuple[Any, dict[str, float]]]
 
@@ -82,8 +95,8 @@ def train(
 
     A resumed run takes its stored config; ``iterations`` may extend it (not shorten it below
     the checkpointed steps). Every check runs before anything is written; the run directory
-    has one writer (:class:`faultquad.training.runs.RunLock`); Ctrl-C checkpoints and raises
-    :class:`faultquad.training.runs.TrainingInterrupted`. Multi-process runs of a
+    has one writer (:class:`faultquad.training.rundir.RunLock`); Ctrl-C checkpoints and raises
+    :class:`faultquad.training.rundir.TrainingInterrupted`. Multi-process runs of a
     ``spec.multi_process`` trainer
     (:func:`faultquad.training.distributed.maybe_initialize_distributed`): every process
     computes, only process 0 writes the run directory (give ``--name`` so all processes agree on
@@ -94,7 +107,7 @@ def train(
         path = Path(resume)
         if not (path / "config.json").is_file():
             raise FileNotFoundError(f"--resume {path}: not a run directory (no config.json)")
-        run_dir = runs.RunDir(path.parent, path.name, resume=True)
+        run_dir = RunDir(path.parent, path.name, resume=True)
     else:
         if config is None:
             raise ValueError("train() needs a config for a new run")
@@ -102,14 +115,14 @@ def train(
         name = config.name or f"{config.method}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
         if not main:  # process 0 alone creates and writes the run directory
             return _train_worker(spec, config, None, Path(config.run_root) / name)
-        runs.check_run_root(config.run_root)
-        run_dir = runs.RunDir(config.run_root, name)
+        check_run_root(config.run_root)
+        run_dir = RunDir(config.run_root, name)
     if not main:
         config = run_dir.load_config(spec.config_class)
         if iterations is not None:
             config = dataclasses.replace(config, iterations=iterations)
         return _train_worker(spec, config, run_dir.path / "checkpoints", run_dir.path)
-    with runs.training_session(run_dir, quiet) as session:
+    with training_session(run_dir, quiet) as session:
         if resume:
             stored = run_dir.load_config(spec.config_class)
             config = stored
@@ -122,9 +135,9 @@ def train(
         if state is None and spec.init_early:
             state = spec.init(config, trainer)
         if resume:
-            runs.check_resume_iterations(config.iterations, start, run_dir.path)
+            check_resume_iterations(config.iterations, start, run_dir.path)
             if config != stored:  # the stored config, with more iterations
-                runs.atomic_write_json(run_dir.config_path, runs.config_to_dict(config))
+                atomic_write_json(run_dir.config_path, config_to_dict(config))
             session.say(
                 f"resumed from step {start} (of {config.iterations})"
                 if start
@@ -144,7 +157,7 @@ def train(
         finally:
             logger.close()
         if stop == "interrupted":
-            raise runs.TrainingInterrupted(step, run_dir.path)
+            raise TrainingInterrupted(step, run_dir.path)
     return run_dir.path
 
 
@@ -162,7 +175,7 @@ def _resumed_wall_s(extra: dict[str, Any], logger: Any, start: int) -> float:
 
 
 def _restore(
-    spec: TrainerSpec, trainer: Any, store: runs.CheckpointStore | None
+    spec: TrainerSpec, trainer: Any, store: CheckpointStore | None
 ) -> tuple[int, Any, dict[str, Any]]:
     """(start iteration, state on the run's devices, the checkpoint's extra JSON) of the newest
     checkpoint in ``store``; (0, None, {}) without one."""
@@ -179,11 +192,11 @@ def _train_worker(spec: TrainerSpec, config: Any, checkpoints: Path | None, path
     trainer = spec.validate(config)
     store = None
     if checkpoints is not None and checkpoints.is_dir():
-        store = runs.CheckpointStore(checkpoints, max_to_keep=None, create=False)
+        store = CheckpointStore(checkpoints, max_to_keep=None, create=False)
     start, state, _ = _restore(spec, trainer, store)
     if state is None:
         state = spec.init(config, trainer)
-    with runs.training_session(None, quiet=True) as session:
+    with training_session(None, quiet=True) as session:
         _loop(spec, config, trainer, state, start, None, None, session, 0.0)
     return path
 
@@ -194,9 +207,9 @@ def _loop(
     trainer: Any,
     state: Any,
     start: int,
-    store: runs.CheckpointStore | None,
-    logger: runs.MetricsLogger | None,
-    session: runs.TrainingSession,
+    store: CheckpointStore | None,
+    logger: MetricsLogger | None,
+    session: TrainingSession,
     wall0: float,
 ) -> tuple[str, int]:
     """Iterations ``start..config.iterations``; ``store`` / ``logger`` None on other processes
@@ -209,10 +222,10 @@ def _loop(
     t_start = time.time()  # wall_s and the time limit count the compilation
     compile_ahead = spec.compile_ahead(config, trainer, state, start)
     if compile_ahead is not None:
-        runs.print_compile_time(session.say, *compile_ahead)
+        print_compile_time(session.say, *compile_ahead)
     if session.stop_requested and processes == 1:
         raise KeyboardInterrupt
-    progress = runs.ProgressTracker(
+    progress = ProgressTracker(
         config.iterations, start_step=start,
         time_left_s=config.time_limit_s - (time.time() - t_start) if config.time_limit_s > 0
         else None,

@@ -35,7 +35,11 @@ from faultquad.agents.mb.rebal import (
 )
 from faultquad.envs import actions, faults
 from faultquad.envs import env as fq_env
-from faultquad.training import loop, runs
+from faultquad.training import loop
+from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.config import config_to_dict, stored_method
+from faultquad.training.rundir import RunDir
+from faultquad.training.seeding import seed_everything
 
 Array = jax.Array
 Method = Literal["grbal", "rebal"]
@@ -307,7 +311,7 @@ class MBTrainer:
         )
 
     def init(self, seed: int) -> MBState:
-        return self._init_jit(runs.seed_everything(seed))
+        return self._init_jit(seed_everything(seed))
 
     @functools.cached_property
     def _init_jit(self):
@@ -452,10 +456,10 @@ def manifest_for(config: MBTrainConfig) -> dict[str, Any]:
         "method": config.method,
         "kind": "model_based",
         "action": {"mode": action_cfg.mode, "bound": [float(b) for b in action_cfg.bound()]},
-        "env": runs.config_to_dict(config.env),
+        "env": config_to_dict(config.env),
         "train_locks": config.train_locks,
-        "mpc": runs.config_to_dict(config.mpc),
-        config.method: runs.config_to_dict(config.model_config),
+        "mpc": config_to_dict(config.mpc),
+        config.method: config_to_dict(config.model_config),
         "controller": "faultquad.agents.mb.train.load_mb_controller",
     }
 
@@ -571,9 +575,9 @@ def load_run(run_dir: str | Path) -> tuple[MBTrainConfig, MBTrainer, MBState, in
     path = Path(run_dir)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
-    config = runs.RunDir(path.parent, path.name, resume=True).load_config(MBTrainConfig)
+    config = RunDir(path.parent, path.name, resume=True).load_config(MBTrainConfig)
     trainer = MBTrainer.build(config)
-    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    store = CheckpointStore(path / "checkpoints", create=False)
     restored = store.restore_latest(trainer.abstract_state())
     if restored is None:
         raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
@@ -593,4 +597,4 @@ def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dic
 
 def is_mb_run(run_dir: str | Path) -> bool:
     """Whether ``run_dir`` holds a GrBAL/ReBAL run (its ``config.json`` method)."""
-    return runs.stored_method(run_dir) in METHODS
+    return stored_method(run_dir) in METHODS

@@ -41,7 +41,10 @@ from faultquad.agents.pearl.replay import (
 from faultquad.common import fields
 from faultquad.envs import actions, faults, layout
 from faultquad.envs import env as fq_env
-from faultquad.training import distributed, loop, runs
+from faultquad.training import distributed, loop
+from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.config import config_from_dict, config_to_dict
+from faultquad.training.seeding import check_seed
 
 Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
 Collection = Literal["explore", "episode", "iteration"]
@@ -197,7 +200,7 @@ class TrainConfig:
                 f"TrainConfig.context_windows must be >= 1, got {self.context_windows}"
             )
         try:
-            runs.check_seed(self.seed)
+            check_seed(self.seed)
         except ValueError as e:
             raise ValueError(f"TrainConfig.{e}") from None
         if not self.time_limit_s >= 0:
@@ -736,8 +739,8 @@ def manifest_for(config: TrainConfig) -> dict[str, Any]:
             "scale": OBS_SCALE.tolist(),
             "formula": "(obs - offset) * scale",
         },
-        "generator": runs.config_to_dict(config.env.gait),
-        "env": runs.config_to_dict(config.env),
+        "generator": config_to_dict(config.env.gait),
+        "env": config_to_dict(config.env),
         "train_locks": config.train_locks,
     }
 
@@ -748,9 +751,9 @@ def load_run(run_dir: str | Path) -> tuple[TrainConfig, Trainer, TrainState, int
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
     data = json.loads((path / "config.json").read_text())
-    config = runs.config_from_dict(TrainConfig, data, source=str(path), stored=True)
+    config = config_from_dict(TrainConfig, data, source=str(path), stored=True)
     trainer = Trainer.build(config)
-    store = runs.CheckpointStore(path / "checkpoints", create=False)
+    store = CheckpointStore(path / "checkpoints", create=False)
     restored = store.restore_latest(_abstract_state(trainer))
     if restored is None:
         raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
