@@ -29,6 +29,7 @@ from faultquad.agents.mb import train as tmb
 from faultquad.agents.pearl.train import TrainConfig
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults, robot
+from faultquad.envs.layout import OBS_SIZE, OBS_SLICES
 from faultquad.eval import agents, metrics, sources, sweep
 from faultquad.export import export, inference
 
@@ -363,7 +364,8 @@ def sharded_proc(grbal_run, tmp_path_factory):
     """``python -m faultquad.evaluate GRBAL --devices 2`` on 2 forced CPU devices, started in
     the background (it compiles while this process trains rebal and runs its own sweep)."""
     out = tmp_path_factory.mktemp("mb_sharded")
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = {**os.environ, "XLA_FLAGS": flags.strip()}
     env["JAX_PLATFORMS"] = "cpu"
     cmd = [sys.executable, "-m", "faultquad.evaluate", str(grbal_run), *EVAL]
     cmd += ["--devices", "2", "--out", str(out)]
@@ -563,8 +565,8 @@ def test_mb_export_plays_in_mujoco_through_its_mpc(mb_export, capsys):
     assert set(crit) >= {"x_distance", "cos_theta", "yaw", "fall_rate"}
     ctl, _ = play.load(mb_export)
     ctl.reset()
-    obs = np.zeros(37, np.float32)
-    obs[9:21] = robot.J_INIT
+    obs = np.zeros(OBS_SIZE, np.float32)
+    obs[OBS_SLICES["joint_pos"]] = robot.J_INIT
     q = ctl.step(obs, np.full(4, 30.0))
     lo, hi = np.asarray(robot.JOINT_RANGE).T
     assert q.shape == (12,) and np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)

@@ -16,7 +16,10 @@ from faultquad.agents.pearl import networks as nets
 from faultquad.agents.pearl import train
 from faultquad.agents.pearl.replay import transition_to_context
 from faultquad.envs import env as fq_env
+from faultquad.envs.layout import OBS_SLICES
 from faultquad.training.config import config_from_dict, config_to_dict
+
+_VELOCITY_PARTS = ("base_lin_vel", "base_ang_vel", "joint_vel")
 
 W = 3
 
@@ -63,7 +66,7 @@ def test_windows_are_the_first_transitions_of_one_episode(history):
             length = int(s.windows.data.length[t, slot])
             tr = jax.tree.map(lambda x, t=t, slot=slot: x[t, slot], s.windows.data.transitions)
             assert 1 <= length <= W
-            vel = np.concatenate([tr.obs[0][0:3], tr.obs[0][6:9], tr.obs[0][21:33]])
+            vel = np.concatenate([tr.obs[0][OBS_SLICES[k]] for k in _VELOCITY_PARTS])
             np.testing.assert_allclose(vel, 0.0, atol=1e-6)  # episode start: at rest
             for i in range(length - 1):
                 np.testing.assert_array_equal(tr.next_obs[i], tr.obs[i + 1])

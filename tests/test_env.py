@@ -350,8 +350,9 @@ def test_feet_world_positions_equal_mujoco_kinematics():
 
 
 def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
-    """An auto-reset env carries exactly the state fields, obs and info of ``env.reset`` (which
-    runs kinematics); its next step equals stepping that full reset; an exploded env leaves no
+    """An auto-reset env carries the state fields, obs and info of ``env.reset`` (which runs
+    kinematics) to float rounding (the two are different XLA programs: 1 ulp of the joint noise
+    may differ); its next step equals stepping that full reset; an exploded env leaves no
     NaN anywhere in the batch state."""
     vec = E.VecEnv(env, faults.parse_fault_set("train"), num_envs=3)
     state = jax.jit(vec.reset)(jax.random.PRNGKey(4))
@@ -380,8 +381,8 @@ def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
             jax.tree.leaves(getattr(full.data, f)),
             strict=True,
         ):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f)
-    np.testing.assert_array_equal(np.asarray(one.obs), np.asarray(full.obs))
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, err_msg=f)
+    np.testing.assert_allclose(np.asarray(one.obs), np.asarray(full.obs), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.asarray(one.info["foot_pos"]), np.asarray(full.info["foot_pos"]))
     # Stepping the auto-reset env equals stepping the fully consistent reset.
     a = jnp.asarray(robot.J_INIT, jnp.float32)

@@ -66,44 +66,34 @@ def _build(
 
 
 def sweep_fn(
-    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
-) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
-    """``(env, sweep)``, the jitted sweep ``(params, faults (L, 12), keys (S, E))`` -> records
-    ``(L, S, E, ...)``: a vmap over (lock, seed, episode) of :func:`make_episode_fn` (``params``
-    with a leading seed axis on ``source.agent.seed_axes``). Cached on what it depends on
-    (``agent.program_key``), so a run and its export share one compiled program."""
-    key = (source.agent.program_key(protocol), env_config, record_qpos)
-    if key not in _SWEEP_CACHE:
-        env, ep = _build(source, env_config, protocol, record_qpos)
-        over_e = jax.vmap(ep, in_axes=(None, None, 0))
-        over_s = jax.vmap(over_e, in_axes=(source.agent.seed_axes, None, 0))
-        over_l = jax.vmap(over_s, in_axes=(None, 0, None))
-        _SWEEP_CACHE[key] = (env, jax.jit(over_l))
-    return _SWEEP_CACHE[key]
-
-
-def sharded_sweep_fn(
     source: PolicySource,
     env_config: fq_env.EnvConfig,
     protocol: Protocol,
     record_qpos: bool,
-    num_devices: int,
+    num_devices: int = 1,
 ) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
-    """:func:`sweep_fn` with the (lock x episode) batch sharded over ``num_devices`` devices.
+    """``(env, sweep)``, the jitted sweep ``(params, faults (L, 12), keys (S, E))`` -> numpy
+    records ``(L, S, E, ...)`` (``params`` with a leading seed axis on
+    ``source.agent.seed_axes``).
 
-    Same signature and result ``(L, S, E, ...)``; inside, a vmap over seeds of a vmap over the
-    flattened, padded lock x episode axis, jitted with that axis split over the mesh (params
-    replicated)."""
-    key = ("sharded", num_devices, source.agent.program_key(protocol), env_config, record_qpos)
+    Inside: a vmap over seeds of a vmap over the flattened lock x episode axis of
+    :func:`make_episode_fn` (two vmap levels, not three: tracing the episode's scans costs
+    about twice as much per level). ``num_devices`` > 1 pads that axis to a multiple of the
+    device count and splits it over a mesh (params replicated). Cached on what it depends on
+    (``agent.program_key``), so a run and its export share one compiled program."""
+    key = (num_devices, source.agent.program_key(protocol), env_config, record_qpos)
     if key not in _SWEEP_CACHE:
         env, ep = _build(source, env_config, protocol, record_qpos)
-        mesh = distributed.make_mesh(num_devices)
         over_m = jax.vmap(ep, in_axes=(None, 0, 0))
         over_s = jax.vmap(over_m, in_axes=(source.agent.seed_axes, None, 0))
-        rep = distributed.replicated_sharding(mesh)
-        items = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(0))
-        per_seed = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(1))
-        jitted = jax.jit(over_s, in_shardings=(rep, items, per_seed), out_shardings=per_seed)
+        if num_devices > 1:
+            mesh = distributed.make_mesh(num_devices)
+            rep = distributed.replicated_sharding(mesh)
+            items = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(0))
+            per_seed = jax.sharding.NamedSharding(mesh, distributed.sharded_spec(1))
+            jitted = jax.jit(over_s, in_shardings=(rep, items, per_seed), out_shardings=per_seed)
+        else:
+            jitted = jax.jit(over_s)
 
         def run(params: Any, fault: Any, keys: jax.Array) -> dict[str, np.ndarray]:
             num_locks = jax.tree.leaves(fault)[0].shape[0]
@@ -181,7 +171,7 @@ def evaluate_source(
 ) -> SweepResult:
     """Run one source's whole sweep (one jitted call) and compute the Table III criteria.
 
-    ``num_devices`` > 1 (0: all) shards the sweep (:func:`sharded_sweep_fn`)."""
+    ``num_devices`` > 1 (0: all) shards the sweep over that many devices (:func:`sweep_fn`)."""
     if seeds < 1 or episodes < 1:
         raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
     protocol = protocol or Protocol()
@@ -193,10 +183,7 @@ def evaluate_source(
         num_devices = distributed.resolve_num_devices(num_devices)
     except ValueError as e:
         raise EvaluationError(f"--devices: {e}") from None
-    if num_devices > 1:
-        env, fn = sharded_sweep_fn(source, env_config, protocol, record_qpos, num_devices)
-    else:
-        env, fn = sweep_fn(source, env_config, protocol, record_qpos)
+    env, fn = sweep_fn(source, env_config, protocol, record_qpos, num_devices)
     if source.num_trained_seeds > 1:
         n_seeds = min(seeds, source.num_trained_seeds)
         seed_axis = f"trained seeds 0..{n_seeds - 1}"
