@@ -15,7 +15,8 @@ Checked (same seed, tiny sizes):
   the one-device step on the whole batch for the critic and encoder (whose loss does not draw
   per-sample noise) within 1e-5, and a one-device data-parallel reference (``vmap`` with the same
   axis name) for all parameters;
-* ``eval``: a sharded sweep (padded lock x episode batch) equals the unsharded sweep exactly.
+* ``eval``: a sharded sweep (padded lock x episode batch) of a two-seed actor equals the
+  unsharded sweep exactly.
 """
 
 from __future__ import annotations
@@ -139,7 +140,9 @@ SCRIPT = textwrap.dedent(
 
     # ---- evaluation: sharded sweep == unsharded sweep, exactly
     env_cfg = fq_env.EnvConfig(episode_length_s=0.1)
-    pnets = losses.make_networks_from_config(37, 12, dataclasses.replace(agent, latent_size=2))
+    # a context-free actor (latent size 0): the sharding of the sweep is the same for every
+    # agent, and this episode has no exploration episode to trace
+    pnets = losses.make_networks_from_config(37, 12, dataclasses.replace(agent, latent_size=0))
     params = jax.tree.map(lambda x: x[None], pnets.init_params(jax.random.PRNGKey(4)))
     src = sources.PolicySource(
         name="tiny", kind="export", path=None, env_config=env_cfg,
