@@ -3,7 +3,7 @@
 * XLA compiles with its cheapest CPU backend passes: the tests run tiny batches, so compilation,
   not execution, is their cost (a tiny training iteration compiles in about 2/3 of the time).
   Production runs never see these flags; numbers agree with the default build to float rounding.
-* One persistent compilation cache (in the system temp folder, at most 1 GiB) for the session,
+* One persistent compilation cache (in the system temp folder, about 45 MB) for the session,
   its pytest-xdist workers and the subprocesses the tests start (they inherit the environment),
   so a program compiled once is loaded, not recompiled, wherever it recurs; a later session
   loads what is unchanged.
@@ -24,4 +24,3 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "faultquad-tests-jax-cache")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2**30))  # bytes; least recent go first

@@ -556,6 +556,7 @@ def test_mb_sharded_sweep_equals_unsharded(sharded_proc, mb_sweep):
             np.testing.assert_allclose(sh[k], one[k], rtol=0, atol=1e-5, err_msg=k)
 
 
+@pytest.mark.slow
 def test_mb_export_plays_in_mujoco_through_its_mpc(mb_export, capsys):
     """python -m faultquad.play on a GrBAL export: online adaptation + MPC in MuJoCo C, the
     same steps as the MJX sweep's episode hooks take (the actions stay in [-1, 1] and the

@@ -52,6 +52,7 @@ def _rows(tr, n=None):
     return [tr.obs[i] for i in range(tr.obs.shape[0] if n is None else n)]
 
 
+@pytest.mark.slow
 def test_windows_are_the_first_transitions_of_one_episode(history):
     """A stored full window chains (s'_i = s_{i+1}), starts at a reset pose (zero velocities)
     and its rows are transitions of the same task's replay."""
@@ -76,6 +77,7 @@ def test_windows_are_the_first_transitions_of_one_episode(history):
     assert checked >= 4
 
 
+@pytest.mark.slow
 def test_latent_held_within_an_episode_and_switched_after_the_window(history):
     """Between two iterations of one episode z changes exactly when the step count crosses the
     window's end; the posterior sums equal the product of Gaussians of the env's window."""
@@ -102,6 +104,7 @@ def test_latent_held_within_an_episode_and_switched_after_the_window(history):
         assert np.all(np.isfinite(mu)) and np.all(var > 0)
 
 
+@pytest.mark.slow
 def test_learning_iteration_trains_the_encoder_on_windows(history):
     """A learning iteration on the window buffer changes the encoder and reports a finite KL."""
     trainer, states = history
@@ -113,6 +116,7 @@ def test_learning_iteration_trains_the_encoder_on_windows(history):
     assert np.isfinite(float(metrics["kl"][0])) and float(metrics["kl"][0]) > 0
 
 
+@pytest.mark.slow
 def test_episode_collection_holds_z_between_resets(tmp_path):
     """collection=episode: z changes only where an episode ended (a new draw at the reset),
     never inside an episode; no windows are kept."""

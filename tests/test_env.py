@@ -92,6 +92,7 @@ def _c_rollout(env, qpos0, targets, lock_mask, lock_angle):
     return out
 
 
+@pytest.mark.slow
 def test_mjx_matches_plain_mujoco(env, vreset, vstep):
     """A short rollout under the same controls agrees with MuJoCo C (float32 vs float64)."""
     specs = ["none", "FR_knee"]
@@ -123,6 +124,7 @@ def test_mjx_matches_plain_mujoco(env, vreset, vstep):
             )
 
 
+@pytest.mark.slow
 def test_locks_hold_under_random_commands(vreset, vstep):
     """Each of the 12 motors locked in turn holds within 0.01 rad for 2 s of random commands."""
     specs = list(faults.ALL12_LOCKS)
@@ -150,6 +152,7 @@ def test_locks_hold_under_random_commands(vreset, vstep):
     assert np.median(spread[others]) > 0.3
 
 
+@pytest.mark.slow
 def test_unlocked_joints_track_pd_targets(vreset, vstep):
     """Held targets are reached up to the static sag under the robot's weight (~load / kp)."""
     state = _reset(vreset, ["none", "HL_hip"], seed=3)
@@ -166,6 +169,7 @@ def test_unlocked_joints_track_pd_targets(vreset, vstep):
     assert abs(q[1, hl_hip] - faults.DEFAULT_LOCK_ANGLE_BY_KIND["hip"]) < 0.01
 
 
+@pytest.mark.slow
 def test_stands_still_for_10s(vreset, vstep):
     state = _reset(vreset, ["none"], seed=4)
     stand = jnp.asarray(robot.J_INIT[None], jnp.float32)
@@ -185,6 +189,7 @@ def test_stands_still_for_10s(vreset, vstep):
     )
 
 
+@pytest.mark.slow
 def test_one_compilation_serves_all_faults(env):
     traces = []
 
@@ -202,6 +207,7 @@ def test_one_compilation_serves_all_faults(env):
     assert vstep._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_lock_onset_mid_episode(vreset, vstep):
     """A lock with onset 0.4 s lets the joint move before and holds it after the onset."""
     state = _reset(vreset, ["FR_knee@1.5:0.4"], seed=5)
@@ -217,6 +223,7 @@ def test_lock_onset_mid_episode(vreset, vstep):
     assert np.abs(qs[30:] - 1.5).max() < 0.01  # from 0.2 s after the onset on, held at 1.5 rad
 
 
+@pytest.mark.slow
 def test_nan_resets_only_that_env(vreset, vstep):
     state = _reset(vreset, ["none", "none", "FL_knee"], seed=6)
     cmd = jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32)
@@ -238,6 +245,7 @@ def test_nan_resets_only_that_env(vreset, vstep):
         np.testing.assert_array_equal(np.asarray(poisoned.obs[i]), np.asarray(clean.obs[i]))
 
 
+@pytest.mark.slow
 def test_termination_truncation_and_observation(env, vreset, vstep):
     state = _reset(vreset, ["none", "none"], seed=7)
     assert (
@@ -275,6 +283,7 @@ def test_termination_truncation_and_observation(env, vreset, vstep):
     )
 
 
+@pytest.mark.slow
 def test_lock_angle_spread_draws_angles_within_range_and_the_lock_holds_there(vreset, vstep):
     """FaultSet.sample with a spread: the task id and mask stay, each locked angle moves by at
     most the spread (clipped to the joint range), unlocked ones not at all, the draws cover the
@@ -307,6 +316,7 @@ def test_lock_angle_spread_draws_angles_within_range_and_the_lock_holds_there(vr
     assert np.ptp(np.asarray(some.lock_angle)[locked]) > 0.3  # the angles really differ
 
 
+@pytest.mark.slow
 def test_vec_env_auto_reset_draws_faults_and_keeps_transition(env):
     fault_set = faults.parse_fault_set("train")
     vec = E.VecEnv(env, fault_set, num_envs=8)
@@ -349,6 +359,7 @@ def test_feet_world_positions_equal_mujoco_kinematics():
         np.testing.assert_allclose(got, d.site_xpos[sites], atol=2e-6)
 
 
+@pytest.mark.slow
 def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
     """An auto-reset env carries the state fields, obs and info of ``env.reset`` (which runs
     kinematics) to float rounding (the two are different XLA programs: 1 ulp of the joint noise
@@ -393,6 +404,7 @@ def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
     np.testing.assert_allclose(float(s_auto.reward), float(s_full.reward), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_random_actions_stay_finite(env):
     """Thousands of env steps of random policy actions: no explosion, no NaN reset."""
     cfg = dataclasses.replace(CFG, action=actions.ActionConfig(mode="absolute"))

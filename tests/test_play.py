@@ -125,6 +125,7 @@ def test_viewer_key_locks_the_motor_mid_run(exported: Path, monkeypatch, capsys)
     assert res.steps_run == 25 and values["fall_rate"] == 0.0
 
 
+@pytest.mark.slow
 def test_play_steps_like_the_mjx_env(exported: Path):
     """play's actions replayed in the MJX env: the same observations, foot forces, rewards (each
     term) and reference targets at every step (the env's reward terms, generator and locks)."""
@@ -167,6 +168,7 @@ def test_play_steps_like_the_mjx_env(exported: Path):
 
 
 @pytest.mark.parametrize("lock", ["none", LOCK, "HR_knee"])  # healthy, a training lock, a test lock
+@pytest.mark.slow
 def test_numpy_controller_in_mujoco_matches_jax_policy_in_mjx(exported: Path, lock: str):
     """Closed loop, 2 s, online adaptation: the export's numpy controller in MuJoCo C and its
     JAX policy in MJX (evaluate's sweep) walk the same way, healthy, under a training lock that

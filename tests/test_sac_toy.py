@@ -133,6 +133,7 @@ def test_agent_config_validation_names_the_field():
         init_training_state(make_networks_from_config(3, 2, AgentConfig()), CONFIG, None)
 
 
+@pytest.mark.slow
 def test_critic_burn_in_keeps_the_actor_and_temperature():
     """update_actor=False: the critic and value learn, the actor, its Adam state and alpha do
     not; update_actor=True moves them."""

@@ -184,17 +184,20 @@ def four_devices() -> dict:
     return json.loads(lines[-1][len("RESULT ") :])
 
 
+@pytest.mark.slow
 def test_sharded_init_equals_unsharded(four_devices):
     print({k: v for k, v in four_devices.items() if k.startswith("t_") or "diff" in k})
     assert four_devices["init"]
 
 
+@pytest.mark.slow
 def test_one_device_mesh_matches_unsharded(four_devices):
     # the default num_devices=1 path is the plain program itself; the shard_map program on a
     # 1-device mesh agrees with it within float tolerance (XLA may fuse it differently)
     assert four_devices["mesh1"] or four_devices["mesh1_maxdiff"] < 1e-5, four_devices
 
 
+@pytest.mark.slow
 def test_params_identical_across_devices(four_devices):
     assert four_devices["replicated"]
     assert four_devices["metrics_finite"]
@@ -202,11 +205,13 @@ def test_params_identical_across_devices(four_devices):
     assert sum(map(sum, four_devices["replay_sizes"])) == 2 * 4 * 2 * 2
 
 
+@pytest.mark.slow
 def test_sgd_step_split_batch_matches_global(four_devices):
     assert four_devices["sgd_critic_encoder_vs_global"] < 1e-5
     assert four_devices["sgd_all_vs_vmap_reference"] < 1e-5
 
 
+@pytest.mark.slow
 def test_sharded_sweep_equals_unsharded(four_devices):
     # same episodes, same numbers up to float rounding of the differently batched matmuls
     assert four_devices["eval_keys"]

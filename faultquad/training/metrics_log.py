@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import os
 import time
@@ -34,6 +35,8 @@ class _TBWriter:
         step says."""
         from tensorboardX import SummaryWriter
 
+        # a NaN metric (e.g. no episode finished yet) is written as NaN, without a log line
+        logging.getLogger("tensorboardX.x2num").setLevel(logging.ERROR)
         self._writer = SummaryWriter(logdir=str(logdir), purge_step=purge_step)
         self._writer.flush()
 
