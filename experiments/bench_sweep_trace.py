@@ -46,18 +46,14 @@ def main() -> None:
     params = sweep.seed_params(src, seeds)
     keys = sweep.episode_keys(0, seeds, episodes)
 
-    _, ep = sweep._build(src, env_cfg, proto, False)
-    # traced first, so the three-level trace below profits from any cached inner traces
+    # the layout of eval/sweep.py, traced first, so the three-level trace below profits from
+    # any cached inner traces
     _, two_level = sweep.sweep_fn(src, env_cfg, proto, False)
-    idx = np.arange(len(fs.names) * episodes)
-    two = jax.jit(
-        jax.vmap(jax.vmap(ep, in_axes=(None, 0, 0)), in_axes=(src.agent.seed_axes, None, 0))
-    )
+    _, batched = sweep.batched_episode_fn(src, env_cfg, proto, False)
     t = time.perf_counter()
-    two.trace(
-        params, jax.tree.map(lambda x: x[idx // episodes], fs.faults), keys[:, idx % episodes]
-    )
+    jax.jit(batched).trace(params, *sweep.flatten_lock_episode(fs.faults, keys))
     trace2 = time.perf_counter() - t
+    _, ep = sweep._build(src, env_cfg, proto, False)
     over_e = jax.vmap(ep, in_axes=(None, None, 0))
     over_s = jax.vmap(over_e, in_axes=(src.agent.seed_axes, None, 0))
     three = jax.jit(jax.vmap(over_s, in_axes=(None, 0, None)))

@@ -65,6 +65,29 @@ def _build(
     return env, make_episode_fn(source.agent.make_agent(env, protocol), env, record_qpos)
 
 
+def batched_episode_fn(
+    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
+    """``(env, f)``, ``f(params, faults (M, 12), keys (S, M)) -> records (S, M, ...)``: a vmap
+    over seeds of a vmap over items (one lock and one episode key each) of
+    :func:`make_episode_fn`, not jitted (:func:`sweep_fn` jits it)."""
+    env, ep = _build(source, env_config, protocol, record_qpos)
+    over_m = jax.vmap(ep, in_axes=(None, 0, 0))
+    return env, jax.vmap(over_m, in_axes=(source.agent.seed_axes, None, 0))
+
+
+def flatten_lock_episode(fault: Any, keys: jax.Array, multiple: int = 1) -> tuple[Any, jax.Array]:
+    """Faults ``(L, ...)`` and keys ``(S, E)`` as the items of :func:`batched_episode_fn`:
+    faults ``(M, ...)`` and keys ``(S, M)``, lock-major (item ``l * E + e``), ``M`` = L * E
+    padded to a multiple of ``multiple`` by repeating the last item."""
+    num_locks = jax.tree.leaves(fault)[0].shape[0]
+    episodes = keys.shape[1]
+    m = num_locks * episodes
+    idx = np.minimum(np.arange(distributed.pad_to_multiple(m, multiple)), m - 1)
+    fault_m = jax.tree.map(lambda x: jnp.asarray(x)[idx // episodes], fault)
+    return fault_m, jnp.asarray(keys)[:, idx % episodes]
+
+
 def sweep_fn(
     source: PolicySource,
     env_config: fq_env.EnvConfig,
@@ -83,9 +106,7 @@ def sweep_fn(
     (``agent.program_key``), so a run and its export share one compiled program."""
     key = (num_devices, source.agent.program_key(protocol), env_config, record_qpos)
     if key not in _SWEEP_CACHE:
-        env, ep = _build(source, env_config, protocol, record_qpos)
-        over_m = jax.vmap(ep, in_axes=(None, 0, 0))
-        over_s = jax.vmap(over_m, in_axes=(source.agent.seed_axes, None, 0))
+        env, over_s = batched_episode_fn(source, env_config, protocol, record_qpos)
         if num_devices > 1:
             mesh = distributed.make_mesh(num_devices)
             rep = distributed.replicated_sharding(mesh)
@@ -99,11 +120,7 @@ def sweep_fn(
             num_locks = jax.tree.leaves(fault)[0].shape[0]
             num_seeds, episodes = keys.shape[:2]
             m = num_locks * episodes
-            pad = distributed.pad_to_multiple(m, num_devices)
-            idx = np.minimum(np.arange(pad), m - 1)  # padding repeats the last item
-            lock_idx, ep_idx = idx // episodes, idx % episodes
-            fault_m = jax.tree.map(lambda x: jnp.asarray(x)[lock_idx], fault)
-            keys_m = jnp.asarray(keys)[:, ep_idx]
+            fault_m, keys_m = flatten_lock_episode(fault, keys, num_devices)
             out = distributed.to_host(jitted(params, fault_m, keys_m))
 
             def unflatten(x):
