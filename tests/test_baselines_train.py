@@ -346,7 +346,7 @@ def _check_eval_hook(run_dir, method: str):
 
 
 # ------------------------------------------------------------------ evaluation and export
-EVAL_LOCKS = "none,HR_knee"
+EVAL_LOCKS = "none,HR_knee,FL_hip"  # 3 lock x episode items: padded to 4 on 2 devices
 EVAL = ["--locks", EVAL_LOCKS, "--seeds", "2", "--episodes", "1", "--episode-length", "0.1"]
 EVAL += ["--quiet"]
 CRITERIA = ("x_distance", "cos_theta", "yaw", "fall_rate", "distance_ratio")
@@ -416,7 +416,7 @@ def test_mb_sweep_outputs(mb_sweep):
     meta = res.pop("_meta")
     assert sorted(res) == ["grbal", "grbal_export", "rebal"]
     for method, cells in res.items():
-        assert sorted(cells) == ["HR_knee", "none"], method
+        assert sorted(cells) == ["FL_hip", "HR_knee", "none"], method
         for cell in cells.values():
             assert set(cell) == set(CRITERIA)
             assert all(np.isfinite(c["mean"]) and c["n_seeds"] == 2 for c in cell.values())
@@ -435,7 +435,7 @@ def test_mb_sweep_outputs(mb_sweep):
     assert table.count("| grbal |") == 5 and table.count("| rebal |") == 5
     assert "online model adaptation" in table and "exploration rollout" not in table
     csv = (mb_sweep / "results.csv").read_text().splitlines()
-    assert len(csv) == 1 + 3 * 2 * 5 and any(ln.startswith("rebal,HR_knee,") for ln in csv)
+    assert len(csv) == 1 + 3 * 3 * 5 and any(ln.startswith("rebal,HR_knee,") for ln in csv)
     for name in ("fig2_trajectories.png", "fig3_rewards.png"):
         assert (mb_sweep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     with np.load(mb_sweep / "episodes.npz") as ep:

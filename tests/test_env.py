@@ -1,7 +1,7 @@
 """MJX env: physics vs plain MuJoCo, mechanical locks, one compilation, NaN resets, API.
 
-One env and one compiled batched step serve the whole module (compiles are the slow part on a
-2-core CPU).
+One env and one compiled batched step and reset serve the whole module (compiles are the slow
+part on a 2-core CPU): every batched call runs ``N_ENVS`` envs, padded with healthy ones.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from faultquad.envs import env as E
 
 # Joint-angle actions: the test drives the PD targets directly.
 CFG = E.EnvConfig(action=actions.ActionConfig(mode="joint"))
+N_ENVS = 3  # the one batch size of vstep / vreset (each compiles once)
 
 
 @pytest.fixture(scope="module")
@@ -36,14 +37,29 @@ def vreset(env):
     return jax.jit(jax.vmap(env.reset))
 
 
+@pytest.fixture(scope="module")
+def train_vec(env):
+    """8 auto-resetting envs over the training locks, with their reset and step jitted once."""
+    vec = E.VecEnv(env, faults.parse_fault_set("train"), num_envs=8)
+    return vec, jax.jit(vec.reset), jax.jit(vec.step)
+
+
 def _faults(specs: list[str]) -> faults.Fault:
     """Stack single faults (repeats allowed, unlike a FaultSet)."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *[faults.parse_fault(s)[1] for s in specs])
 
 
 def _reset(vreset, specs: list[str], seed: int = 0) -> E.State:
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(specs))
-    return vreset(keys, _faults(specs), jnp.arange(len(specs), dtype=jnp.int32))
+    """``N_ENVS`` envs: ``specs`` first, then healthy ones."""
+    assert len(specs) <= N_ENVS, specs
+    padded = list(specs) + ["none"] * (N_ENVS - len(specs))
+    keys = jax.random.split(jax.random.PRNGKey(seed), N_ENVS)
+    return vreset(keys, _faults(padded), jnp.arange(N_ENVS, dtype=jnp.int32))
+
+
+def _batch(q_target: np.ndarray) -> jax.Array:
+    """One joint-target vector for every env of the batch."""
+    return jnp.asarray(np.tile(q_target, (N_ENVS, 1)), jnp.float32)
 
 
 def test_model_matches_published_figures():
@@ -101,7 +117,7 @@ def test_mjx_matches_plain_mujoco(env, vreset, vstep):
     targets = robot.J_INIT + rng.uniform(-0.2, 0.2, (10, 12))
     mjx_traj = []
     for q_target in targets:
-        state = vstep(state, jnp.asarray(np.stack([q_target] * 2), jnp.float32))
+        state = vstep(state, _batch(q_target))
         mjx_traj.append((np.asarray(state.data.qpos), np.asarray(state.data.qvel)))
     fault = _faults(specs)
     for i in range(len(specs)):
@@ -128,23 +144,22 @@ def test_mjx_matches_plain_mujoco(env, vreset, vstep):
 def test_locks_hold_under_random_commands(vreset, vstep):
     """Each of the 12 motors locked in turn holds within 0.01 rad for 2 s of random commands."""
     specs = list(faults.ALL12_LOCKS)
-    state = _reset(vreset, specs, seed=2)
-    fault = _faults(specs)
     locked_idx = np.array([robot.JOINT_NAMES.index(s) for s in specs])
+    lock_angle = np.asarray(_faults(specs).lock_angle)[np.arange(len(specs)), locked_idx]
     rng = np.random.default_rng(2)
     worst = np.zeros(len(specs))
     spread = np.zeros((len(specs), 12))
-    for _ in range(100):  # 2 s
-        cmd = robot.J_INIT + rng.uniform(-1, 1, (len(specs), 12)) * np.tile([0.5, 1.2, 1.0], 4)
-        state = vstep(state, jnp.asarray(cmd, jnp.float32))
-        assert not np.any(np.asarray(state.info["nan_reset"]))
-        q = np.asarray(state.data.qpos[:, 7:])
-        dev = np.abs(
-            q[np.arange(len(specs)), locked_idx]
-            - np.asarray(fault.lock_angle)[np.arange(len(specs)), locked_idx]
-        )
-        worst = np.maximum(worst, dev)
-        spread = np.maximum(spread, np.abs(q - robot.J_INIT))
+    for first in range(0, len(specs), N_ENVS):  # N_ENVS motors at a time
+        rows = slice(first, first + N_ENVS)
+        state = _reset(vreset, specs[rows], seed=2 + first)
+        for _ in range(100):  # 2 s
+            cmd = robot.J_INIT + rng.uniform(-1, 1, (N_ENVS, 12)) * np.tile([0.5, 1.2, 1.0], 4)
+            state = vstep(state, jnp.asarray(cmd, jnp.float32))
+            assert not np.any(np.asarray(state.info["nan_reset"]))
+            q = np.asarray(state.data.qpos[:, 7:])
+            dev = np.abs(q[np.arange(N_ENVS), locked_idx[rows]] - lock_angle[rows])
+            worst[rows] = np.maximum(worst[rows], dev)
+            spread[rows] = np.maximum(spread[rows], np.abs(q - robot.J_INIT))
     assert worst.max() < 0.01, dict(zip(specs, worst.round(4), strict=True))
     # The commands really moved the other joints (the test is not vacuous).
     others = np.ones((len(specs), 12), bool)
@@ -158,7 +173,7 @@ def test_unlocked_joints_track_pd_targets(vreset, vstep):
     state = _reset(vreset, ["none", "HL_hip"], seed=3)
     rng = np.random.default_rng(3)
     target = robot.J_INIT + rng.uniform(-0.25, 0.25, 12)
-    cmd = jnp.asarray(np.stack([target] * 2), jnp.float32)
+    cmd = _batch(target)
     for _ in range(50):
         state = vstep(state, cmd)
     q = np.asarray(state.data.qpos[:, 7:])
@@ -172,7 +187,7 @@ def test_unlocked_joints_track_pd_targets(vreset, vstep):
 @pytest.mark.slow
 def test_stands_still_for_10s(vreset, vstep):
     state = _reset(vreset, ["none"], seed=4)
-    stand = jnp.asarray(robot.J_INIT[None], jnp.float32)
+    stand = _batch(robot.J_INIT)
     positions = []
     for _ in range(500):  # 10 s
         state = vstep(state, stand)
@@ -201,7 +216,7 @@ def test_one_compilation_serves_all_faults(env):
     vreset = jax.jit(jax.vmap(env.reset))
     for specs in (["none", "FL_hip", "HR_knee@1.2"], ["FR_abd", "HL_knee:0.5", "FL_hip+HR_knee"]):
         state = _reset(vreset, specs)
-        state = vstep(state, jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32))
+        state = vstep(state, _batch(robot.J_INIT))
         jax.block_until_ready(state.obs)
     assert len(traces) == 1
     assert vstep._cache_size() == 1
@@ -216,7 +231,7 @@ def test_lock_onset_mid_episode(vreset, vstep):
     cmd[j] = 2.2
     qs = []
     for _ in range(60):
-        state = vstep(state, jnp.asarray(cmd[None], jnp.float32))
+        state = vstep(state, _batch(cmd))
         qs.append(float(state.data.qpos[0, 7 + j]))
     qs = np.array(qs)
     assert qs[15] > 2.0  # before onset (0.32 s) the knee followed its command
@@ -226,7 +241,7 @@ def test_lock_onset_mid_episode(vreset, vstep):
 @pytest.mark.slow
 def test_nan_resets_only_that_env(vreset, vstep):
     state = _reset(vreset, ["none", "none", "FL_knee"], seed=6)
-    cmd = jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32)
+    cmd = _batch(robot.J_INIT)
     clean = vstep(state, cmd)
     qvel = state.data.qvel.at[1, 8].set(jnp.nan)
     poisoned = vstep(state.replace(data=state.data.replace(qvel=qvel)), cmd)
@@ -249,15 +264,16 @@ def test_nan_resets_only_that_env(vreset, vstep):
 def test_termination_truncation_and_observation(env, vreset, vstep):
     state = _reset(vreset, ["none", "none"], seed=7)
     assert (
-        state.obs.shape == (2, E.OBS_SIZE) and env.observation_size == 37 and env.action_size == 12
+        state.obs.shape == (N_ENVS, E.OBS_SIZE)
+        and env.observation_size == 37
+        and env.action_size == 12
     )
     # Drop env 1 near the floor: a fall terminates (not truncates).
     qpos = state.data.qpos.at[1, 2].set(0.1)
     state = state.replace(data=state.data.replace(qpos=qpos))
-    cmd = jnp.asarray(np.tile(robot.J_INIT, (2, 1)), jnp.float32)
-    state = vstep(state, cmd)
-    np.testing.assert_array_equal(np.asarray(state.info["terminated"]), [0.0, 1.0])
-    np.testing.assert_array_equal(np.asarray(state.info["truncated"]), [0.0, 0.0])
+    state = vstep(state, _batch(robot.J_INIT))
+    np.testing.assert_array_equal(np.asarray(state.info["terminated"])[:2], [0.0, 1.0])
+    np.testing.assert_array_equal(np.asarray(state.info["truncated"])[:2], [0.0, 0.0])
     # Observation layout: joint angles and contacts where docs/architecture.md says.
     obs = np.asarray(state.obs[0])
     np.testing.assert_allclose(
@@ -269,18 +285,14 @@ def test_termination_truncation_and_observation(env, vreset, vstep):
     assert set(state.metrics) == {f"reward/{k}" for k in E.REWARD_TERMS}
     total = sum(np.asarray(v[0]) for v in state.metrics.values())
     assert total == pytest.approx(float(state.reward[0]), abs=1e-5)
-    # Truncation at the episode length.
-    short = E.FaultQuadEnv(dataclasses.replace(CFG, episode_length_s=0.04))
-    s = short.reset(jax.random.PRNGKey(0), faults.healthy())
-    step = jax.jit(short.step)
-    s = step(
-        step(s, jnp.asarray(robot.J_INIT, jnp.float32)), jnp.asarray(robot.J_INIT, jnp.float32)
-    )
-    assert (
-        float(s.info["truncated"]) == 1.0
-        and float(s.info["terminated"]) == 0.0
-        and float(s.done) == 1.0
-    )
+    # Truncation at the episode length: env 0, one step before it, truncates (not terminates).
+    assert E.FaultQuadEnv(dataclasses.replace(CFG, episode_length_s=0.04)).episode_steps == 2
+    s = _reset(vreset, ["none"], seed=8)
+    last = s.info["step"].at[0].set(env.episode_steps - 1)
+    s = vstep(s.replace(info={**s.info, "step": last}), _batch(robot.J_INIT))
+    np.testing.assert_array_equal(np.asarray(s.info["truncated"]), [1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(s.info["terminated"]), [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(s.done), [1.0, 0.0, 0.0])
 
 
 @pytest.mark.slow
@@ -304,29 +316,33 @@ def test_lock_angle_spread_draws_angles_within_range_and_the_lock_holds_there(vr
     _, near_limit = faults.parse_fault("HR_knee@2.7")
     clipped = faults.spread_lock_angles(jax.random.PRNGKey(0), near_limit, 1.0)
     assert float(clipped.lock_angle[11]) <= robot.JOINT_RANGE[11, 1]
-    # The first 12 draws run in the env: each locked joint starts and stays at its own angle.
+    # The first 12 draws run in the env (N_ENVS at a time): each locked joint starts and stays
+    # at its own angle.
     some = jax.tree.map(lambda x: x[:12], fault)
-    state = vreset(jax.random.split(jax.random.PRNGKey(4), 12), some, ids[:12])
-    cmd = jnp.asarray(np.tile(robot.J_INIT, (12, 1)), jnp.float32)
-    for _ in range(25):  # 0.5 s of standing commands
-        state = vstep(state, cmd)
-    q = np.asarray(state.data.qpos[:, 7:])
+    q = []
+    for first in range(0, 12, N_ENVS):
+        part = jax.tree.map(lambda x: x[first : first + N_ENVS], some)  # noqa: B023
+        keys = jax.random.split(jax.random.PRNGKey(4 + first), N_ENVS)
+        state = vreset(keys, part, ids[first : first + N_ENVS])
+        for _ in range(25):  # 0.5 s of standing commands
+            state = vstep(state, _batch(robot.J_INIT))
+        q.append(np.asarray(state.data.qpos[:, 7:]))
+    q = np.concatenate(q)
     locked = np.asarray(some.lock_mask)
     np.testing.assert_allclose(q[locked], np.asarray(some.lock_angle)[locked], atol=0.01)
     assert np.ptp(np.asarray(some.lock_angle)[locked]) > 0.3  # the angles really differ
 
 
 @pytest.mark.slow
-def test_vec_env_auto_reset_draws_faults_and_keeps_transition(env):
-    fault_set = faults.parse_fault_set("train")
-    vec = E.VecEnv(env, fault_set, num_envs=8)
-    state = jax.jit(vec.reset)(jax.random.PRNGKey(0))
+def test_vec_env_auto_reset_draws_faults_and_keeps_transition(train_vec):
+    vec, reset, step = train_vec
+    fault_set = vec.fault_set
+    state = reset(jax.random.PRNGKey(0))
     ids = np.asarray(state.info["task_id"])
     assert ids.min() >= 0 and ids.max() < fault_set.size
     np.testing.assert_array_equal(
         np.asarray(state.info["fault"].lock_mask), np.asarray(fault_set.faults.lock_mask)[ids]
     )
-    step = jax.jit(vec.step)
     # Push half the envs into a fall: they terminate and come back reset with a fresh fault.
     qpos = state.data.qpos.at[:4, 2].set(0.1)
     state = state.replace(data=state.data.replace(qpos=qpos))
@@ -360,21 +376,20 @@ def test_feet_world_positions_equal_mujoco_kinematics():
 
 
 @pytest.mark.slow
-def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env):
+def test_vec_env_auto_reset_equals_a_full_reset_and_never_leaks_nan(env, train_vec):
     """An auto-reset env carries the state fields, obs and info of ``env.reset`` (which runs
     kinematics) to float rounding (the two are different XLA programs: 1 ulp of the joint noise
     may differ); its next step equals stepping that full reset; an exploded env leaves no
     NaN anywhere in the batch state."""
-    vec = E.VecEnv(env, faults.parse_fault_set("train"), num_envs=3)
-    state = jax.jit(vec.reset)(jax.random.PRNGKey(4))
+    _, reset, step = train_vec
+    state = reset(jax.random.PRNGKey(4))
     qpos = state.data.qpos.at[0, 2].set(0.1)  # env 0 falls
     qvel = state.data.qvel.at[1, 8].set(jnp.nan)  # env 1 explodes
     state = state.replace(data=state.data.replace(qpos=qpos, qvel=qvel))
-    cmd = jnp.asarray(np.tile(robot.J_INIT, (3, 1)), jnp.float32)
-    step = jax.jit(vec.step)
+    cmd = jnp.asarray(np.tile(robot.J_INIT, (8, 1)), jnp.float32)
     new = step(state, cmd)
-    np.testing.assert_array_equal(np.asarray(new.info["nan_reset"]), [0.0, 1.0, 0.0])
-    np.testing.assert_array_equal(np.asarray(new.done), [1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(new.info["nan_reset"]), [0.0, 1.0] + [0.0] * 6)
+    np.testing.assert_array_equal(np.asarray(new.done), [1.0, 1.0] + [0.0] * 6)
     for leaf in jax.tree.leaves(new):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert np.all(np.isfinite(np.asarray(leaf)))

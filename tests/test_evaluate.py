@@ -39,6 +39,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         method="ref_metarl",
         num_seeds=2,
         iterations=2,
+        warmup_iterations=0,  # one iteration program to compile, not two
         grad_steps_per_iteration=1,
         keep_checkpoints=2,
         name="tiny",

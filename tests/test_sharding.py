@@ -1,4 +1,4 @@
-"""Sharded (several devices) vs unsharded training and evaluation (faultquad.training.distributed).
+"""Sharded (several devices) vs unsharded training (faultquad.training.distributed).
 
 The 4-device checks run in ONE subprocess with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` (4 CPU devices), so the flag never
@@ -6,17 +6,20 @@ reaches the other test modules of this pytest process; the
 subprocess prints one JSON object of named results that the tests below assert on.
 
 Checked (same seed, tiny sizes):
-* ``init``: the sharded initial state equals the unsharded one (env resets bitwise; the
-  device-major ring pointers are the unsharded ones repeated per device);
+* ``init``: the sharded initial state equals the unsharded one (agent and replay bitwise, the
+  device-major ring pointers the unsharded ones repeated per device; the env resets to float
+  rounding: the 4-device reset is another XLA program, and at the tests' compile flags one
+  derived kinematic field differs by 1 ulp);
 * ``mesh1``: the shard_map iteration on a 1-device mesh is bitwise the plain (unsharded) one;
 * ``replicated``: after sharded iterations on 4 devices the parameters and optimizer states
   are identical on every device (and finite);
 * ``sgd``: one ``sgd_step`` on a global batch split over 4 devices (pmean of gradients) equals
   the one-device step on the whole batch for the critic and encoder (whose loss does not draw
   per-sample noise) within 1e-5, and a one-device data-parallel reference (``vmap`` with the same
-  axis name) for all parameters;
-* ``eval``: a sharded sweep (padded lock x episode batch) of a two-seed actor equals the
-  unsharded sweep exactly.
+  axis name) for all parameters.
+
+The sharded evaluation sweep (items padded to a multiple of the device count) is checked end to
+end through ``python -m faultquad.evaluate --devices 2`` in ``test_baselines_train.py``.
 """
 
 from __future__ import annotations
@@ -34,14 +37,11 @@ from faultquad.training import distributed
 
 SCRIPT = textwrap.dedent(
     r"""
-    import dataclasses, json, time
+    import json, time
     import jax, jax.numpy as jnp, numpy as np
     from jax.sharding import PartitionSpec as P
-    from faultquad.eval import agents, sources, sweep
     from faultquad.agents.pearl import losses, train
     from faultquad.agents.pearl.replay import Transition
-    from faultquad.envs import env as fq_env
-    from faultquad.envs import faults
     from faultquad.training import distributed
 
     assert jax.device_count() == 4, jax.devices()
@@ -63,6 +63,14 @@ SCRIPT = textwrap.dedent(
             np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True) for x, y in zip(la, lb)
         )
 
+    def leaves_close(a, b):  # integer leaves exactly, float leaves to float32 rounding
+        la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+        return len(la) == len(lb) and all(
+            np.allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6, equal_nan=True)
+            if np.issubdtype(np.asarray(x).dtype, np.floating)
+            else np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)
+        )
+
     def diff(x, y):
         return max(
             float(np.max(np.abs(np.nan_to_num(np.asarray(u, float) - np.asarray(v, float))),
@@ -76,7 +84,7 @@ SCRIPT = textwrap.dedent(
     s1, s4 = tr1.init(), tr4.init()
     tile = lambda x: np.tile(np.asarray(x), (1, 4))
     out["init"] = bool(
-        leaves_equal(s1.env_state, s4.env_state) and leaves_equal(s1.agent, s4.agent)
+        leaves_close(s1.env_state, s4.env_state) and leaves_equal(s1.agent, s4.agent)
         and leaves_equal(s1.replay.data, s4.replay.data)
         and np.array_equal(tile(s1.replay.size), s4.replay.size)
         and s4.env_state.obs.sharding.spec == P(None, "d")
@@ -138,34 +146,6 @@ SCRIPT = textwrap.dedent(
     out["sgd_all_vs_vmap_reference"] = max(diff(sh, ref), diff(msh, mref))
     out["t_sgd"] = time.time() - t0
 
-    # ---- evaluation: sharded sweep == unsharded sweep, exactly
-    env_cfg = fq_env.EnvConfig(episode_length_s=0.1)
-    # a context-free actor (latent size 0): the sharding of the sweep is the same for every
-    # agent, and this episode has no exploration episode to trace
-    pnets = losses.make_networks_from_config(37, 12, dataclasses.replace(agent, latent_size=0))
-    params = jax.tree.map(lambda x: x[None], pnets.init_params(jax.random.PRNGKey(4)))
-    src = sources.PolicySource(
-        name="tiny", kind="export", path=None, env_config=env_cfg,
-        agent=agents.PearlSpec(pnets, context_size=4),
-        params=agents.PearlParams(
-            params.actor, params.encoder, train.OBS_OFFSET, train.OBS_SCALE
-        ),
-    )
-    fs = faults.parse_fault_set("HL_hip,HR_knee")
-    proto = agents.Protocol(explore_steps=3)
-    kw = dict(seeds=2, episodes=3, protocol=proto, seed=5)
-    r1 = sweep.evaluate_source(src, fs, **kw)
-    r4 = sweep.evaluate_source(src, fs, num_devices=4, **kw)
-    out["eval_keys"] = sorted(r1.records) == sorted(r4.records)
-    out["eval"] = bool(out["eval_keys"] and all(
-        r1.records[k].shape == r4.records[k].shape
-        and np.array_equal(r1.records[k], r4.records[k], equal_nan=True) for k in r1.records
-    ))
-    out["eval_maxdiff"] = max(
-        float(np.nanmax(np.abs(r1.records[k].astype(float) - r4.records[k].astype(float)),
-                        initial=0.0)) for k in r1.records
-    )
-    out["t_eval"] = time.time() - t0
     print("RESULT " + json.dumps(out))
     """
 )
@@ -209,13 +189,6 @@ def test_params_identical_across_devices(four_devices):
 def test_sgd_step_split_batch_matches_global(four_devices):
     assert four_devices["sgd_critic_encoder_vs_global"] < 1e-5
     assert four_devices["sgd_all_vs_vmap_reference"] < 1e-5
-
-
-@pytest.mark.slow
-def test_sharded_sweep_equals_unsharded(four_devices):
-    # same episodes, same numbers up to float rounding of the differently batched matmuls
-    assert four_devices["eval_keys"]
-    assert four_devices["eval"] or four_devices["eval_maxdiff"] < 1e-5, four_devices
 
 
 # ---- in this process (no extra devices needed)
