@@ -20,20 +20,15 @@ from faultquad.common.cli import ArgumentParser
 from faultquad.envs import faults
 from faultquad.eval import report
 from faultquad.eval.agents import PROTOCOLS, EvaluationError, MBSpec, Protocol
-from faultquad.eval.sources import PolicySource, load_source, with_mpc
+from faultquad.eval.sources import PolicySource, is_run_dir, load_source, with_mpc
 from faultquad.eval.sweep import SweepResult, evaluate_source
 from faultquad.training import distributed
-from faultquad.training.checkpoints import CheckpointError
+from faultquad.training.checkpoints import CheckpointError, checkpoint_steps
 from faultquad.training.config import ConfigError
 
 
 def _unique_names(sources: list[PolicySource], names: list[str] | None) -> list[str]:
-    if names is not None:
-        if len(names) != len(sources):
-            raise EvaluationError(f"--names gives {len(names)} names for {len(sources)} sources")
-        result = names
-    else:
-        result = [s.name for s in sources]
+    result = [s.name for s in sources] if names is None else names
     dup = sorted({n for n in result if result.count(n) > 1})
     if dup:
         raise EvaluationError(
@@ -62,12 +57,16 @@ def evaluate(
     num_devices: int = 1,
     mpc: dict[str, Any] | None = None,
     overwrite: bool = False,
+    checkpoints: str | None = None,
 ) -> dict[str, SweepResult]:
     """Evaluate every source on every lock; write the outputs into ``out`` (if given; on
     process 0 only): a new or empty directory, or with ``overwrite`` one whose earlier
     outputs (:data:`faultquad.eval.report.OUTPUT_NAMES`) are deleted first. ``num_devices``
     > 1 (0: all) shards every sweep over the devices. ``mpc`` (e.g. ``{"num_candidates":
-    200}``) overrides the planner of GrBAL/ReBAL sources."""
+    200}``) overrides the planner of GrBAL/ReBAL sources. ``checkpoints`` (``"all"`` or
+    comma-separated iterations) evaluates each run directory at those checkpoints, one method
+    per checkpoint named ``NAME@STEP`` (they share one compiled sweep); other sources as
+    they are."""
     protocol = protocol or Protocol()
     fault_set = faults.parse_fault_set(locks)
     if out is not None:
@@ -81,9 +80,15 @@ def evaluate(
             figures.gl_backend()
         except RuntimeError as e:
             raise EvaluationError(f"--snapshots needs off-screen rendering: {e}") from e
-    loaded = [s if isinstance(s, PolicySource) else load_source(s) for s in sources]
+    if names is not None and len(names) != len(sources):
+        raise EvaluationError(f"--names gives {len(names)} names for {len(sources)} sources")
+    loaded, labels = _load_sources(sources, checkpoints)
     if not loaded:
         raise EvaluationError("no source to evaluate")
+    if names is not None:
+        names = [names[i] + label for i, label in labels]
+    elif checkpoints is not None:
+        names = [src.name + label for src, (_, label) in zip(loaded, labels, strict=True)]
     if mpc:
         if not any(isinstance(s.agent, MBSpec) for s in loaded):
             raise EvaluationError("--mpc-* options apply only to GrBAL/ReBAL sources; none given")
@@ -135,6 +140,50 @@ def evaluate(
     return results
 
 
+def _parse_checkpoints(checkpoints: str) -> list[int] | None:
+    """``"all"`` -> None, ``"100,200"`` -> [100, 200]; EvaluationError otherwise."""
+    if checkpoints.strip() == "all":
+        return None
+    try:
+        steps = [int(s) for s in checkpoints.split(",")]
+    except ValueError:
+        steps = []
+    if not steps or min(steps) < 0 or len(set(steps)) != len(steps):
+        raise EvaluationError(
+            f"--checkpoints {checkpoints!r}: expected 'all' or distinct comma-separated "
+            "checkpoint iterations (e.g. 100,200)"
+        )
+    return steps
+
+
+def _load_sources(
+    sources: Sequence[str | PolicySource], checkpoints: str | None
+) -> tuple[list[PolicySource], list[tuple[int, str]]]:
+    """The loaded sources and, for each, (index of its SOURCE, name suffix): a run directory
+    expands into one source per checkpoint (``@STEP``) when ``checkpoints`` is given."""
+    steps = _parse_checkpoints(checkpoints) if checkpoints is not None else None
+    runs = [isinstance(s, str) and is_run_dir(s) for s in sources]
+    if checkpoints is not None and not any(runs):
+        raise EvaluationError("--checkpoints applies only to run directories; no SOURCE is one")
+    loaded: list[PolicySource] = []
+    labels: list[tuple[int, str]] = []
+    for i, (spec, run) in enumerate(zip(sources, runs, strict=True)):
+        if isinstance(spec, PolicySource):
+            loaded.append(spec)
+            labels.append((i, ""))
+        elif checkpoints is not None and run:
+            held = checkpoint_steps(Path(spec) / "checkpoints")
+            for step in held if steps is None else steps:
+                loaded.append(load_source(spec, step))
+                labels.append((i, f"@{step}"))
+            if not held:
+                raise EvaluationError(f"run directory {spec} has no checkpoint to evaluate")
+        else:
+            loaded.append(load_source(spec))
+            labels.append((i, ""))
+    return loaded, labels
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = ArgumentParser(
         prog="python -m faultquad.evaluate",
@@ -158,6 +207,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="reuse a non-empty --out: delete the files an earlier sweep wrote there first",
     )
     p.add_argument("--names", default=None, help="comma-separated method names, one per SOURCE")
+    p.add_argument(
+        "--checkpoints",
+        default=None,
+        metavar="STEPS",
+        help="evaluate each run directory at these checkpoint iterations ('all' or e.g. "
+        "100,200), one method NAME@STEP per checkpoint (default: the newest only)",
+    )
     p.add_argument("--protocol", choices=PROTOCOLS, default="explore", help="adaptation protocol")
     p.add_argument("--explore-steps", type=int, default=50, help="exploration control steps")
     p.add_argument("--explore-z", choices=("mean", "sample"), default="mean")
@@ -220,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             num_devices=args.devices,
             mpc=mpc,
             overwrite=args.overwrite,
+            checkpoints=args.checkpoints,
         )
     except (
         EvaluationError,

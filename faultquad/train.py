@@ -159,8 +159,22 @@ def resolve_method(argv: Sequence[str]) -> Any:
     return _resolve(_pre_parser(), argv)[0]
 
 
+class _AllMethodsParser(ArgumentParser):
+    """A parser whose ``--method`` offers every registered method: the PEARL/SAC config's own
+    field knows only its four presets, and the model-based ones dispatch before parsing."""
+
+    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:
+        if "--method" in args:
+            kwargs.update(
+                type=str, metavar=None, choices=list(METHODS),
+                help=f"the method to train, see Methods above (default: {DEFAULT_METHOD})",
+            )  # fmt: skip
+        return super().add_argument(*args, **kwargs)
+
+
 def _parser(method: Method) -> argparse.ArgumentParser:
-    parser = ArgumentParser(
+    parser_class = _AllMethodsParser if method.train_fn is pearl_train.train else ArgumentParser
+    parser = parser_class(
         prog=method.prog,
         description=method.description,
         formatter_class=method.formatter_class,

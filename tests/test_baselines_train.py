@@ -210,6 +210,12 @@ def test_help_lists_every_method_and_each_trainers_options(capsys):
     for name in train_cli.METHODS:
         assert f"\n  {name} " in out, name
     assert "--agent.batch-size" in out and "--grbal.past-m" not in out
+    assert "--method {" + ",".join(train_cli.METHODS) + "}" in out  # usage and option list
+    with pytest.raises(SystemExit) as e:
+        train_cli.main(["--method", "grbl"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'grbl'" in err and all(f"'{m}'" in err for m in train_cli.METHODS)
     with pytest.raises(SystemExit):
         train_cli.main(["--method", "grbal", "--help"])
     out = capsys.readouterr().out

@@ -298,6 +298,41 @@ def test_sweep_writes_outputs(sweep: Path) -> None:
 
 
 @pytest.mark.slow
+def test_checkpoints_option_evaluates_each_checkpoint(run_dir: Path, sweep: Path, tmp_path: Path,
+                                                      capsys) -> None:  # fmt: skip
+    """--checkpoints: one method per checkpoint of a run (NAME@STEP), all through the sweep
+    the fixture compiled; the newest is the run evaluated plainly, the older has other
+    weights; bad steps and sources are refused by name."""
+    out = tmp_path / "ck"
+    argv = [str(run_dir), "--names", "run", "--checkpoints", "all", "--locks", LOCKS]
+    argv += ["--out", str(out), "--quiet", *SHORT, *(["--snapshots"] if _has_gl() else [])]
+    assert evaluate.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    meta = res.pop("_meta")
+    assert sorted(res) == ["run@1", "run@2"]
+    assert [meta["methods"][m]["checkpoint_iteration"] for m in ("run@1", "run@2")] == [1, 2]
+    with np.load(out / "episodes.npz") as ck, np.load(sweep / "episodes.npz") as plain:
+        keys = [k[len("run/") :] for k in plain.files if k.startswith("run/")]
+        for k in keys:
+            np.testing.assert_array_equal(ck[f"run@2/{k}"], plain[f"run/{k}"], err_msg=k)
+        assert any(not np.array_equal(ck[f"run@1/{k}"], plain[f"run/{k}"]) for k in keys)
+    refused = {
+        "7": "no checkpoint 7 in",
+        "1,x": "expected 'all' or distinct comma-separated",
+        "1,1": "expected 'all' or distinct comma-separated",
+    }
+    for steps, message in refused.items():
+        argv = [str(run_dir), "--checkpoints", steps, "--out", str(tmp_path / "bad")]
+        assert evaluate.main(argv) == 2
+        assert message in capsys.readouterr().err, steps
+    assert "it holds: 1, 2" in str(pytest.raises(agents.EvaluationError, sources.load_source,
+                                                 str(run_dir), 7).value)  # fmt: skip
+    assert evaluate.main(["reference", "--checkpoints", "all", "--out", str(tmp_path / "b")]) == 2
+    assert "applies only to run directories" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
 def test_reference_walks_forward(sweep: Path) -> None:
     with np.load(sweep / "episodes.npz") as ep:
         x = ep["reference/none/x_distance"]

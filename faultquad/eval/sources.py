@@ -60,11 +60,12 @@ def reference_source(env_config: fq_env.EnvConfig | None = None) -> PolicySource
     )
 
 
-def load_run_source(run_dir: str | Path) -> PolicySource:
-    """A training run directory (newest checkpoint, all trained seeds)."""
+def load_run_source(run_dir: str | Path, step: int | None = None) -> PolicySource:
+    """A training run directory at checkpoint ``step`` (default: the newest), all trained
+    seeds."""
     from faultquad.agents.pearl import train
 
-    config, trainer, state, step = train.load_run(run_dir)
+    config, trainer, state, step = train.load_run(run_dir, step)
     params = state.agent.params
     latent = trainer.networks.latent_size
     return PolicySource(
@@ -182,11 +183,12 @@ def _mb_source(
     )
 
 
-def load_mb_source(run_dir: str | Path) -> PolicySource:
-    """A GrBAL / ReBAL run directory: its newest checkpoint's model under its MPC controller."""
+def load_mb_source(run_dir: str | Path, step: int | None = None) -> PolicySource:
+    """A GrBAL / ReBAL run directory: the model of its checkpoint ``step`` (default: the
+    newest) under its MPC controller."""
     from faultquad.agents.mb import train as train_mb
 
-    controller, params, manifest = train_mb.load_mb_controller(run_dir)
+    controller, params, manifest = train_mb.load_mb_controller(run_dir, step)
     return _mb_source(manifest["method"], "mb", str(run_dir), manifest, params, controller)
 
 
@@ -217,9 +219,17 @@ def with_mpc(source: PolicySource, **overrides: Any) -> PolicySource:
     return dataclasses.replace(source, agent=spec, info=info)
 
 
-def load_source(spec: str) -> PolicySource:
-    """``reference``, a run directory (PEARL/SAC or GrBAL/ReBAL) or an export directory (policy
-    or dynamics model); EvaluationError otherwise."""
+def is_run_dir(spec: str) -> bool:
+    """Whether a SOURCE names a training run directory (PEARL/SAC or GrBAL/ReBAL)."""
+    return spec != REFERENCE and (Path(spec) / "config.json").is_file()
+
+
+def load_source(spec: str, step: int | None = None) -> PolicySource:
+    """``reference``, a run directory (PEARL/SAC or GrBAL/ReBAL; its checkpoint ``step``,
+    default the newest) or an export directory (policy or dynamics model); EvaluationError
+    otherwise."""
+    if step is not None and not is_run_dir(spec):
+        raise EvaluationError(f"source {spec!r}: a checkpoint step applies only to run directories")
     if spec == REFERENCE:
         return reference_source()
     path = Path(spec)
@@ -230,9 +240,11 @@ def load_source(spec: str) -> PolicySource:
 
         try:
             if train_mb.is_mb_run(path):
-                return load_mb_source(path)
-            return load_run_source(path)
+                return load_mb_source(path, step)
+            return load_run_source(path, step)
         except FileNotFoundError as e:
+            if step is not None:
+                raise EvaluationError(f"run directory {path}: {e}") from e
             raise EvaluationError(
                 f"run directory {path} has no checkpoint to evaluate ({e})"
             ) from e

@@ -597,3 +597,31 @@ def restore_checkpoint(
 ) -> tuple[T, dict[str, Any]]:
     """Restore and verify `step` from `directory` into `target`'s structure: `(tree, extra)`."""
     return CheckpointStore(directory, max_to_keep=None, create=False).restore(step, target)
+
+
+def checkpoint_steps(directory: str | os.PathLike) -> list[int]:
+    """Steps of the finalised checkpoints in `directory`, ascending ([] if it does not exist)."""
+    if not Path(directory).is_dir():
+        return []
+    return CheckpointStore(directory, max_to_keep=None, create=False).steps()
+
+
+def restore_run_checkpoint(
+    directory: str | os.PathLike, target: T, step: int | None = None
+) -> tuple[int, T]:
+    """`(step, tree)` of a run's checkpoint `step`, or of its newest verified one (None).
+
+    Raises FileNotFoundError when `directory` holds no checkpoint or not `step` (naming the
+    steps it holds), and CheckpointError when the checkpoint does not verify or fit `target`.
+    """
+    store = CheckpointStore(directory, max_to_keep=None, create=False)
+    if step is None:
+        restored = store.restore_latest(target)
+        if restored is None:
+            raise FileNotFoundError(f"no checkpoint in {directory}")
+        return restored[0], restored[1]
+    steps = store.steps()
+    if step not in steps:
+        held = ", ".join(map(str, steps)) or "none"
+        raise FileNotFoundError(f"no checkpoint {step} in {directory} (it holds: {held})")
+    return step, store.restore(step, target)[0]

@@ -36,7 +36,7 @@ from faultquad.agents.mb.rebal import (
 from faultquad.envs import actions, faults
 from faultquad.envs import env as fq_env
 from faultquad.training import loop
-from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.checkpoints import restore_run_checkpoint
 from faultquad.training.config import config_to_dict, stored_method
 from faultquad.training.rundir import RunDir
 from faultquad.training.seeding import seed_everything
@@ -570,25 +570,27 @@ def train(
 # --------------------------------------------------------------------------- evaluation hook
 
 
-def load_run(run_dir: str | Path) -> tuple[MBTrainConfig, MBTrainer, MBState, int]:
-    """Config, trainer and the newest verified checkpoint of a GrBAL/ReBAL run directory."""
+def load_run(
+    run_dir: str | Path, step: int | None = None
+) -> tuple[MBTrainConfig, MBTrainer, MBState, int]:
+    """Config, trainer, state and step of a GrBAL/ReBAL run directory's checkpoint ``step``
+    (default: the newest verified one)."""
     path = Path(run_dir)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
     config = RunDir(path.parent, path.name, resume=True).load_config(MBTrainConfig)
     trainer = MBTrainer.build(config)
-    store = CheckpointStore(path / "checkpoints", create=False)
-    restored = store.restore_latest(trainer.abstract_state())
-    if restored is None:
-        raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
-    step, state, _ = restored
+    step, state = restore_run_checkpoint(path / "checkpoints", trainer.abstract_state(), step)
     return config, trainer, state, step
 
 
-def load_mb_controller(run_dir: str | Path) -> tuple[MBController, MBParams, dict[str, Any]]:
-    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run (its use: the evaluation
-    hook of docs/architecture.md, "Model-based baselines")."""
-    config, trainer, state, step = load_run(run_dir)
+def load_mb_controller(
+    run_dir: str | Path, step: int | None = None
+) -> tuple[MBController, MBParams, dict[str, Any]]:
+    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run at checkpoint ``step``
+    (default: the newest; its use: the evaluation hook of docs/architecture.md, "Model-based
+    baselines")."""
+    config, trainer, state, step = load_run(run_dir, step)
     params = MBParams(state.model.params, state.model.norm)
     manifest = manifest_for(config)
     manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))

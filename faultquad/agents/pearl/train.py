@@ -42,7 +42,7 @@ from faultquad.common import fields
 from faultquad.envs import actions, faults, layout
 from faultquad.envs import env as fq_env
 from faultquad.training import distributed, loop
-from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.checkpoints import restore_run_checkpoint
 from faultquad.training.config import config_from_dict, config_to_dict
 from faultquad.training.seeding import check_seed
 
@@ -745,19 +745,18 @@ def manifest_for(config: TrainConfig) -> dict[str, Any]:
     }
 
 
-def load_run(run_dir: str | Path) -> tuple[TrainConfig, Trainer, TrainState, int]:
-    """Config, trainer and the newest verified checkpoint of a run directory."""
+def load_run(
+    run_dir: str | Path, step: int | None = None
+) -> tuple[TrainConfig, Trainer, TrainState, int]:
+    """Config, trainer, state and step of a run directory's checkpoint ``step`` (default: the
+    newest verified one)."""
     path = Path(run_dir)
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{path} is not a faultquad run directory (no config.json)")
     data = json.loads((path / "config.json").read_text())
     config = config_from_dict(TrainConfig, data, source=str(path), stored=True)
     trainer = Trainer.build(config)
-    store = CheckpointStore(path / "checkpoints", create=False)
-    restored = store.restore_latest(_abstract_state(trainer))
-    if restored is None:
-        raise FileNotFoundError(f"no checkpoint in {path / 'checkpoints'}")
-    step, state, _ = restored
+    step, state = restore_run_checkpoint(path / "checkpoints", _abstract_state(trainer), step)
     return config, trainer, state, step
 
 
