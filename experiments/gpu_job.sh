@@ -24,7 +24,10 @@
 #   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
 #                         reference) on EVAL_LOCKS (default none,all8), EVAL_SEEDS (default
 #                         GPU_SEEDS, at least 3) seeds x EVAL_EPISODES (default 32) -> $OUT/eval
-#                         (EVAL_NAMES=a,b: the sources' names in the tables)
+#                         (EVAL_NAMES=a,b: the sources' names in the tables; EVAL_FLAGS: extra
+#                         flags, e.g. "--checkpoints all")
+#   ttb:NAME              time to the walking bar of run NAME from an eval of its checkpoints
+#                         (EVAL_FLAGS="--checkpoints all") -> $OUT/time_to_bar.md
 #   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
 #
 # The device returns at most 8 files from $OUT, so the steps write into a staging folder that is
@@ -91,8 +94,11 @@ for step in "$@"; do
       seeds=${EVAL_SEEDS:-$(( ${GPU_SEEDS:-1} > 3 ? ${GPU_SEEDS:-1} : 3 ))}
       names=(); [[ -n ${EVAL_NAMES:-} ]] && names=(--names "$EVAL_NAMES")
       python3 -m faultquad.evaluate "${sources[@]}" "${names[@]}" --locks "${EVAL_LOCKS:-none,all8}" \
-        --seeds "$seeds" --episodes "${EVAL_EPISODES:-32}" "${curves[@]}" --out "$OUT/eval" 2>&1 \
-        | tee "$OUT/eval.log" ;;
+        --seeds "$seeds" --episodes "${EVAL_EPISODES:-32}" "${curves[@]}" ${EVAL_FLAGS:-} \
+        --out "$OUT/eval" 2>&1 | tee "$OUT/eval.log" ;;
+    ttb:*)
+      python3 experiments/time_to_bar.py "$OUT/eval" "/tmp/runs/${step#ttb:}/metrics.jsonl" \
+        --out "$OUT/time_to_bar.md" ;;
     mpc)
       python3 experiments/bench_mpc.py --out "$OUT/bench_mpc.md" ;;
     *) echo "unknown step $step"; exit 2 ;;

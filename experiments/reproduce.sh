@@ -32,9 +32,15 @@
 #                                               --env.reward.pose 0" ... ab six_terms (the
 #                                               paper's six terms alone; pose 0 = the arms
 #                                               before pose became 0.3)
+#   ttb [NAME]                                  time to the bar: the ab arm's training with a
+#                                               checkpoint every CHECKPOINT_EVERY (73)
+#                                               iterations, every checkpoint evaluated on
+#                                               EVAL_LOCKS (none,train), the first one at the
+#                                               bar per seed and its wall-clock
+#                                               (time_to_bar.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference ab NAME)}
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference ab NAME ttb [NAME])}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
     default_seeds=3; [[ $job == ref_metarl || $job == ref_sac ]] && default_seeds=5
@@ -57,5 +63,11 @@ case $job in
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name TRAIN_FLAGS="--num-envs 2048 --replay-capacity \
 100000 --iterations ${ITERATIONS:-730} ${TRAIN_FLAGS:-}" \
       bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "eval:$name" ;;
+  ttb)
+    name=ref_metarl_${2:-ttb}
+    GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name EVAL_LOCKS=${EVAL_LOCKS:-none,train} \
+      EVAL_FLAGS="--checkpoints all" TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 \
+--iterations ${ITERATIONS:-730} --checkpoint-every ${CHECKPOINT_EVERY:-73} --keep-checkpoints 11 \
+${TRAIN_FLAGS:-}" bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "eval:$name" "ttb:$name" ;;
   *) echo "unknown job $job"; exit 2 ;;
 esac

@@ -465,11 +465,56 @@ def test_freeze_at_done_real_env() -> None:
     assert np.all(res.per_episode["none"]["fall_rate"] == 1.0)
 
 
+def _experiment(name: str):
+    """The module of ``experiments/<name>.py``."""
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_time_to_bar_finds_the_first_checkpoint_at_the_bar(tmp_path: Path) -> None:
+    """experiments/time_to_bar.py on a synthetic --checkpoints sweep (2 seeds, 2 locks, 3
+    checkpoints): seed 0 meets the bar on both locks from iteration 20, seed 1 from 30."""
+    ttb = _experiment("time_to_bar")
+    good = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    bad = dict(good, yaw=0.2)  # yaw alone misses the bar
+    at_bar = {  # (step, lock) -> per seed
+        (10, "none"): (good, good), (10, "FL_hip"): (bad, bad),
+        (20, "none"): (good, bad), (20, "FL_hip"): (good, bad),
+        (30, "none"): (good, good), (30, "FL_hip"): (good, good),
+    }  # fmt: skip
+    arrays = {
+        f"run@{step}/{lock}/{c}": np.array([[seed[c]] * 3 for seed in seeds])
+        for (step, lock), seeds in at_bar.items()
+        for c in good
+    }
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz", **arrays)
+    lines = [{"step": s, "wall_s": 10.0 * s + 5} for s in range(1, 31)] + [{"step": 31}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    out = tmp_path / "ttb.md"
+    argv = [str(tmp_path / "eval"), str(tmp_path / "metrics.jsonl"), "--out", str(out)]
+    assert ttb.main(argv) == 0
+    text = out.read_text()
+    assert "| 0 | iteration 20, 205 s | 1 2 2 (of 2) |" in text
+    assert "| 1 | iteration 30, 305 s | 1 0 2 (of 2) |" in text
+    assert "| all 2 | iteration 30, 305 s | |" in text
+    plain = tmp_path / "plain"  # a sweep without --checkpoints
+    plain.mkdir()
+    np.savez(plain / "episodes.npz", **{k.replace("@10", ""): v for k, v in arrays.items()
+                                        if "@10/" in k})  # fmt: skip
+    with pytest.raises(SystemExit, match="no NAME@STEP methods"):
+        ttb.checkpoint_table(plain)
+
+
 @pytest.mark.slow
 def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
     merges job folders into one results directory with the paper side by side."""
-    import importlib.util
     import shutil
 
     with np.load(sweep / "trajectories.npz") as tr, np.load(sweep / "episodes.npz") as ep:
@@ -479,11 +524,7 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
         np.testing.assert_allclose(x, ep["reference/none/x_distance"].reshape(-1), atol=1e-5)
     jobs = tmp_path / "jobs"
     shutil.copytree(sweep, jobs / "a" / "eval")
-    spec = importlib.util.spec_from_file_location(
-        "merge_results", Path(__file__).parents[1] / "experiments" / "merge_results.py"
-    )
-    merge = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(merge)
+    merge = _experiment("merge_results")
     paper = Path(__file__).parents[1] / "docs" / "paper_table3.csv"
     out = tmp_path / "results"
     assert merge.main([str(jobs), "--out", str(out), "--paper", str(paper)]) == 0
