@@ -22,9 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seed_table import load, meets_bar  # noqa: E402
-
-CRITERIA = ("x_distance", "cos_theta", "yaw", "fall_rate")
+from seed_table import CRITERIA, load, meets_bar  # noqa: E402
 
 
 def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:

@@ -325,8 +325,8 @@ def test_checkpoints_option_evaluates_each_checkpoint(run_dir: Path, sweep: Path
         argv = [str(run_dir), "--checkpoints", steps, "--out", str(tmp_path / "bad")]
         assert evaluate.main(argv) == 2
         assert message in capsys.readouterr().err, steps
-    assert "it holds: 1, 2" in str(pytest.raises(agents.EvaluationError, sources.load_source,
-                                                 str(run_dir), 7).value)  # fmt: skip
+    with pytest.raises(agents.EvaluationError, match="it holds: 1, 2"):
+        sources.load_source(str(run_dir), 7)
     assert evaluate.main(["reference", "--checkpoints", "all", "--out", str(tmp_path / "b")]) == 2
     assert "applies only to run directories" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists() and not (tmp_path / "b").exists()

@@ -235,7 +235,7 @@ def load_source(spec: str, step: int | None = None) -> PolicySource:
     path = Path(spec)
     if not path.exists():
         raise EvaluationError(f"source {spec!r} is neither 'reference' nor an existing directory")
-    if (path / "config.json").is_file():
+    if is_run_dir(spec):
         from faultquad.agents.mb import train as train_mb
 
         try:
