@@ -5,8 +5,11 @@ numbers, and the walking bar checked per seed.
         --out DIR/seeds.md
 
 Reads each folder's ``episodes.npz`` (``faultquad.evaluate``: keys ``method/lock/criterion``,
-arrays (seeds, episodes)). The bar (one trained seed, one lock, means over its episodes):
-x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls.
+arrays (seeds, episodes)). Runs trained one seed each (separate ``--seed`` runs, evaluated as
+methods A, B, C) become the trained seeds of one row with ``--pool ARM=A,B,C``: each method's
+evaluation streams and episodes are pooled into that seed's episodes. The bar (one trained
+seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤
+0.08 rad, no falls.
 """
 
 from __future__ import annotations
@@ -47,6 +50,22 @@ def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
     return out
 
 
+def pool(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: list[str]) -> None:
+    """Replace ``methods`` (one trained seed each) in ``data`` by ``arm``, whose seed k is
+    ``methods[k]`` with its (streams, episodes) flattened to one row of episodes."""
+    missing = [m for m in methods if m not in data]
+    if missing or len(methods) < 2 or arm in data:
+        raise SystemExit(
+            f"--pool {arm}={','.join(methods)}: needs two or more of the loaded methods "
+            f"({', '.join(data)}) and a new name; missing {missing or 'none'}"
+        )
+    runs = [data.pop(m) for m in methods]
+    data[arm] = {
+        lock: {c: np.stack([r[lock][c].reshape(-1) for r in runs]) for c in crits}
+        for lock, crits in runs[0].items()
+    }
+
+
 def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
     lines = [
         "# Per trained seed: mean ± 95 % CI (Student t over seeds), the bar per seed",
@@ -84,8 +103,21 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    p.add_argument(
+        "--pool",
+        action="append",
+        default=[],
+        metavar="ARM=A,B,...",
+        help="treat the single-seed methods A, B, ... as trained seeds of ARM",
+    )
     args = p.parse_args(argv)
-    text = markdown(load(args.eval_dirs))
+    data = load(args.eval_dirs)
+    for spec in args.pool:
+        arm, sep, names = spec.partition("=")
+        if not sep or not arm:
+            raise SystemExit(f"--pool {spec!r}: expected ARM=METHOD,METHOD,...")
+        pool(data, arm, names.split(","))
+    text = markdown(data)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text, encoding="utf-8")
     print(text)

@@ -511,6 +511,29 @@ def test_time_to_bar_finds_the_first_checkpoint_at_the_bar(tmp_path: Path) -> No
         ttb.checkpoint_table(plain)
 
 
+def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
+    """experiments/seed_table.py --pool ARM=a,b: two single-seed runs (2 streams x 3 episodes
+    each) become seeds 0 and 1 of ARM, whose CI is over their two means."""
+    table = _experiment("seed_table")
+    crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    arrays = {
+        f"{run}/none/{c}": np.full((2, 3), v + (0.1 if run == "b" and c == "yaw" else 0.0))
+        for run in ("a", "b")
+        for c, v in crit.items()
+    }
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz", **arrays)
+    data = table.load([tmp_path / "eval"])
+    table.pool(data, "arm", ["a", "b"])
+    assert list(data) == ["arm"] and data["arm"]["none"]["yaw"].shape == (2, 6)
+    text = table.markdown(data)
+    assert "| arm | none | 0 | 2.50 | 0.9990 | 0.020 |" in text  # seed 0 = run a, at the bar
+    assert "| arm | none | 1 | 2.50 | 0.9990 | 0.120 |" in text  # seed 1 = run b, yaw misses
+    assert "| 0.070 ± 0.635 |" in text and "| 1/2 |" in text  # t(1) = 12.706 * 0.05
+    with pytest.raises(SystemExit, match="missing \\['c'\\]"):
+        table.pool(table.load([tmp_path / "eval"]), "arm", ["a", "c"])
+
+
 @pytest.mark.slow
 def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
