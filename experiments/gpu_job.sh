@@ -16,7 +16,8 @@
 #                         train METHOD until SECONDS of wall-clock have passed (--time-limit-s)
 #                         -> /tmp/runs/NAME (default METHOD); its metrics, config and log copied
 #                         to $OUT
-#                         (GPU_SEEDS: vmapped seeds, default 1; TRAIN_FLAGS: extra flags;
+#                         (GPU_SEEDS: vmapped seeds of any method, default 1; TRAIN_FLAGS:
+#                         extra flags;
 #                         grbal/rebal use experiments/configs/gpu_<method>.toml; SECONDS 0: no
 #                         limit, their iteration count ends them)
 #   export:NAME           export the trained policy (small) -> $OUT/export_NAME, and the other
@@ -28,7 +29,8 @@
 #                         flags, e.g. "--checkpoints all")
 #   ttb:NAME              time to the walking bar of run NAME from an eval of its checkpoints
 #                         (EVAL_FLAGS="--checkpoints all") -> $OUT/time_to_bar.md
-#   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md
+#   mpc                   planning cost of the model-based baselines -> $OUT/bench_mpc.md (and
+#                         ReBAL's 2000 x 20 planner -> $OUT/bench_mpc_rebal_2000x20.md)
 #
 # The device returns at most 8 files from $OUT, so the steps write into a staging folder that is
 # packed into $OUT/job.tar.gz after every step (a job cut short keeps what its finished steps
@@ -65,8 +67,8 @@ for step in "$@"; do
       mkdir -p "$OUT/run_$name"
       if [[ $method == grbal || $method == rebal ]]; then  # their own trainer and config
         python3 -m faultquad.train --config "experiments/configs/gpu_$method.toml" \
-          --time-limit-s "$seconds" --run-root /tmp/runs --name "$name" ${TRAIN_FLAGS:-} 2>&1 \
-          | tee "$OUT/train_$name.log"
+          --time-limit-s "$seconds" --run-root /tmp/runs --name "$name" \
+          --num-seeds "${GPU_SEEDS:-1}" ${TRAIN_FLAGS:-} 2>&1 | tee "$OUT/train_$name.log"
       else  # the PEARL/SAC methods: the GPU sizes of gpu_ref_metarl.toml, --method METHOD
         python3 -m faultquad.train --config experiments/configs/gpu_ref_metarl.toml \
           --method "$method" --time-limit-s "$seconds" --run-root /tmp/runs --name "$name" \
@@ -99,8 +101,10 @@ for step in "$@"; do
     ttb:*)
       python3 experiments/time_to_bar.py "$OUT/eval" "/tmp/runs/${step#ttb:}/metrics.jsonl" \
         --out "$OUT/time_to_bar.md" ;;
-    mpc)
-      python3 experiments/bench_mpc.py --out "$OUT/bench_mpc.md" ;;
+    mpc)  # the default planner (GrBAL's public 1000 x 10) and ReBAL's public 2000 x 20
+      python3 experiments/bench_mpc.py --out "$OUT/bench_mpc.md"
+      python3 experiments/bench_mpc.py --methods rebal --num-candidates 2000 --horizon 20 \
+        --out "$OUT/bench_mpc_rebal_2000x20.md" ;;
     *) echo "unknown step $step"; exit 2 ;;
   esac
   pack

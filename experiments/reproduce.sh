@@ -20,8 +20,9 @@
 #   ref_sac_train                               Ref+SAC trained on the front-leg locks only (the
 #                                               training set of ref_metarl): what the context adds
 #   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml,
-#                                               MB_TRAIN_S seconds each, default 90), eval,
-#                                               planning cost (bench_mpc.py)
+#                                               SEEDS (3) vmapped seeds, MB_TRAIN_S seconds
+#                                               each, default 90), eval, planning cost
+#                                               (bench_mpc.py)
 #   reference                                   the generator alone: eval + reference table
 #   ab NAME                                     one A/B arm of ref_metarl (results/ab_hindhip/):
 #                                               SEEDS (5) x 2048 envs, ITERATIONS (730) training
@@ -54,8 +55,8 @@ case $job in
       bash experiments/gpu_job.sh \
       "train:ref_sac:${TRAIN_S:-300}:ref_sac_train" "export:ref_sac_train" "eval:ref_sac_train" ;;
   mb)
-    bash experiments/gpu_job.sh "train:grbal:${MB_TRAIN_S:-90}" "train:rebal:${MB_TRAIN_S:-90}" \
-      eval:grbal,rebal mpc ;;
+    GPU_SEEDS=${SEEDS:-3} bash experiments/gpu_job.sh "train:grbal:${MB_TRAIN_S:-90}" \
+      "train:rebal:${MB_TRAIN_S:-90}" eval:grbal,rebal mpc ;;
   reference)
     bash experiments/gpu_job.sh eval:reference reference ;;
   ab)

@@ -283,6 +283,58 @@ def test_cli_grbal_end_to_end(grbal_run):
     assert float(state.dataset.valid.sum()) == 2 * 4 * 5  # ring of 2 iterations, full
 
 
+@pytest.mark.slow
+def test_vmapped_seeds_are_lone_runs_from_their_keys(grbal_run, tmp_path, capsys):
+    """--num-seeds 2: each seed's state after 2 iterations is the one-seed trainer's (the
+    grbal_run's compiled programs) run from that seed's split key; both seeds load as the
+    trained seeds of one source, the export takes the one named by --seed-index, and a run
+    resumed after its first iteration ends bitwise where the uninterrupted one did."""
+    run = _run(tmp_path, "grbal", "grbal-s2", 2, "--num-seeds", "2")
+    config = runs_config(run)
+    two = _restore(run, 2)
+    lone = tmb.MBTrainer.build(dataclasses.replace(config, num_seeds=1))
+    keys = jax.random.split(jax.random.key(config.seed), 2)
+    for k in range(2):
+        st = lone._init_jit(keys[k])
+        for it in range(2):
+            st, _ = lone.collect(st, jnp.asarray(it < config.random_iterations))
+            st, _ = lone.fit(st)
+        pa = jax.tree_util.tree_leaves_with_path(st)
+        pb = jax.tree_util.tree_leaves_with_path(jax.tree.map(lambda x, k=k: x[k], two))
+        for (path, x), (_, y) in zip(pa, pb, strict=True):
+            if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
+                x, y = jax.random.key_data(x), jax.random.key_data(y)
+            # vmapped and lone programs differ in the contact solver's last digits
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-3, atol=1e-4,
+                                       err_msg=f"seed {k} {path}")  # fmt: skip
+    w = [np.asarray(two.model.params["params"]["hidden_0"]["kernel"][k]) for k in range(2)]
+    assert not np.allclose(w[0], w[1])  # independent seeds
+    rec = _records(run)[-1]
+    assert rec["env_steps"] == 2 * 2 * 4 * 5 and "episode_return/seed1" in rec
+    src = sources.load_source(str(run))
+    assert src.num_trained_seeds == 2 and src.info["num_seeds_trained"] == 2
+    np.testing.assert_array_equal(
+        np.asarray(src.params.model["params"]["hidden_0"]["kernel"]), np.stack(w)
+    )
+    out = tmp_path / "export_seed1"
+    assert export.main([str(run), str(out), "--seed-index", "1"]) == 0
+    manifest, back = export.load_mb_model(out)
+    assert manifest["seed_index"] == 1 and "num_seeds" not in manifest
+    np.testing.assert_array_equal(np.asarray(back.model["params"]["hidden_0"]["kernel"]), w[1])
+    assert export.main([str(run), str(tmp_path / "x"), "--seed-index", "2"]) == 2
+    assert "seed_index 2 outside [0, 2)" in capsys.readouterr().err
+    part = _run(tmp_path, "grbal", "grbal-s2-part", 1, "--num-seeds", "2")  # killed, resumed
+    assert train_cli.main(["--resume", str(part), "--iterations", "2", "--quiet"]) == 0
+    for (path, x), (_, y) in zip(
+        jax.tree_util.tree_leaves_with_path(two),
+        jax.tree_util.tree_leaves_with_path(_restore(part, 2)),
+        strict=True,
+    ):
+        if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=str(path))
+
+
 @pytest.fixture(scope="module")
 def rebal_run(tmp_path_factory):
     return _run(tmp_path_factory.mktemp("mb_runs_rebal"), "rebal", "rebal-a", 2)
@@ -530,7 +582,7 @@ def test_mb_export_round_trip(grbal_run, mb_export, capsys):
         inference.Policy.load(mb_export / "manifest.json")
     # CLI errors: one model only; an existing export is not overwritten without --overwrite
     assert export.main([str(grbal_run), str(mb_export.parent / "x"), "--seed-index", "1"]) == 2
-    assert "one model" in capsys.readouterr().err
+    assert "seed_index 1 outside [0, 1)" in capsys.readouterr().err
     assert export.main([str(grbal_run), str(mb_export)]) == 2
     assert "not empty" in capsys.readouterr().err
 

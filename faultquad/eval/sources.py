@@ -167,28 +167,32 @@ def load_export_source(export_dir: str | Path) -> PolicySource:
 def _mb_source(
     name: str, kind: str, path: str, manifest: dict[str, Any], params: Any, controller: Any = None
 ) -> PolicySource:
+    """``params``: every leaf with a leading axis of trained seeds."""
     spec = MBSpec.from_manifest(manifest, source=path, controller=controller)
+    num_seeds = int(jax.tree.leaves(params)[0].shape[0])
+    keys = ("checkpoint_iteration", "seed_index", "run_dir")
     return PolicySource(
         name=name,
         kind=kind,
         path=path,
         env_config=spec.env,
         agent=spec,
-        params=jax.tree.map(lambda x: jnp.asarray(x)[None], params),  # the one model: 1 seed
-        num_trained_seeds=1,
+        params=jax.tree.map(jnp.asarray, params),
+        num_trained_seeds=num_seeds,
         info={
-            **{k: manifest[k] for k in ("checkpoint_iteration", "run_dir") if k in manifest},
+            **{k: manifest[k] for k in keys if k in manifest},
+            **({"num_seeds_trained": num_seeds} if kind == "mb" else {}),
             **spec.info(),
         },
     )
 
 
 def load_mb_source(run_dir: str | Path, step: int | None = None) -> PolicySource:
-    """A GrBAL / ReBAL run directory: the model of its checkpoint ``step`` (default: the
-    newest) under its MPC controller."""
+    """A GrBAL / ReBAL run directory: the models of every trained seed at its checkpoint
+    ``step`` (default: the newest), each under its MPC controller."""
     from faultquad.agents.mb import train as train_mb
 
-    controller, params, manifest = train_mb.load_mb_controller(run_dir, step)
+    controller, params, manifest = train_mb.load_mb_models(run_dir, step)
     return _mb_source(manifest["method"], "mb", str(run_dir), manifest, params, controller)
 
 
@@ -202,7 +206,8 @@ def load_mb_export_source(export_dir: str | Path) -> PolicySource:
         manifest, params = export.load_mb_model(d)
     except inference.ExportFormatError as e:
         raise EvaluationError(str(e)) from None
-    return _mb_source(str(manifest.get("method") or d.name), "mb_export", str(d), manifest, params)
+    one = jax.tree.map(lambda x: jnp.asarray(x)[None], params)  # the one model: 1 seed
+    return _mb_source(str(manifest.get("method") or d.name), "mb_export", str(d), manifest, one)
 
 
 def with_mpc(source: PolicySource, **overrides: Any) -> PolicySource:

@@ -571,6 +571,7 @@ def build_mb_manifest(
     m["action"] = _action_spec(m)
     m["observation"] = _observation_spec(m)
     m.pop("controller", None)  # the run's loader; an export is read by load_mb_model
+    m.pop("num_seeds", None)  # the run's; an export holds one model (its seed_index)
     norm_in = "concat((s - obs_mean) / obs_std, (a - act_mean) / act_std)"
     model: dict[str, Any] = {
         "prefix": "model",
@@ -669,10 +670,8 @@ def _main_mb(args: argparse.Namespace) -> int:
     if args.export_format == "onnx":
         print(f"error: {_MB_NOT_ONNX.format(fmt=MB_FORMAT_NAME)}", file=sys.stderr)
         return 2
-    if not _one_model(args, "a GrBAL/ReBAL run"):
-        return 2
     try:
-        _, params, manifest = train_mb.load_mb_controller(args.run_dir)
+        _, params, manifest = train_mb.load_mb_controller(args.run_dir, seed_index=args.seed_index)
     except FileNotFoundError as e:
         print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
         return 2
@@ -684,7 +683,10 @@ def _main_mb(args: argparse.Namespace) -> int:
     except (FileExistsError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"exported the {manifest['method']} dynamics model of {args.run_dir} -> {out}")
+    print(
+        f"exported the {manifest['method']} dynamics model of {args.run_dir} "
+        f"(seed {args.seed_index}) -> {out}"
+    )
     return 0
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from faultquad.training.atomic_files import _atomic_write_bytes
 
-__all__ = ["MetricsLogger", "ProgressTracker", "format_progress"]
+__all__ = ["MetricsLogger", "ProgressTracker", "format_progress", "seed_mean_metrics"]
 
 
 class _TBWriter:
@@ -47,6 +47,19 @@ class _TBWriter:
 
     def close(self) -> None:
         self._writer.close()
+
+
+def seed_mean_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """One iteration's metrics on the host: each the NaN-ignoring mean over the seeds (a leading
+    axis of vmapped seeds, or a scalar for one), plus ``episode_return/seed<k>`` per seed."""
+    out: dict[str, float] = {}
+    for k, v in metrics.items():
+        v = np.asarray(v, np.float64)
+        out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
+        if k == "episode_return" and v.size > 1:
+            for i, x in enumerate(v):
+                out[f"episode_return/seed{i}"] = float(x)
+    return out
 
 
 def _scalar(key: str, value: Any) -> int | float | bool | str:

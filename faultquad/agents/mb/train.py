@@ -38,6 +38,7 @@ from faultquad.envs import env as fq_env
 from faultquad.training import loop
 from faultquad.training.checkpoints import restore_run_checkpoint
 from faultquad.training.config import config_to_dict, stored_method
+from faultquad.training.metrics_log import seed_mean_metrics
 from faultquad.training.rundir import RunDir
 from faultquad.training.seeding import seed_everything
 
@@ -59,7 +60,10 @@ class MBTrainConfig:
 
     method: Method = field(default="grbal", metadata={"help": "grbal or rebal"})
     seed: int = field(default=0, metadata={"help": "the one seed that determines the run"})
-    num_envs: int = field(default=64, metadata={"help": "parallel environments"})
+    num_seeds: int = field(
+        default=1, metadata={"help": "models trained side by side in one program (vmapped)"}
+    )
+    num_envs: int = field(default=64, metadata={"help": "parallel environments per seed"})
     train_locks: str = field(
         default="train", metadata={"help": "fault spec of the training tasks (faults.py syntax)"}
     )
@@ -93,7 +97,7 @@ class MBTrainConfig:
         if self.method not in METHODS:
             raise ValueError(f"MBTrainConfig.method must be one of {METHODS}, got {self.method!r}")
         positive = (
-            "num_envs", "iterations", "steps_per_iteration", "dataset_iterations",
+            "num_seeds", "num_envs", "iterations", "steps_per_iteration", "dataset_iterations",
             "checkpoint_every", "keep_checkpoints",
         )  # fmt: skip
         for name in positive:
@@ -310,15 +314,35 @@ class MBTrainer:
             env_steps=jnp.int32(0),
         )
 
+    # -- seeds ---------------------------------------------------------------------------
+    # One seed: the state and the metrics have no seed axis. ``num_seeds`` > 1: every leaf of
+    # the state has a leading seed axis and the functions below are vmapped over it.
+    @property
+    def num_seeds(self) -> int:
+        return self.config.num_seeds
+
+    def _over_seeds(self, fn: Callable, in_axes: Any = 0) -> Callable:
+        return fn if self.num_seeds == 1 else jax.vmap(fn, in_axes=in_axes)
+
+    def seed_keys(self, key: Array) -> Array:
+        """The run's key (one seed) or its ``num_seeds`` keys split from it."""
+        return key if self.num_seeds == 1 else jax.random.split(key, self.num_seeds)
+
+    def one_seed(self, tree: Any, seed_index: int = 0) -> Any:
+        """Seed ``seed_index``'s slice of a state (or of any tree with the state's seed axis)."""
+        if not 0 <= seed_index < self.num_seeds:
+            raise ValueError(f"seed_index {seed_index} outside [0, {self.num_seeds})")
+        return tree if self.num_seeds == 1 else jax.tree.map(lambda x: x[seed_index], tree)
+
     def init(self, seed: int) -> MBState:
-        return self._init_jit(seed_everything(seed))
+        return self._init_jit(self.seed_keys(seed_everything(seed)))
 
     @functools.cached_property
     def _init_jit(self):
-        return jax.jit(self.init_state)
+        return jax.jit(self._over_seeds(self.init_state))
 
     def abstract_state(self) -> MBState:
-        return jax.eval_shape(self.init_state, jax.random.key(0))
+        return jax.eval_shape(self._over_seeds(self.init_state), self.seed_keys(jax.random.key(0)))
 
     # -- collect ---------------------------------------------------------------------------
     def collect_fn(self, st: MBState, random_actions: Array) -> tuple[MBState, dict]:
@@ -416,25 +440,30 @@ class MBTrainer:
 
     @functools.cached_property
     def collect(self):
-        return jax.jit(self.collect_fn)
+        return jax.jit(self._over_seeds(self.collect_fn, in_axes=(0, None)))
 
     @functools.cached_property
     def fit(self):
-        return jax.jit(self.fit_fn)
+        return jax.jit(self._over_seeds(self.fit_fn))
 
     @functools.cached_property
     def act_jit(self):
         return jax.jit(self.controller.act)
 
-    def time_planning(self, st: MBState, repeats: int = 3) -> float:
-        """Best wall time (ms) of one batched ``act`` (all envs) on the current state."""
-        params = MBParams(st.model.params, st.model.norm)
+    def planning_args(self, st: MBState) -> tuple[MBParams, Any, Array, Array]:
+        """``act_jit``'s arguments on seed 0 of the current state (all its envs)."""
+        one = self.one_seed(st)
         key = jax.random.key(0)  # not from the run's rng: timing does not change the run
-        jax.block_until_ready(self.act_jit(params, st.memory, st.env_state.obs, key))
+        return MBParams(one.model.params, one.model.norm), one.memory, one.env_state.obs, key
+
+    def time_planning(self, st: MBState, repeats: int = 3) -> float:
+        """Best wall time (ms) of one batched ``act`` (all envs of one seed) on the state."""
+        args = self.planning_args(st)
+        jax.block_until_ready(self.act_jit(*args))
         best = float("inf")
         for _ in range(repeats):
             t0 = time.perf_counter()
-            jax.block_until_ready(self.act_jit(params, st.memory, st.env_state.obs, key))
+            jax.block_until_ready(self.act_jit(*args))
             best = min(best, time.perf_counter() - t0)
         return 1e3 * best
 
@@ -455,6 +484,7 @@ def manifest_for(config: MBTrainConfig) -> dict[str, Any]:
     return {
         "method": config.method,
         "kind": "model_based",
+        "num_seeds": config.num_seeds,
         "action": {"mode": action_cfg.mode, "bound": [float(b) for b in action_cfg.bound()]},
         "env": config_to_dict(config.env),
         "train_locks": config.train_locks,
@@ -462,10 +492,6 @@ def manifest_for(config: MBTrainConfig) -> dict[str, Any]:
         config.method: config_to_dict(config.model_config),
         "controller": "faultquad.agents.mb.train.load_mb_controller",
     }
-
-
-def _host(metrics: dict[str, Array]) -> dict[str, float]:
-    return {k: float(np.asarray(v)) for k, v in metrics.items()}
 
 
 def validate(config: MBTrainConfig) -> MBTrainer:
@@ -507,14 +533,12 @@ class _Spec:
             trainer.collect.lower(state, jnp.asarray(True)).compile()
             trainer.fit.lower(state).compile()
             if config.iterations > max(start, config.random_iterations):  # time_planning's
-                params = MBParams(state.model.params, state.model.norm)
-                obs, key = state.env_state.obs, jax.random.key(0)
-                trainer.act_jit.lower(params, state.memory, obs, key).compile()
+                trainer.act_jit.lower(*trainer.planning_args(state)).compile()
 
         return "collection and model fit", compile_all
 
     def iteration(self, config: MBTrainConfig, trainer: MBTrainer) -> loop.Step:
-        steps_per_it = config.num_envs * config.steps_per_iteration
+        steps_per_it = config.num_seeds * config.num_envs * config.steps_per_iteration
 
         def step(state: MBState, it: int) -> tuple[MBState, dict[str, float]]:
             random_actions = it < config.random_iterations
@@ -525,11 +549,11 @@ class _Spec:
             state, fit_metrics = trainer.fit(state)
             jax.block_until_ready(state.iteration)
             t2 = time.perf_counter()
-            host = _host(metrics)
-            host.update(_host(fit_metrics))
+            host = seed_mean_metrics(metrics)
+            host.update(seed_mean_metrics(fit_metrics))
             host.update(
                 iteration=it + 1,
-                env_steps=int(state.env_steps),
+                env_steps=int(np.asarray(state.env_steps).sum()),
                 random_actions=float(random_actions),
                 env_steps_per_s=steps_per_it / (t1 - t0),
                 collect_ms_per_step=1e3 * (t1 - t0) / config.steps_per_iteration,
@@ -584,17 +608,32 @@ def load_run(
     return config, trainer, state, step
 
 
-def load_mb_controller(
+def load_mb_models(
     run_dir: str | Path, step: int | None = None
 ) -> tuple[MBController, MBParams, dict[str, Any]]:
-    """``(controller, params, manifest)`` of a trained GrBAL/ReBAL run at checkpoint ``step``
-    (default: the newest; its use: the evaluation hook of docs/architecture.md, "Model-based
-    baselines")."""
+    """``(controller, params, manifest)`` of every trained seed of a GrBAL/ReBAL run at
+    checkpoint ``step`` (default: the newest): each leaf of ``params`` has a leading axis of
+    ``manifest["num_seeds"]`` (also for one seed)."""
     config, trainer, state, step = load_run(run_dir, step)
     params = MBParams(state.model.params, state.model.norm)
+    if config.num_seeds == 1:
+        params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
     manifest = manifest_for(config)
     manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
     return trainer.controller, params, manifest
+
+
+def load_mb_controller(
+    run_dir: str | Path, step: int | None = None, seed_index: int = 0
+) -> tuple[MBController, MBParams, dict[str, Any]]:
+    """``(controller, params, manifest)`` of one trained seed of a GrBAL/ReBAL run at
+    checkpoint ``step`` (default: the newest; its use: the evaluation hook of
+    docs/architecture.md, "Model-based baselines", and the dynamics-model export)."""
+    controller, params, manifest = load_mb_models(run_dir, step)
+    if not 0 <= seed_index < manifest["num_seeds"]:
+        raise ValueError(f"seed_index {seed_index} outside [0, {manifest['num_seeds']})")
+    manifest.update(seed_index=seed_index)
+    return controller, jax.tree.map(lambda x: x[seed_index], params), manifest
 
 
 def is_mb_run(run_dir: str | Path) -> bool:

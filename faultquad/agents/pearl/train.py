@@ -44,6 +44,7 @@ from faultquad.envs import env as fq_env
 from faultquad.training import distributed, loop
 from faultquad.training.checkpoints import restore_run_checkpoint
 from faultquad.training.config import config_from_dict, config_to_dict
+from faultquad.training.metrics_log import seed_mean_metrics
 from faultquad.training.seeding import check_seed
 
 Method = Literal["ref_metarl", "ref_sac", "noref_sac", "noref_metarl"]
@@ -772,18 +773,6 @@ def load_run_policy(run_dir: str | Path, seed_index: int = 0) -> tuple[Any, Any,
     return params.actor, encoder, manifest
 
 
-def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, float]:
-    """Per-iteration metrics: mean over seeds, plus per-seed episode returns."""
-    out: dict[str, float] = {}
-    for k, v in metrics.items():
-        v = np.asarray(v, np.float64)
-        out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
-        if k == "episode_return" and v.size > 1:
-            for i, x in enumerate(v):
-                out[f"episode_return/seed{i}"] = float(x)
-    return out
-
-
 def validate(config: TrainConfig) -> Trainer:
     """The trainer of ``config``, built to check every derived constraint (e.g. ``env.ctrl_dt``
     a multiple of the physics dt, sizes divisible by the devices) before anything is written."""
@@ -839,7 +828,7 @@ class _Spec:
             state, metrics = fn(state)
             jax.block_until_ready(state.iteration)
             dt = time.time() - t0
-            host = _host_metrics(metrics)
+            host = seed_mean_metrics(metrics)
             grad_steps = 0 if it < config.warmup_iterations else config.grad_steps_per_iteration
             host.update(
                 iteration=it + 1,
