@@ -23,6 +23,11 @@
 #                                               SEEDS (3) vmapped seeds, MB_TRAIN_S seconds
 #                                               each, default 90), eval, planning cost
 #                                               (bench_mpc.py)
+#   grbal rebal                                 one baseline at the PEARL/SAC jobs' budget:
+#                                               SEEDS (3) vmapped models, TRAIN_S (300) seconds
+#                                               of training (compilation included; the
+#                                               config's iteration count lifted so the time
+#                                               ends it), eval
 #   reference                                   the generator alone: eval + reference table
 #   ab NAME                                     one A/B arm of ref_metarl (results/ab_hindhip/):
 #                                               SEEDS (5) x 2048 envs, ITERATIONS (730) training
@@ -41,7 +46,7 @@
 #                                               (time_to_bar.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb reference ab NAME ttb [NAME])}
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb grbal rebal reference ab NAME ttb [NAME])}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
     default_seeds=3; [[ $job == ref_metarl || $job == ref_sac ]] && default_seeds=5
@@ -57,6 +62,9 @@ case $job in
   mb)
     GPU_SEEDS=${SEEDS:-3} bash experiments/gpu_job.sh "train:grbal:${MB_TRAIN_S:-90}" \
       "train:rebal:${MB_TRAIN_S:-90}" eval:grbal,rebal mpc ;;
+  grbal|rebal)
+    GPU_SEEDS=${SEEDS:-3} TRAIN_FLAGS="--iterations 100000 ${TRAIN_FLAGS:-}" \
+      bash experiments/gpu_job.sh "train:$job:${TRAIN_S:-300}" "eval:$job" ;;
   reference)
     bash experiments/gpu_job.sh eval:reference reference ;;
   ab)
