@@ -10,9 +10,11 @@ puts them together:
 
 writes ``table.md`` (ours, Table III layout), ``comparison.md`` (ours next to the paper's),
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
-``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and ``fig3_rewards.png`` (from
-the PEARL/SAC runs' ``metrics.jsonl``). Every job must have used the same locks and episode
-length; a method found in two jobs is refused (name the jobs to merge instead).
+``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and the training curves of
+every run (its ``metrics.jsonl``, mean and min-max band over its seeds) over env steps per seed,
+``fig3_rewards.png``, and over wall-clock, ``fig3_rewards_wall.png``. Every job must have used
+the same locks and episode length; a method found in two jobs is refused (name the jobs to
+merge instead).
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from faultquad.agents.mb import train as train_mb
 from faultquad.eval import figures, metrics, report
 
 # The paper's method names for ours (the comparison table pairs them).
@@ -93,15 +94,18 @@ def collect(job_dirs: list[Path]) -> tuple[dict[str, Any], dict[str, Any], dict[
     return {m: results[m] for m in order}, meta, trajs
 
 
-def curves(job_dirs: list[Path]) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
-    """Training-return curves of the PEARL/SAC runs (returns of 5 s episodes). GrBAL/ReBAL runs
-    are left out: their logged return is the mean over 100-step collection trajectories, not
-    comparable on one axis."""
+def curves(
+    job_dirs: list[Path], x: str = "env_steps"
+) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Training-return curves of every run, per seed (``report.reward_curves``; ``x``:
+    ``env_steps`` or ``wall_s``). Every method logs the mean return of the training episodes
+    that ended in the iteration (whole episodes of the one env reward: GrBAL/ReBAL carry an
+    episode's return across their collection rows), so the curves share one axis."""
     out: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for job in job_dirs:
         for run in sorted(job.glob("run_*")):
-            if (run / "metrics.jsonl").is_file() and not train_mb.is_mb_run(run):
-                out[run.name.removeprefix("run_")] = report.reward_curves(run)
+            if (run / "metrics.jsonl").is_file():
+                out[run.name.removeprefix("run_")] = report.reward_curves(run, x)
     return out
 
 
@@ -138,9 +142,13 @@ def main(argv: list[str] | None = None) -> int:
             trajs, out / "fig2_trajectories.png", locks=locks or None,
             v_d=float(first.get("v_d", 0.5)), duration=float(first.get("episode_length_s", 5.0)),
         )  # fmt: skip
-    c = curves(job_dirs)
-    if c:
-        figures.plot_reward_curves(c, out / "fig3_rewards.png")
+    for x, name, label in (
+        ("env_steps", "fig3_rewards.png", "environment steps per seed"),
+        ("wall_s", "fig3_rewards_wall.png", "wall-clock (s, compilation included)"),
+    ):
+        c = curves(job_dirs, x)
+        if c:
+            figures.plot_reward_curves(c, out / name, xlabel=label)
     print(f"merged {list(results)} from {[j.name for j in job_dirs]} -> {out}")
     return 0
 

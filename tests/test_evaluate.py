@@ -547,7 +547,19 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
         np.testing.assert_allclose(x, ep["reference/none/x_distance"].reshape(-1), atol=1e-5)
     jobs = tmp_path / "jobs"
     shutil.copytree(sweep, jobs / "a" / "eval")
+    for name, seeds in (("ref_metarl", 2), ("grbal", 1)):  # training curves of both trainers
+        recs = [{"step": i, "env_steps": 100 * i * seeds, "wall_s": 30.0 + 2 * i,
+                 "episode_return": float(i), **{f"episode_return/seed{k}": i + k
+                                                for k in range(seeds) if seeds > 1}}
+                for i in (1, 2, 3)]  # fmt: skip
+        (jobs / "a" / f"run_{name}").mkdir()
+        (jobs / "a" / f"run_{name}" / "metrics.jsonl").write_text(
+            "".join(json.dumps(r) + "\n" for r in recs)
+        )
     merge = _experiment("merge_results")
+    curves = merge.curves([jobs / "a"], "wall_s")
+    assert sorted(curves) == ["grbal", "ref_metarl"] and len(curves["ref_metarl"]) == 2
+    np.testing.assert_array_equal(curves["grbal"][0][0], [32.0, 34.0, 36.0])
     paper = Path(__file__).parents[1] / "docs" / "paper_table3.csv"
     out = tmp_path / "results"
     assert merge.main([str(jobs), "--out", str(out), "--paper", str(paper)]) == 0
@@ -557,7 +569,8 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     assert merged["run"]["HR_knee"] == original["run"]["HR_knee"]
     comparison = (out / "comparison.md").read_text()
     assert "| Ref+MetaRL (paper) |" in comparison and "| reference |" in comparison
-    assert (out / "fig2_trajectories.png").read_bytes()[:8] == PNG
+    for fig in ("fig2_trajectories.png", "fig3_rewards.png", "fig3_rewards_wall.png"):
+        assert (out / fig).read_bytes()[:8] == PNG, fig
     shutil.copytree(sweep, jobs / "b" / "eval")  # the same methods twice: refused
     with pytest.raises(SystemExit, match="already came from job a"):
         merge.main([str(jobs), "--out", str(out)])

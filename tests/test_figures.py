@@ -12,6 +12,7 @@ import pytest
 
 from faultquad.envs import robot
 from faultquad.eval import figures
+from faultquad.eval.agents import EvaluationError
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -67,6 +68,15 @@ def test_reward_curves_of_vmapped_seeds_use_each_seeds_steps(tmp_path: Path) -> 
     )
     ((x, y),) = report.reward_curves(tmp_path)
     assert x.tolist() == [50.0] and y.tolist() == [2.0]
+    with pytest.raises(EvaluationError, match="no wall_s"):
+        report.reward_curves(tmp_path, "wall_s")
+    (tmp_path / "metrics.jsonl").write_text(
+        "".join(json.dumps({**r, "wall_s": 40.0 + r["step"]}) + "\n" for r in recs)
+    )
+    for x, _ in report.reward_curves(tmp_path, "wall_s"):  # shared by the seeds, not divided
+        np.testing.assert_array_equal(x, [41.0, 42.0])
+    with pytest.raises(ValueError, match="x must be"):
+        report.reward_curves(tmp_path, "iterations")
 
 
 def test_common_grid() -> None:

@@ -100,12 +100,16 @@ def results_meta(
     }
 
 
-def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per-seed (env steps of that seed, episode return) curves from a run's ``metrics.jsonl``.
+def reward_curves(run_dir: str | Path, x: str = "env_steps") -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per-seed (x, episode return) curves from a run's ``metrics.jsonl``; ``x`` is
+    ``"env_steps"`` (that seed's env steps) or ``"wall_s"`` (the run's wall-clock seconds since
+    its start, compilation included, shared by its seeds).
 
     The logged ``env_steps`` of a run with K vmapped seeds (``episode_return/seed<k>`` keys) is
     the total over the seeds; each seed's curve is put on its own K-th of it.
     """
+    if x not in ("env_steps", "wall_s"):
+        raise ValueError(f"x must be 'env_steps' or 'wall_s', got {x!r}")
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
         raise EvaluationError(f"{path} not found (no training metrics)")
@@ -115,7 +119,12 @@ def reward_curves(run_dir: str | Path) -> list[tuple[np.ndarray, np.ndarray]]:
         key=lambda k: int(k.rsplit("seed", 1)[1]),
     )
     keys = seed_keys or ["episode_return"]
-    steps = np.array([float(r.get("env_steps", r["step"])) for r in recs]) / len(keys)
+    if x == "wall_s":
+        if any("wall_s" not in r for r in recs):
+            raise EvaluationError(f"{path}: a record has no wall_s (no wall-clock curve)")
+        steps = np.array([float(r["wall_s"]) for r in recs])
+    else:
+        steps = np.array([float(r.get("env_steps", r["step"])) for r in recs]) / len(keys)
     out = []
     for k in keys:
         y = np.array([float(r[k]) if r.get(k) is not None else math.nan for r in recs])
