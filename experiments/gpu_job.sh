@@ -21,7 +21,8 @@
 #                         grbal/rebal use experiments/configs/gpu_<method>.toml; SECONDS 0: no
 #                         limit, their iteration count ends them)
 #   export:NAME           export the trained policy (small) -> $OUT/export_NAME, and the other
-#                         GPU_SEEDS trained seeds -> $OUT/export_NAME_seed<k>
+#                         trained seeds -> $OUT/export_NAME_seed<k> (the first EXPORT_SEEDS,
+#                         default all GPU_SEEDS)
 #   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
 #                         reference) on EVAL_LOCKS (default none,all8), EVAL_SEEDS (default
 #                         GPU_SEEDS, at least 3) seeds x EVAL_EPISODES (default 32) -> $OUT/eval
@@ -78,7 +79,7 @@ for step in "$@"; do
     export:*)  # every trained seed: export_METHOD (seed 0), export_METHOD_seed1, ...
       method=${step#export:}
       python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method"
-      for ((k = 1; k < ${GPU_SEEDS:-1}; k++)); do
+      for ((k = 1; k < ${EXPORT_SEEDS:-${GPU_SEEDS:-1}}; k++)); do
         python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_${method}_seed$k" \
           --seed-index "$k"
       done ;;

@@ -43,7 +43,9 @@
 #                                               iterations, every checkpoint evaluated on
 #                                               EVAL_LOCKS (none,train), the first one at the
 #                                               bar per seed and its wall-clock
-#                                               (time_to_bar.md)
+#                                               (time_to_bar.md), and the export of
+#                                               seed 0 (EXPORT_SEEDS: how many) for the CPU
+#                                               diagnoses (lock_angle_sweep.py, ...)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb grbal rebal reference ab NAME ttb [NAME])}
@@ -77,6 +79,7 @@ case $job in
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name EVAL_LOCKS=${EVAL_LOCKS:-none,train} \
       EVAL_FLAGS="--checkpoints all" TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 \
 --iterations ${ITERATIONS:-730} --checkpoint-every ${CHECKPOINT_EVERY:-73} --keep-checkpoints 11 \
-${TRAIN_FLAGS:-}" bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "eval:$name" "ttb:$name" ;;
+${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-1} bash experiments/gpu_job.sh \
+      "train:ref_metarl:400:$name" "export:$name" "eval:$name" "ttb:$name" ;;
   *) echo "unknown job $job"; exit 2 ;;
 esac
