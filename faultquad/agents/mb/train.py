@@ -452,9 +452,11 @@ class MBTrainer:
 
     def planning_args(self, st: MBState) -> tuple[MBParams, Any, Array, Array]:
         """``act_jit``'s arguments on seed 0 of the current state (all its envs)."""
-        one = self.one_seed(st)
+        params, memory, obs = self.one_seed(  # only these: not the whole state's copy
+            (MBParams(st.model.params, st.model.norm), st.memory, st.env_state.obs)
+        )
         key = jax.random.key(0)  # not from the run's rng: timing does not change the run
-        return MBParams(one.model.params, one.model.norm), one.memory, one.env_state.obs, key
+        return params, memory, obs, key
 
     def time_planning(self, st: MBState, repeats: int = 3) -> float:
         """Best wall time (ms) of one batched ``act`` (all envs of one seed) on the state."""
