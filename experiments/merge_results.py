@@ -8,7 +8,10 @@ puts them together:
     python experiments/merge_results.py results/jobs --out results \
         --paper docs/paper_table3.csv
 
-writes ``table.md`` (ours, Table III layout), ``comparison.md`` (ours next to the paper's),
+writes ``table.md`` (ours, Table III layout, mean ± std over seeds as the paper gives it),
+``seeds.md`` (mean ± 95 % CI over the trained seeds, every seed's row and the walking bar per
+seed: ``seed_table.py`` on the jobs' ``episodes.npz``), ``comparison.md`` (ours next to the
+paper's),
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
 ``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and the training curves of
 every run (its ``metrics.jsonl``, mean and min-max band over its seeds) over env steps per seed,
@@ -21,12 +24,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from faultquad.eval import figures, metrics, report
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import seed_table  # noqa: E402
 
 # The paper's method names for ours (the comparison table pairs them).
 PAPER_NAMES = {
@@ -142,6 +149,14 @@ def main(argv: list[str] | None = None) -> int:
             trajs, out / "fig2_trajectories.png", locks=locks or None,
             v_d=float(first.get("v_d", 0.5)), duration=float(first.get("episode_length_s", 5.0)),
         )  # fmt: skip
+    episodes = [j / "eval" for j in job_dirs if (j / "eval" / "episodes.npz").is_file()]
+    if episodes:
+        per_seed = seed_table.load(episodes)
+        per_seed = {m: per_seed[m] for m in results if m in per_seed}  # the tables' order
+        axes = "; ".join(f"{m}: {meta[m].get('seed_axis', '?')}" for m in per_seed)
+        title, rest = seed_table.markdown(per_seed).split("\n", 1)
+        text = f"{title}\n\nThe seeds of each method: {axes}.\n{rest}"
+        (out / "seeds.md").write_text(text, encoding="utf-8")
     for x, name, label in (
         ("env_steps", "fig3_rewards.png", "environment steps per seed"),
         ("wall_s", "fig3_rewards_wall.png", "wall-clock (s, compilation included)"),

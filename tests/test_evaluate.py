@@ -569,6 +569,9 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     assert merged["run"]["HR_knee"] == original["run"]["HR_knee"]
     comparison = (out / "comparison.md").read_text()
     assert "| Ref+MetaRL (paper) |" in comparison and "| reference |" in comparison
+    seeds = (out / "seeds.md").read_text()
+    assert "The seeds of each method: reference: evaluation rng seeds" in seeds
+    assert "| run | HR_knee |" in seeds and "## Every seed" in seeds
     for fig in ("fig2_trajectories.png", "fig3_rewards.png", "fig3_rewards_wall.png"):
         assert (out / fig).read_bytes()[:8] == PNG, fig
     shutil.copytree(sweep, jobs / "b" / "eval")  # the same methods twice: refused
