@@ -41,7 +41,8 @@
 #   ttb [NAME]                                  time to the bar: the ab arm's training with a
 #                                               checkpoint every CHECKPOINT_EVERY (73)
 #                                               iterations, every checkpoint evaluated on
-#                                               EVAL_LOCKS (none,train), the first one at the
+#                                               EVAL_LOCKS (none,train) with EVAL_EPISODES
+#                                               (16, to fit the job in 10 min), the first at the
 #                                               bar per seed and its wall-clock
 #                                               (time_to_bar.md), and the export of
 #                                               seed 0 (EXPORT_SEEDS: how many) for the CPU
@@ -77,7 +78,8 @@ case $job in
   ttb)
     name=ref_metarl_${2:-ttb}
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name EVAL_LOCKS=${EVAL_LOCKS:-none,train} \
-      EVAL_FLAGS="--checkpoints all" TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 \
+      EVAL_EPISODES=${EVAL_EPISODES:-16} EVAL_FLAGS="--checkpoints all" \
+      TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 \
 --iterations ${ITERATIONS:-730} --checkpoint-every ${CHECKPOINT_EVERY:-73} --keep-checkpoints 11 \
 ${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-1} bash experiments/gpu_job.sh \
       "train:ref_metarl:400:$name" "export:$name" "eval:$name" "ttb:$name" ;;
