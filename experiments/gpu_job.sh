@@ -17,9 +17,8 @@
 #                         -> /tmp/runs/NAME (default METHOD); its metrics, config and log copied
 #                         to $OUT
 #                         (GPU_SEEDS: vmapped seeds of any method, default 1; TRAIN_FLAGS:
-#                         extra flags;
-#                         grbal/rebal use experiments/configs/gpu_<method>.toml; SECONDS 0: no
-#                         limit, their iteration count ends them)
+#                         extra flags; grbal/rebal use experiments/configs/gpu_<method>.toml;
+#                         SECONDS 0: no limit, their iteration count ends them)
 #   export:NAME           export the trained policy (small) -> $OUT/export_NAME, and the other
 #                         trained seeds -> $OUT/export_NAME_seed<k> (the first EXPORT_SEEDS,
 #                         default all GPU_SEEDS)

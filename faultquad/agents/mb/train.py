@@ -610,18 +610,25 @@ def load_run(
     return config, trainer, state, step
 
 
+def _load_params(
+    run_dir: str | Path, step: int | None
+) -> tuple[MBTrainer, MBParams, dict[str, Any]]:
+    """The run's trainer, its ``MBParams`` (with the state's seed axis) and its manifest."""
+    config, trainer, state, step = load_run(run_dir, step)
+    manifest = manifest_for(config)
+    manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
+    return trainer, MBParams(state.model.params, state.model.norm), manifest
+
+
 def load_mb_models(
     run_dir: str | Path, step: int | None = None
 ) -> tuple[MBController, MBParams, dict[str, Any]]:
     """``(controller, params, manifest)`` of every trained seed of a GrBAL/ReBAL run at
     checkpoint ``step`` (default: the newest): each leaf of ``params`` has a leading axis of
     ``manifest["num_seeds"]`` (also for one seed)."""
-    config, trainer, state, step = load_run(run_dir, step)
-    params = MBParams(state.model.params, state.model.norm)
-    if config.num_seeds == 1:
+    trainer, params, manifest = _load_params(run_dir, step)
+    if trainer.num_seeds == 1:
         params = jax.tree.map(lambda x: jnp.asarray(x)[None], params)
-    manifest = manifest_for(config)
-    manifest.update(checkpoint_iteration=step, run_dir=str(run_dir))
     return trainer.controller, params, manifest
 
 
@@ -631,11 +638,10 @@ def load_mb_controller(
     """``(controller, params, manifest)`` of one trained seed of a GrBAL/ReBAL run at
     checkpoint ``step`` (default: the newest; its use: the evaluation hook of
     docs/architecture.md, "Model-based baselines", and the dynamics-model export)."""
-    controller, params, manifest = load_mb_models(run_dir, step)
-    if not 0 <= seed_index < manifest["num_seeds"]:
-        raise ValueError(f"seed_index {seed_index} outside [0, {manifest['num_seeds']})")
+    trainer, params, manifest = _load_params(run_dir, step)
+    params = trainer.one_seed(params, seed_index)  # ValueError outside [0, num_seeds)
     manifest.update(seed_index=seed_index)
-    return controller, jax.tree.map(lambda x: x[seed_index], params), manifest
+    return trainer.controller, params, manifest
 
 
 def is_mb_run(run_dir: str | Path) -> bool:
