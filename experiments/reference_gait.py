@@ -27,7 +27,7 @@ from pathlib import Path
 import jax
 
 from faultquad.envs import env as fq_env
-from faultquad.envs import faults
+from faultquad.envs import faults, gait
 from faultquad.eval import metrics
 from faultquad.eval.sources import reference_source
 from faultquad.eval.sweep import evaluate_source
@@ -41,6 +41,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (initial joint noise)")
     p.add_argument("--episode-length", type=float, default=5.0, help="episode length (s)")
     p.add_argument("--out", type=str, default=None, help="write the Markdown table here")
+    p.add_argument(
+        "--yaw-stride-gain",
+        type=float,
+        default=0.0,
+        help="heading feedback of the generator, 1/rad (GaitConfig.yaw_stride_gain; 0 = paper)",
+    )
     p.add_argument(
         "--conditions",
         type=str,
@@ -75,7 +81,10 @@ def markdown_table(names, stats, episodes: int) -> str:
 
 def main(argv=None) -> str:
     args = parse_args(argv)
-    cfg = fq_env.EnvConfig(episode_length_s=args.episode_length)
+    cfg = fq_env.EnvConfig(
+        episode_length_s=args.episode_length,
+        gait=gait.GaitConfig(yaw_stride_gain=args.yaw_stride_gain),
+    )
     fault_set = faults.parse_fault_set(args.conditions)
     # One rollout implementation: faultquad.eval.sweep's batched, frozen-at-done sweep. Its one
     # "seed" slot holds all episodes, so the stats below are over episodes.
@@ -90,7 +99,8 @@ def main(argv=None) -> str:
     table = markdown_table(names, stats, args.episodes)
     header = (
         f"Reference generator alone (zero residual), {res.duration:g} s episodes, "
-        f"v_d = {res.v_d} m/s, seed {args.seed}; wall time {res.wall_s:.0f} s "
+        f"v_d = {res.v_d} m/s, seed {args.seed}, heading feedback {args.yaw_stride_gain:g} "
+        f"1/rad; wall time {res.wall_s:.0f} s "
         f"(incl. compile) on {jax.devices()[0].platform}.\n\n"
     )
     text = header + table

@@ -353,7 +353,9 @@ class MPCController:
         action = self._act(self._carry, o, key)
         q_ref = np.zeros(robot.NUM_JOINTS, np.float32)
         if self._residual:
-            q_ref = self.generator.step(self.time, np.asarray(foot_force, np.float32), self._lock)
+            force = np.asarray(foot_force, np.float32)
+            yaw = float(obs[fq_env.OBS_SLICES["rpy"]][2])
+            q_ref = self.generator.step(self.time, force, self._lock, yaw)
         self._prev = (o, action)
         self.steps += 1
         self.time = np.float32(self.time + np.float32(self.ctrl_dt))

@@ -23,6 +23,7 @@ from faultquad import play
 from faultquad.agents.pearl import networks as pn
 from faultquad.agents.pearl.replay import transition_to_context
 from faultquad.envs import actions, gait, robot
+from faultquad.envs.layout import OBS_SLICES
 from faultquad.eval.sources import load_export_source
 from faultquad.export import inference
 
@@ -54,7 +55,8 @@ def _jax_q_des(exported: Path, log: list[dict], protocol: str, k_online: int) ->
     @jax.jit
     def act_step(state, lock, t, force, obs, z):
         state = gait.set_reference_leg(state, lock, t, cfg.gait)
-        state, q_ref = gait.reference_targets(state, t, force, cfg.gait)
+        yaw = obs[OBS_SLICES["rpy"]][2]
+        state, q_ref = gait.reference_targets(state, t, force, cfg.gait, yaw)
         a = pn.policy_deterministic(net, actor, (obs - offset) * scale, z)
         return state, a, actions.joint_targets(a, q_ref, cfg.action)
 

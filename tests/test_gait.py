@@ -275,6 +275,41 @@ def test_foot_path_over_a_stride_is_continuous_and_c1():
     np.testing.assert_array_equal(off[..., 1], 0.0)
 
 
+def test_heading_feedback_scales_strides_and_turns_the_body_back():
+    """Gain g: every leg's x offset times 1 + side * clip(g * yaw); off at yaw 0 and gain 0.
+    The turn it asks for, from the stance feet's sweep speeds (no slip: a stance foot moving at
+    u relative to the body drives that side at -u), opposes the yaw: w = (v_R - v_L) / (y_L -
+    y_R) from v_x(y) = v - w y of a body turning at w."""
+    steer = gait.GaitConfig(yaw_stride_gain=2.0)
+    S = np.asarray(gait.reference_phases(jnp.float32(0.13), 0, CFG))
+    base = np.asarray(gait.foot_targets(jnp.asarray(S), CFG))
+    nominal = CFG.nominal_feet + np.asarray(CFG.foot_shift)
+    off = base - nominal
+    np.testing.assert_array_equal(np.asarray(gait.foot_targets(jnp.asarray(S), steer)), base)
+    for yaw, turn in ((0.1, 0.2), (-0.05, -0.1), (0.4, 0.5), (-1.0, -0.5)):  # clipped at 0.5
+        got = np.asarray(gait.foot_targets(jnp.asarray(S), steer, jnp.float32(yaw))) - nominal
+        side = robot.LEG_SIGN_Y
+        np.testing.assert_allclose(got[:, 0], off[:, 0] * (1 + side * turn), atol=1e-7)
+        np.testing.assert_allclose(got[:, 1:], off[:, 1:], atol=1e-7)
+    # stance sweep speeds just after the reference foot's touch-down (FL + HR in stance), with
+    # the nose turned left
+    yaw, te, dt = jnp.float32(0.1), jnp.float32(0.05), 1e-3
+    S0, S1 = (gait.reference_phases(t, 0, steer) for t in (te, te + dt))
+    feet0, feet1 = (np.asarray(gait.foot_targets(s_, steer, yaw)) for s_ in (S0, S1))
+    u = (feet1[:, 0] - feet0[:, 0]) / dt  # (4,) m/s, foot x velocity relative to the body
+    np.testing.assert_array_equal(np.asarray(S0) >= 1.0, [True, False, False, True])
+    left, right = 0, 3  # FL (y > 0), HR (y < 0)
+    v_left, v_right = -u[left], -u[right]
+    y_left, y_right = nominal[left, 1], nominal[right, 1]
+    w = (v_right - v_left) / (y_left - y_right)
+    assert v_left > CFG.v_d > v_right > 0 and w < 0  # turns right (clockwise), against yaw > 0
+    np.testing.assert_allclose(v_left + v_right, 2 * CFG.v_d, rtol=1e-3)  # same mean speed
+    with pytest.raises(ValueError, match="yaw_stride"):
+        gait.GaitConfig(yaw_stride_gain=-1.0)
+    with pytest.raises(ValueError, match="yaw_stride"):
+        gait.GaitConfig(yaw_stride_max=1.0)
+
+
 # --- pi_G end to end ----------------------------------------------------------------------
 
 

@@ -18,7 +18,8 @@ import pytest
 from faultquad.envs import gait, gaitcore, robot
 from faultquad.training.config import config_to_dict
 
-CFG = gait.GaitConfig()
+# with the heading feedback on, so the parity covers it (yaws drawn, some beyond its clip)
+CFG = gait.GaitConfig(yaw_stride_gain=2.0)
 DT = 0.02  # s
 STEPS = 1500  # 30 s per episode
 
@@ -48,18 +49,19 @@ LOCKS = [("", 0), ("FL_knee", 400), ("FL_hip", 0), ("HR_knee", 200), ("FL_abd+HR
 
 
 @jax.jit
-def _jax_rollout(mask0, masks, forces):
+def _jax_rollout(mask0, masks, forces, yaws):
     def body(carry, inp):
         state, t = carry
-        mask, force = inp
+        mask, force, yaw = inp
         state = gait.set_reference_leg(state, mask, t, CFG)  # as FaultQuadEnv.step
-        state, q = gait.reference_targets(state, t, force, CFG)
+        state, q = gait.reference_targets(state, t, force, CFG, yaw)
         return (state, t + DT), (q, state.t_touchdown, state.ref_leg, t)
 
-    def one(m0, ms, fs):
-        return jax.lax.scan(body, (gait.init_gait_state(m0, 0.0), jnp.float32(0.0)), (ms, fs))[1]
+    def one(m0, ms, fs, ys):
+        init = (gait.init_gait_state(m0, 0.0), jnp.float32(0.0))
+        return jax.lax.scan(body, init, (ms, fs, ys))[1]
 
-    return jax.vmap(one)(mask0, masks, forces)
+    return jax.vmap(one)(mask0, masks, forces, yaws)
 
 
 def test_numpy_generator_matches_jax_on_long_random_rollouts():
@@ -69,7 +71,9 @@ def test_numpy_generator_matches_jax_on_long_random_rollouts():
     for i, (names, onset) in enumerate(LOCKS):
         if names:
             masks[i, onset:] = _lock(names)
-    q_j, td_j, ref_j, time_j = (np.asarray(a) for a in _jax_rollout(masks[:, 0], masks, forces))
+    yaws = rng.uniform(-0.4, 0.4, (len(LOCKS), STEPS)).astype(np.float32)
+    rollout = _jax_rollout(masks[:, 0], masks, forces, yaws)
+    q_j, td_j, ref_j, time_j = (np.asarray(a) for a in rollout)
     gen = gaitcore.ReferenceGenerator(CFG)
     worst = 0.0
     for i in range(len(LOCKS)):
@@ -77,7 +81,7 @@ def test_numpy_generator_matches_jax_on_long_random_rollouts():
         t = np.float32(0.0)
         for k in range(STEPS):
             assert t == time_j[i, k]
-            q = gen.step(t, forces[i, k], masks[i, k])
+            q = gen.step(t, forces[i, k], masks[i, k], yaws[i, k])
             # the clock's events land on the same steps: equal state, to the bit
             assert gen.state[0] == td_j[i, k] and gen.ref_leg == ref_j[i, k], (i, k)
             worst = max(worst, float(np.abs(q - q_j[i, k]).max()))

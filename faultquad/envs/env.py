@@ -527,7 +527,9 @@ class FaultQuadEnv:
         time = info["time"]
         locked = fault.active(time)
         gait_state = gait.set_reference_leg(info["gait"], locked, time, cfg.gait)
-        gait_state, q_ref = gait.reference_targets(gait_state, time, info["foot_force_z"], cfg.gait)
+        gait_state, q_ref = gait.reference_targets(
+            gait_state, time, info["foot_force_z"], cfg.gait, info["yaw"]
+        )
         q_target = actions.joint_targets(action, q_ref, cfg.action)
         model = self.model_for(fault)
         data0 = state.data.replace(eq_active=locked)

@@ -112,9 +112,10 @@ def foot_offsets(S: jax.Array, cfg: GaitConfig) -> jax.Array:
     return core.foot_offsets(S, cfg, xp=jnp)
 
 
-def foot_targets(S: jax.Array, cfg: GaitConfig) -> jax.Array:
-    """(4, 3) foot targets (m) in the torso frame: nominal foot + ``foot_shift`` + eq. 9 offsets."""
-    return core.foot_targets(S, cfg, xp=jnp)
+def foot_targets(S: jax.Array, cfg: GaitConfig, yaw: jax.Array | float = 0.0) -> jax.Array:
+    """(4, 3) foot targets (m) in the torso frame: nominal foot + ``foot_shift`` + eq. 9 offsets,
+    strides scaled by the heading feedback for base yaw (rad) (:func:`gaitcore.stride_scales`)."""
+    return core.foot_targets(S, cfg, yaw, xp=jnp)
 
 
 def leg_fk(leg: jax.Array | int, q_leg: jax.Array) -> jax.Array:
@@ -163,7 +164,11 @@ def reference_phases(t_elapse: jax.Array, ref_leg: jax.Array, cfg: GaitConfig) -
 
 
 def reference_targets(
-    state: GaitState, time: jax.Array | float, foot_force_z: jax.Array, cfg: GaitConfig
+    state: GaitState,
+    time: jax.Array | float,
+    foot_force_z: jax.Array,
+    cfg: GaitConfig,
+    yaw: jax.Array | float = 0.0,
 ) -> tuple[GaitState, jax.Array]:
     """pi_G(s), eq. 10: clock update (eq. 3-5), phases (eq. 6-8), feet (eq. 9), IK (eq. 10).
 
@@ -172,6 +177,8 @@ def reference_targets(
         time: simulation time (s) of the current control step.
         foot_force_z: (4,) vertical foot contact forces (N), FL FR HL HR.
         cfg: static :class:`GaitConfig`.
+        yaw: base yaw (rad) from the commanded heading +x; read only by the heading feedback
+            (``cfg.yaw_stride_gain > 0``).
 
     Returns:
         ``(new_state, q_ref)`` with q_ref (12,) reference joint angles (rad), clipped to the
@@ -179,5 +186,5 @@ def reference_targets(
     """
     state, t_elapse = update_clock(state, time, foot_force_z, cfg)
     S = reference_phases(t_elapse, state.ref_leg, cfg)
-    q_ref = legs_ik(foot_targets(S, cfg), clip=cfg.clip_ik)
+    q_ref = legs_ik(foot_targets(S, cfg, yaw), clip=cfg.clip_ik)
     return state, q_ref

@@ -64,6 +64,13 @@ class GaitConfig:
         restart_on_saturated_contact: restart the cycle when the clock is saturated at
             T_stride and the reference foot is in contact (no rising edge possible).
         clip_ik: clip the IK joint targets to the joint ranges in :func:`reference_targets`.
+        yaw_stride_gain: heading feedback (ours, not the paper's; 0 = the paper's generator),
+            1/rad: with the base turned by yaw from the commanded heading +x, each leg's stride
+            (the x of its swing and stance curves) is scaled by ``1 + side * clip(gain * yaw,
+            -yaw_stride_max, yaw_stride_max)``, side +1 for the left legs and -1 for the right,
+            so a nose turned left (yaw > 0) lengthens the left strides and turns it back.
+        yaw_stride_max: the largest fraction by which the feedback lengthens or shortens a
+            stride.
     """
 
     T_sw: float = 0.2
@@ -78,6 +85,8 @@ class GaitConfig:
     td_accept_frac: float = 0.0
     restart_on_saturated_contact: bool = True
     clip_ik: bool = True
+    yaw_stride_gain: float = 0.0
+    yaw_stride_max: float = 0.5
 
     def __post_init__(self) -> None:
         if self.T_sw <= 0 or self.v_d <= 0 or self.L_span <= 0:
@@ -86,6 +95,8 @@ class GaitConfig:
             raise ValueError("GaitConfig: td_accept_frac must lie in [0, 1)")
         if self.swing_height <= 0 or self.stance_depth < 0 or self.bezier_overshoot < 0:
             raise ValueError("GaitConfig: swing_height > 0, stance_depth >= 0, overshoot >= 0")
+        if self.yaw_stride_gain < 0 or not 0.0 <= self.yaw_stride_max < 1.0:
+            raise ValueError("GaitConfig: yaw_stride_gain >= 0 and yaw_stride_max in [0, 1)")
 
     @property
     def T_st(self) -> float:  # noqa: N802 (paper symbol)
@@ -302,10 +313,25 @@ def foot_offsets(S: Array, cfg: GaitConfig, *, xp: Any = np) -> Array:
     return xp.stack([x, xp.zeros_like(x), z], -1)
 
 
-def foot_targets(S: Array, cfg: GaitConfig, *, xp: Any = np) -> Array:
-    """(4, 3) foot targets (m) in the torso frame: nominal foot + ``foot_shift`` + eq. 9 offsets."""
+def stride_scales(yaw: Array | float, cfg: GaitConfig, *, xp: Any = np) -> Array:
+    """(..., 4) per-leg stride scales of the heading feedback for base yaw (rad) from the
+    commanded heading: ``1 + side * clip(yaw_stride_gain * yaw, +-yaw_stride_max)``."""
+    turn = xp.clip(
+        cfg.yaw_stride_gain * xp.asarray(yaw, xp.float32), -cfg.yaw_stride_max, cfg.yaw_stride_max
+    )
+    return 1.0 + xp.asarray(robot.LEG_SIGN_Y, xp.float32) * turn[..., None]
+
+
+def foot_targets(S: Array, cfg: GaitConfig, yaw: Array | float = 0.0, *, xp: Any = np) -> Array:
+    """(4, 3) foot targets (m) in the torso frame: nominal foot + ``foot_shift`` + eq. 9 offsets,
+    their x scaled per leg by the heading feedback (:func:`stride_scales`; none at gain 0)."""
     base = cfg.nominal_feet + np.asarray(cfg.foot_shift, np.float64)
-    return xp.asarray(base, xp.float32) + foot_offsets(S, cfg, xp=xp)
+    offsets = foot_offsets(S, cfg, xp=xp)
+    if cfg.yaw_stride_gain > 0:
+        offsets = offsets * xp.stack(
+            [stride_scales(yaw, cfg, xp=xp), xp.ones(4, xp.float32), xp.ones(4, xp.float32)], -1
+        )
+    return xp.asarray(base, xp.float32) + offsets
 
 
 # --- Kinematics (eq. 10; robot.py geometry and sign convention) -----------------------------
@@ -394,17 +420,19 @@ def reference_targets(
     time: Array | float,
     foot_force_z: Array,
     cfg: GaitConfig,
+    yaw: Array | float = 0.0,
     *,
     xp: Any = np,
 ) -> tuple[ClockState, Array]:
     """pi_G(s), eq. 10: clock update (eq. 3-5), phases (eq. 6-8), feet (eq. 9), IK (eq. 10).
 
-    Returns ``(new_state, q_ref)`` with q_ref (12,) reference joint angles (rad), clipped to the
-    joint ranges if ``cfg.clip_ik``.
+    ``yaw`` (rad) is the base's yaw from the commanded heading, read only by the heading
+    feedback (``cfg.yaw_stride_gain > 0``). Returns ``(new_state, q_ref)`` with q_ref (12,)
+    reference joint angles (rad), clipped to the joint ranges if ``cfg.clip_ik``.
     """
     state, t_elapse = update_clock(state, time, foot_force_z, cfg, xp=xp)
     S = reference_phases(t_elapse, state[2], cfg, xp=xp)
-    q_ref = legs_ik(foot_targets(S, cfg, xp=xp), clip=cfg.clip_ik, xp=xp)
+    q_ref = legs_ik(foot_targets(S, cfg, yaw, xp=xp), clip=cfg.clip_ik, xp=xp)
     return state, q_ref
 
 
@@ -432,10 +460,13 @@ class ReferenceGenerator:
         """The current reference leg: 0 = FL, 1 = FR."""
         return int(self.state[2])
 
-    def step(self, time: float, foot_force_z: Array, lock_mask: Array) -> np.ndarray:
-        """q_ref (12,) (rad) for this control step; advances the clock."""
+    def step(
+        self, time: float, foot_force_z: Array, lock_mask: Array, yaw: float = 0.0
+    ) -> np.ndarray:
+        """q_ref (12,) (rad) for this control step; advances the clock. ``yaw`` (rad): the
+        base's yaw in that step's observation (read by the heading feedback only)."""
         t = np.float32(time)
         force = np.asarray(foot_force_z, np.float32)
         state = set_reference_leg(self.state, np.asarray(lock_mask, bool), t, self.cfg)
-        self.state, q_ref = reference_targets(state, t, force, self.cfg)
+        self.state, q_ref = reference_targets(state, t, force, self.cfg, np.float32(yaw))
         return q_ref

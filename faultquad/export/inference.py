@@ -106,6 +106,19 @@ def _build_mlp(spec: Mapping[str, Any], arrays: Mapping[str, np.ndarray], what: 
     return _MLP(weights, acts)
 
 
+def _yaw_index(manifest: Mapping[str, Any]) -> int:
+    """Where the base yaw (rad) lies in the raw observation: the last entry of the layout's
+    ``roll_pitch_yaw`` (the generator's heading feedback reads it); index 5 of the (37,)
+    layout of docs/architecture.md where the manifest records no layout."""
+    layout = manifest["observation"].get("layout")
+    if not layout:
+        return 5
+    for part in layout:
+        if part.get("name") == "roll_pitch_yaw":
+            return int(part["stop"]) - 1
+    raise ExportFormatError("manifest: observation.layout has no 'roll_pitch_yaw' entry")
+
+
 def _normalization(manifest: Mapping[str, Any], obs_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(offset, scale) of ``observation_normalization`` (identity when the manifest has none)."""
     norm = manifest.get("observation_normalization")
@@ -512,6 +525,7 @@ class Controller:
         self.torque_limit = _optional_per_joint(act.get("torque_limit"), n, "torque_limit")
         self.speed_limit = _optional_per_joint(act.get("speed_limit"), n, "speed_limit")
         self.generator = core.ReferenceGenerator(self.gait_config)
+        self.yaw_index = _yaw_index(m)
         self.reset()
 
     @classmethod
@@ -636,7 +650,7 @@ class Controller:
         if self._collecting():
             self._add_transition(o, reward)
         self.z = self._latent()
-        self.q_ref = self.generator.step(self.time, force, self._lock)
+        self.q_ref = self.generator.step(self.time, force, self._lock, o[self.yaw_index])
         self.action = self.policy.act(o, self.z)
         q_des = self.policy.joint_targets(self.action, self.q_ref)
         self._prev = (o, self.action)
