@@ -19,7 +19,8 @@ from tiny_exports import RecordingController, tiny_policy_export
 
 from faultquad import play
 from faultquad.envs import env as fq_env
-from faultquad.envs import faults
+from faultquad.envs import faults, gait
+from faultquad.envs.layout import OBS_SLICES
 from faultquad.eval import agents, figures, sources, sweep
 from faultquad.export import inference
 
@@ -29,7 +30,9 @@ X_TOLERANCE = 0.01  # m, x-distance of MuJoCo C vs MJX over 2 s (measured: ~1e-6
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    env = fq_env.EnvConfig(init_joint_noise=0.0)
+    # the generator's heading feedback on, so play and the env must both feed it the yaw
+    gait_cfg = gait.GaitConfig(yaw_stride_gain=2.0)
+    env = fq_env.EnvConfig(init_joint_noise=0.0, gait=gait_cfg)
     return tiny_policy_export(tmp_path_factory.mktemp("play") / "policy", env=env)[0]
 
 
@@ -165,6 +168,9 @@ def test_play_steps_like_the_mjx_env(exported: Path):
         env_term = out["metrics"][f"reward/{term}"]
         np.testing.assert_allclose(env_term, values, atol=1e-5, err_msg=term)
     assert np.ptp(res.rewards) > 0.05 and force.max() > 20.0 and (force < 5.0).any()
+    # the feedback was exercised: the yaw moved the strides by more than q_ref's tolerance
+    assert src.env_config.gait.yaw_stride_gain > 0
+    assert np.abs(out["obs"][:, OBS_SLICES["rpy"]][:, 2]).max() > 0.005
 
 
 @pytest.mark.parametrize("lock", ["none", LOCK, "HR_knee"])  # healthy, a training lock, a test lock
