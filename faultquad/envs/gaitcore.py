@@ -328,9 +328,8 @@ def foot_targets(S: Array, cfg: GaitConfig, yaw: Array | float = 0.0, *, xp: Any
     base = cfg.nominal_feet + np.asarray(cfg.foot_shift, np.float64)
     offsets = foot_offsets(S, cfg, xp=xp)
     if cfg.yaw_stride_gain > 0:
-        offsets = offsets * xp.stack(
-            [stride_scales(yaw, cfg, xp=xp), xp.ones(4, xp.float32), xp.ones(4, xp.float32)], -1
-        )
+        x = offsets[..., 0] * stride_scales(yaw, cfg, xp=xp)
+        offsets = xp.stack([x, offsets[..., 1], offsets[..., 2]], -1)
     return xp.asarray(base, xp.float32) + offsets
 
 
