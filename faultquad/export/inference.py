@@ -108,11 +108,12 @@ def _build_mlp(spec: Mapping[str, Any], arrays: Mapping[str, np.ndarray], what: 
 
 def _yaw_index(manifest: Mapping[str, Any]) -> int:
     """Where the base yaw (rad) lies in the raw observation: the last entry of the layout's
-    ``roll_pitch_yaw`` (the generator's heading feedback reads it); index 5 of the (37,)
-    layout of docs/architecture.md where the manifest records no layout."""
-    layout = manifest["observation"].get("layout")
-    if not layout:
-        return 5
+    ``roll_pitch_yaw`` (the generator's heading feedback reads it); the exporter's layout
+    (:data:`faultquad.envs.layout.OBSERVATION_LAYOUT`) where the manifest records none. Called by
+    :class:`Controller` only, which needs the faultquad package anyway."""
+    from faultquad.envs.layout import OBSERVATION_LAYOUT
+
+    layout = manifest["observation"].get("layout") or OBSERVATION_LAYOUT
     for part in layout:
         if part.get("name") == "roll_pitch_yaw":
             return int(part["stop"]) - 1
