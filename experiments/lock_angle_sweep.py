@@ -13,11 +13,15 @@ mismatch, not on the lock as such.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from faultquad.envs import faults, robot
 from faultquad.eval.sources import PolicySource, load_source
 from faultquad.eval.sweep import evaluate_source
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from probe_common import criteria, write_markdown  # noqa: E402
 
 
 def posture(
@@ -66,19 +70,12 @@ def main(argv: list[str] | None = None) -> int:
         own, pose = posture(source, joints, args.episodes)
         res = evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:
-            cells = []
-            for a in angles:
-                m = res.per_episode[f"{j}@{a:g}"]
-                cells.append(
-                    f"{m['fall_rate'].mean():.2f} / {m['x_distance'].mean():.2f} / "
-                    f"{m['yaw'].mean():.3f}"
-                )
+            cells = [criteria(res.per_episode[f"{j}@{a:g}"], sep=" / ") for a in angles]
             lines.append(
                 f"| {export} | {pose:.2f} | {j} | {own[j]:.2f} | " + " | ".join(cells) + " |"
             )
             print(lines[-1], flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_markdown(args.out, lines)
     return 0
 
 

@@ -12,42 +12,27 @@ handle; if not, the physical lock is.
 
 from __future__ import annotations
 
-import argparse
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from faultquad.agents.pearl import networks as nets
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
-from faultquad.eval import metrics
 from faultquad.eval.agents import run_episode
-from faultquad.eval.sources import load_export_source
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from probe_common import load_context_policy, probe_parser, record_criteria, write_markdown  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("export", help="a policy export (faultquad.export) of a context method")
-    p.add_argument("latents", type=Path, help="latents.npz of a sweep that evaluated this seed")
-    p.add_argument("--seed-index", type=int, default=0, help="the export's trained seed slot")
-    p.add_argument("--locks", default="HL_hip,HR_hip,FL_hip", help="single locks to run")
-    p.add_argument("--episodes", type=int, default=16)
-    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
-    args = p.parse_args(argv)
-    src = load_export_source(args.export)
-    if src.latent_size == 0:
-        p.error(f"{args.export}: no encoder (latent size 0)")
-    env = fq_env.FaultQuadEnv(src.env_config)
-    networks = src.agent.networks
-    actor = jax.tree.map(lambda x: x[0], src.params.actor)
-    offset, scale = jnp.asarray(src.params.obs_offset), jnp.asarray(src.params.obs_scale)
-    with np.load(args.latents) as lat:
-        means = {k.split("/", 1)[1]: lat[k][args.seed_index].mean(0) for k in lat.files}
+    parser = probe_parser(__doc__, default_locks="HL_hip,HR_hip,FL_hip")
+    args = parser.parse_args(argv)
+    policy = load_context_policy(parser, args)
+    env = policy.env
     pos, vel = fq_env.OBS_SLICES["joint_pos"], fq_env.OBS_SLICES["joint_vel"]
-    dt = src.env_config.ctrl_dt
+    dt = env.config.ctrl_dt
 
     def episode(fault, z, mask_on, key):
         masked = fault.lock_mask & mask_on
@@ -56,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
             ref = state.info["q_ref"]
             obs = state.obs.at[pos].set(jnp.where(masked, ref, state.obs[pos]))
             obs = obs.at[vel].set(jnp.where(masked, (ref - prev_ref) / dt, obs[vel]))
-            return nets.policy_deterministic(networks, actor, (obs - offset) * scale, z)
+            return policy.act(obs, z)
 
         def observe(prev_ref, state, action, stepped, valid):
             return state.info["q_ref"], None
@@ -73,9 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         f"# Locked-joint observation replaced by the reference's: {args.export} (seed slot "
         f"{args.seed_index}), z from {args.latents}",
         "",
-        f"{args.episodes} episodes of 5 s per row, deterministic policy, z given (no "
-        "exploration). `measured`: the env's observation; `reference`: the locked joint's "
-        "angle and velocity replaced by the generator's.",
+        f"{args.episodes} episodes of {env.episode_steps * dt:g} s per row, deterministic "
+        "policy, z given (no exploration). `measured`: the env's observation; `reference`: the "
+        "locked joint's angle and velocity replaced by the generator's.",
         "",
         "| lock | locked joint's obs | z of | falls | x (m) | yaw (rad) |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -83,20 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
         twin = ("FL_" if lock[1] == "L" else "FR_") + lock.split("_", 1)[1]  # same side, front
+        twins = [twin] if twin != lock and twin in policy.mean_z else []
         for mask_on in (False, True):
-            for name in ["own", *([twin] if twin != lock else []), "zero"]:
-                z = jnp.zeros(src.latent_size) if name == "zero" else jnp.asarray(
-                    means[lock if name == "own" else name])  # fmt: skip
-                rec = jax.device_get(run(fault, z, jnp.bool_(mask_on), keys))
-                m = metrics.episode_metrics(rec["xy"], rec["yaw"], rec["fallen"])
-                lines.append(
-                    f"| {lock} | {'reference' if mask_on else 'measured'} | {name} | "
-                    f"{np.mean(m['fall_rate']):.2f} | {np.mean(m['x_distance']):.2f} | "
-                    f"{np.mean(m['yaw']):.3f} |"
-                )
+            for name in ["own", *twins, "zero"]:
+                rec = jax.device_get(run(fault, policy.z(name, lock), jnp.bool_(mask_on), keys))
+                shown = "reference" if mask_on else "measured"
+                lines.append(f"| {lock} | {shown} | {name} | {record_criteria(rec)} |")
                 print(lines[-1], flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_markdown(args.out, lines)
     return 0
 
 

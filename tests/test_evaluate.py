@@ -535,6 +535,38 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_context_probes_run_an_export(
+    export_dir: Path, sweep: Path, tmp_path: Path, capsys
+) -> None:
+    """experiments/z_substitution.py and locked_obs_masking.py on the tiny export with its
+    sweep's latents: one row per z (own, every other lock of the sweep, zero), per observation
+    for the masking; a seed slot or lock the latents lack is refused, naming the argument."""
+    lat = str(sweep / "latents.npz")
+    common = [export_dir.as_posix(), lat, "--method", "export", "--episodes", "1"]
+    out = tmp_path / "z.md"
+    zsub = _experiment("z_substitution")
+    assert zsub.main([*common, "--locks", "HR_knee", "--out", str(out)]) == 0
+    rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| HR_knee |")]
+    assert [r[1] for r in rows] == ["own", "none", "zero"]
+    assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
+    mask = _experiment("locked_obs_masking")
+    assert mask.main([*common, "--locks", "HR_knee", "--out", str(tmp_path / "m.md")]) == 0
+    rows = [r.split(" | ")[1:3] for r in (tmp_path / "m.md").read_text().splitlines()
+            if r.startswith("| HR_knee |")]  # fmt: skip
+    assert rows == [["measured", "own"], ["measured", "zero"],
+                    ["reference", "own"], ["reference", "zero"]]  # fmt: skip
+    for bad, message in (
+        (["--locks", "FL_hip"], "--locks FL_hip: ['FL_hip'] not in"),
+        (["--seed-index", "2"], "--seed-index 2: export in"),
+        (["--method", "reference"], "--method reference: not in"),
+    ):
+        with pytest.raises(SystemExit):
+            zsub.main([*common, *bad, "--out", str(tmp_path / "bad.md")])
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "bad.md").exists()
+
+
+@pytest.mark.slow
 def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
     merges job folders into one results directory with the paper side by side."""
