@@ -531,3 +531,57 @@ def test_pose_term_closed_form_and_in_the_obs_reward():
         obs, jnp.asarray(obs), off
     )
     assert float(diff) == pytest.approx(-2.0 * 0.45, abs=1e-5)
+
+
+def test_quat_mul_matches_mujoco():
+    """quat_mul is MuJoCo's mju_mulQuat (the Hamilton product, w first)."""
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        a, b = rng.normal(size=4), rng.normal(size=4)
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+        want = np.zeros(4)
+        mujoco.mju_mulQuat(want, a, b)
+        got = E.quat_mul(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
+        np.testing.assert_allclose(np.asarray(got), want, atol=1e-6)
+
+
+def test_init_yaw_noise_turns_the_start_about_z_and_sweeps_start_straight(env, vreset):
+    """With init_yaw_noise the reset turns the standing robot about the world z axis by a
+    uniform yaw in [-a, a]: plain MuJoCo's kinematics of that qpos give the observed yaw, no
+    roll or pitch and the recorded feet; the joints are those of the reset without it (same
+    key). An evaluation sweep's env starts facing +x again; bad values are refused."""
+    noisy = E.FaultQuadEnv(dataclasses.replace(CFG, init_yaw_noise=0.4))
+    keys = jax.random.split(jax.random.PRNGKey(11), N_ENVS)
+    fault = _faults(["none", "HL_hip", "FR_knee"])
+    task = jnp.arange(N_ENVS, dtype=jnp.int32)
+    turned = jax.jit(jax.vmap(noisy.reset))(keys, fault, task)
+    straight = vreset(keys, fault, task)
+    np.testing.assert_array_equal(
+        np.asarray(turned.data.qpos[:, 7:]), np.asarray(straight.data.qpos[:, 7:])
+    )
+    yaw = np.asarray(turned.info["yaw"])
+    assert np.all(np.abs(yaw) <= 0.4) and len(set(np.round(yaw, 4))) == N_ENVS
+    assert np.all(np.abs(yaw) > 1e-3)
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    sites = [m.site(f"{leg}_foot_site").id for leg in robot.LEG_NAMES]
+    for i in range(N_ENVS):
+        d.qpos[:] = np.asarray(turned.data.qpos[i])
+        mujoco.mj_kinematics(m, d)
+        rot = d.xmat[1].reshape(3, 3)  # the torso, body 1
+        assert np.arctan2(rot[1, 0], rot[0, 0]) == pytest.approx(yaw[i], abs=1e-5)
+        np.testing.assert_allclose(rot[2], [0.0, 0.0, 1.0], atol=1e-5)  # upright
+        np.testing.assert_allclose(
+            np.asarray(turned.obs[i, E.OBS_SLICES["rpy"]]), [0.0, 0.0, yaw[i]], atol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.asarray(turned.info["foot_pos"][i]), d.site_xpos[sites], atol=2e-6
+        )
+    from faultquad.eval.sweep import sweep_env_config
+
+    cfg = sweep_env_config(noisy.config, episode_length=2.0)
+    assert cfg.init_yaw_noise == 0.0 and cfg.episode_length_s == 2.0
+    assert cfg.reward == noisy.config.reward
+    for bad in (-0.1, 4.0):
+        with pytest.raises(ValueError, match=r"EnvConfig.init_yaw_noise must be in \[0, pi\]"):
+            dataclasses.replace(CFG, init_yaw_noise=bad)

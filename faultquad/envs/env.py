@@ -10,6 +10,7 @@ reward's forms and weights: docs/training.md ("Reward").
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -137,6 +138,13 @@ class EnvConfig:
     init_joint_noise: float = field(
         default=0.05, metadata={"help": "uniform noise (rad) on the initial joint angles"}
     )
+    init_yaw_noise: float = field(
+        default=0.0,
+        metadata={
+            "help": "uniform noise (rad) on the initial heading, for training: the policy "
+            "must turn back to +x; evaluation sweeps start facing +x (ours)"
+        },
+    )
     contact_force_threshold: float = field(
         default=5.0, metadata={"help": "vertical foot force (N) above which a foot is in contact"}
     )
@@ -169,6 +177,11 @@ class EnvConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"EnvConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("init_joint_noise", "init_yaw_noise"):
+            if not 0 <= getattr(self, name) <= math.pi:
+                raise ValueError(
+                    f"EnvConfig.{name} must be in [0, pi] rad, got {getattr(self, name)}"
+                )
 
 
 @struct.dataclass
@@ -205,6 +218,18 @@ def quat_to_mat(quat: jax.Array) -> jax.Array:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product a * b of (w, x, y, z) quaternions: the rotation b, then a."""
+    aw, ax, ay, az = a[0], a[1], a[2], a[3]
+    bw, bx, by, bz = b[0], b[1], b[2], b[3]
+    return jnp.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])  # fmt: skip
 
 
 # --------------------------------------------------------------------------- reward terms
@@ -471,6 +496,13 @@ class FaultQuadEnv:
         locked0 = fault.active(jnp.float32(0.0))
         joints = jnp.where(locked0, fault.lock_angle, joints)
         qpos = self._home_qpos.at[7:].set(joints)
+        if cfg.init_yaw_noise > 0:  # a static branch: without it the reset is the one before
+            yaw0 = jax.random.uniform(
+                jax.random.fold_in(noise_rng, 1), (),
+                minval=-cfg.init_yaw_noise, maxval=cfg.init_yaw_noise,
+            )  # fmt: skip
+            turn = jnp.stack([jnp.cos(yaw0 / 2), 0.0, 0.0, jnp.sin(yaw0 / 2)])
+            qpos = qpos.at[3:7].set(quat_mul(turn, qpos[3:7]))  # about the world z axis
         model = self.model_for(fault)
         data = self._home_data.replace(
             qpos=qpos,
