@@ -7,6 +7,8 @@
 #     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
 #     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl \
 #     mujoco==3.17.0 mujoco-mjx==3.17.0 trimesh==5.2.4 glfw==2.11.1 pyopengl==3.1.10 websockets==17.4
+# glfw and pyopengl serve rendering only (fig4's snapshots); leave them out of .whl when the
+# working tree with .whl nears the device's 64 MiB carry limit (mujoco imports without them).
 # and run, carrying .whl:   bash experiments/gpu_job.sh bench reference train:ref_metarl:300 eval
 #
 # Steps:
