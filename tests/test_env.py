@@ -549,7 +549,7 @@ def test_init_yaw_noise_turns_the_start_about_z_and_sweeps_start_straight(env, v
     """With init_yaw_noise the reset turns the standing robot about the world z axis by a
     uniform yaw in [-a, a]: plain MuJoCo's kinematics of that qpos give the observed yaw, no
     roll or pitch and the recorded feet; the joints are those of the reset without it (same
-    key). An evaluation sweep's env starts facing +x again; bad values are refused."""
+    key). An evaluated source's env starts facing +x again; bad values are refused."""
     noisy = E.FaultQuadEnv(dataclasses.replace(CFG, init_yaw_noise=0.4))
     keys = jax.random.split(jax.random.PRNGKey(11), N_ENVS)
     fault = _faults(["none", "HL_hip", "FR_knee"])
@@ -577,11 +577,11 @@ def test_init_yaw_noise_turns_the_start_about_z_and_sweeps_start_straight(env, v
         np.testing.assert_allclose(
             np.asarray(turned.info["foot_pos"][i]), d.site_xpos[sites], atol=2e-6
         )
-    from faultquad.eval.sweep import sweep_env_config
+    from faultquad.eval.sources import reference_source
 
-    cfg = sweep_env_config(noisy.config, episode_length=2.0)
-    assert cfg.init_yaw_noise == 0.0 and cfg.episode_length_s == 2.0
-    assert cfg.reward == noisy.config.reward
+    cfg = reference_source(noisy.config).env_config
+    assert cfg.init_yaw_noise == 0.0
+    assert cfg.reward == noisy.config.reward and cfg.gait == noisy.config.gait
     for bad in (-0.1, 4.0):
         with pytest.raises(ValueError, match=r"EnvConfig.init_yaw_noise must be in \[0, pi\]"):
             dataclasses.replace(CFG, init_yaw_noise=bad)

@@ -32,7 +32,8 @@ REFERENCE = "reference"
 
 @dataclass
 class PolicySource:
-    """One method to evaluate: its env settings, its agent spec and the agent's params.
+    """One method to evaluate: its env settings (those it trained with, without a training-only
+    heading noise), its agent spec and the agent's params.
 
     ``params`` is a pytree whose leaves on ``agent.seed_axes`` carry a leading axis of
     ``num_trained_seeds`` (the others, e.g. the observation normalisation, are shared)."""
@@ -45,6 +46,12 @@ class PolicySource:
     params: Any = None
     num_trained_seeds: int = 1
     info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # Every evaluator (sweeps, play, the probes) starts facing +x, as Table III's episodes
+        # do: a heading noise the policy trained with (``init_yaw_noise``) is not evaluated.
+        if self.env_config.init_yaw_noise:
+            self.env_config = dataclasses.replace(self.env_config, init_yaw_noise=0.0)
 
     @property
     def latent_size(self) -> int:

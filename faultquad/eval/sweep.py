@@ -58,18 +58,6 @@ def make_episode_fn(
     return episode
 
 
-def sweep_env_config(
-    trained: fq_env.EnvConfig, episode_length: float | None = None
-) -> fq_env.EnvConfig:
-    """The env a sweep evaluates in: the one the source trained with, its episodes starting
-    facing +x (Table III's protocol, whatever ``init_yaw_noise`` the training had), optionally
-    ``episode_length`` (s) long."""
-    cfg = dataclasses.replace(trained, init_yaw_noise=0.0)
-    if episode_length is not None:
-        cfg = dataclasses.replace(cfg, episode_length_s=float(episode_length))
-    return cfg
-
-
 def _build(
     source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
 ) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
@@ -204,7 +192,9 @@ def evaluate_source(
     if seeds < 1 or episodes < 1:
         raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
     protocol = protocol or Protocol()
-    env_config = sweep_env_config(source.env_config, episode_length)
+    env_config = source.env_config
+    if episode_length is not None:
+        env_config = dataclasses.replace(env_config, episode_length_s=float(episode_length))
     t0 = time.time()
     try:
         num_devices = distributed.resolve_num_devices(num_devices)
