@@ -22,6 +22,7 @@ cos θ >= 0.95, no fall.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -46,6 +47,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=float,
         default=0.0,
         help="heading feedback of the generator, 1/rad (GaitConfig.yaw_stride_gain; 0 = paper)",
+    )
+    p.add_argument(
+        "--yaw-torque-max",
+        type=float,
+        default=0.0,
+        help="a yaw torque (N·m) on the torso drawn per episode in [-max, max] "
+        "(EnvConfig.yaw_torque_max; 0 = none): what the generator does under the disturbance",
     )
     p.add_argument(
         "--conditions",
@@ -88,9 +96,13 @@ def main(argv=None) -> str:
     fault_set = faults.parse_fault_set(args.conditions)
     # One rollout implementation: faultquad.eval.sweep's batched, frozen-at-done sweep. Its one
     # "seed" slot holds all episodes, so the stats below are over episodes.
-    res = evaluate_source(
-        reference_source(cfg), fault_set, seeds=1, episodes=args.episodes, seed=args.seed
-    )
+    source = reference_source(cfg)
+    if args.yaw_torque_max:  # a training-only perturbation, which sources drop: put it back,
+        # since the disturbance itself is what this probe measures
+        source.env_config = dataclasses.replace(
+            source.env_config, yaw_torque_max=args.yaw_torque_max
+        )
+    res = evaluate_source(source, fault_set, seeds=1, episodes=args.episodes, seed=args.seed)
     names = list(res.locks)
     stats = {
         name: {k: metrics.summarize_values(v[0]) for k, v in res.per_episode[name].items()}
@@ -100,7 +112,7 @@ def main(argv=None) -> str:
     header = (
         f"Reference generator alone (zero residual), {res.duration:g} s episodes, "
         f"v_d = {res.v_d} m/s, seed {args.seed}, heading feedback {args.yaw_stride_gain:g} "
-        f"1/rad; wall time {res.wall_s:.0f} s "
+        f"1/rad, yaw torque in ±{args.yaw_torque_max:g} N·m; wall time {res.wall_s:.0f} s "
         f"(incl. compile) on {jax.devices()[0].platform}.\n\n"
     )
     text = header + table

@@ -87,11 +87,13 @@ def test_model_matches_published_figures():
             )
 
 
-def _c_rollout(env, qpos0, targets, lock_mask, lock_angle):
+def _c_rollout(env, qpos0, targets, lock_mask, lock_angle, xfrc_applied=None):
     """The same PD law, locks and physics in plain MuJoCo (C), float64."""
     m = robot.load_model()
     d = mujoco.MjData(m)
     d.qpos[:] = qpos0
+    if xfrc_applied is not None:
+        d.xfrc_applied[:] = xfrc_applied
     d.eq_active[:] = lock_mask
     m.eq_data[:, 0] = lock_angle
     kp, kd = np.tile(CFG.pd_kp, 4), np.tile(CFG.pd_kd, 4)
@@ -585,3 +587,64 @@ def test_init_yaw_noise_turns_the_start_about_z_and_sweeps_start_straight(env, v
     for bad in (-0.1, 4.0):
         with pytest.raises(ValueError, match=r"EnvConfig.init_yaw_noise must be in \[0, pi\]"):
             dataclasses.replace(CFG, init_yaw_noise=bad)
+
+
+@pytest.mark.slow
+def test_yaw_torque_is_a_world_z_torque_on_the_torso_and_mjx_applies_it_as_mujoco(env):
+    """With yaw_torque_max each reset puts a torque drawn in [-max, max] on the torso's world z
+    axis (xfrc_applied, held for the episode): in plain MuJoCo it is the generalised force
+    (0, 0, 0, 0, 0, tau) on the upright free joint, and MJX's rollout under it matches MuJoCo
+    C's. Evaluation configs drop it; bad values are refused."""
+    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0))
+    keys = jax.random.split(jax.random.PRNGKey(5), N_ENVS)
+    fault = _faults(["none", "HL_hip", "none"])
+    state = jax.jit(jax.vmap(pushed.reset))(keys, fault, jnp.arange(N_ENVS, dtype=jnp.int32))
+    xfrc = np.asarray(state.data.xfrc_applied)
+    torso = pushed.mj_model.body("torso").id
+    tau = xfrc[:, torso, 5]
+    assert np.all(np.abs(tau) <= 3.0) and np.all(np.abs(tau) > 1e-3)
+    assert len(set(np.round(tau, 4))) == N_ENVS
+    others = xfrc.copy()
+    others[:, torso, 5] = 0.0
+    assert not np.any(others)
+    # the joints and pose are those of the reset without it (same key)
+    plain = jax.jit(jax.vmap(env.reset))(keys, fault, jnp.arange(N_ENVS, dtype=jnp.int32))
+    np.testing.assert_array_equal(np.asarray(state.data.qpos), np.asarray(plain.data.qpos))
+
+    m = robot.load_model()
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(state.data.qpos[0], np.float64)
+    mujoco.mj_forward(m, d)
+    free = d.qfrc_smooth.copy()
+    d.xfrc_applied[:] = xfrc[0]
+    mujoco.mj_forward(m, d)
+    want = np.zeros(m.nv)
+    want[5] = tau[0]
+    np.testing.assert_allclose(d.qfrc_smooth - free, want, atol=1e-9)
+
+    targets = np.tile(robot.J_INIT, (10, 1))
+    step = jax.jit(jax.vmap(pushed.step))
+    traj = []
+    for q_target in targets:
+        state = step(state, _batch(q_target))
+        traj.append(np.asarray(state.data.qvel))
+    c_traj = _c_rollout(
+        pushed,
+        np.asarray(plain.data.qpos[0], np.float64),
+        targets,
+        np.zeros(robot.NUM_JOINTS, bool),
+        np.asarray(fault.lock_angle[0], np.float64),
+        xfrc_applied=xfrc[0],
+    )
+    for t, (qvel_j, (_, qvel_c)) in enumerate(zip(traj, c_traj, strict=True)):
+        np.testing.assert_allclose(qvel_j[0], qvel_c, atol=5e-2, err_msg=f"qvel step {t}")
+    np.testing.assert_array_equal(np.asarray(state.data.xfrc_applied), xfrc)  # held
+
+    from faultquad.eval.sources import reference_source
+
+    cfg = reference_source(pushed.config).env_config
+    assert cfg.yaw_torque_max == 0.0 and cfg.init_yaw_noise == 0.0
+    assert cfg.reward == pushed.config.reward
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="EnvConfig.yaw_torque_max must be a finite torque"):
+            dataclasses.replace(CFG, yaw_torque_max=bad)

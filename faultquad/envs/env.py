@@ -145,6 +145,14 @@ class EnvConfig:
             "must turn back to +x; evaluation sweeps start facing +x (ours)"
         },
     )
+    yaw_torque_max: float = field(
+        default=0.0,
+        metadata={
+            "help": "a constant yaw torque (N·m, about the world z axis) on the torso, drawn per "
+            "episode uniformly in [-max, max], for training: a persistent turning disturbance "
+            "on any leg set; evaluation sweeps run without it (ours)"
+        },
+    )
     contact_force_threshold: float = field(
         default=5.0, metadata={"help": "vertical foot force (N) above which a foot is in contact"}
     )
@@ -182,6 +190,16 @@ class EnvConfig:
                 raise ValueError(
                     f"EnvConfig.{name} must be in [0, pi] rad, got {getattr(self, name)}"
                 )
+        if not 0 <= self.yaw_torque_max < math.inf:
+            raise ValueError(
+                f"EnvConfig.yaw_torque_max must be a finite torque >= 0 N·m, got "
+                f"{self.yaw_torque_max}"
+            )
+
+    def for_evaluation(self) -> EnvConfig:
+        """This config without its training-only perturbations (``init_yaw_noise``,
+        ``yaw_torque_max``): what every evaluation runs, as Table III's episodes do."""
+        return dataclasses.replace(self, init_yaw_noise=0.0, yaw_torque_max=0.0)
 
 
 @struct.dataclass
@@ -418,6 +436,7 @@ class FaultQuadEnv:
             f"{leg}_knee_site" for leg in robot.LEG_NAMES
         ]
         self._body_point_ids = np.array([m.site(p).id for p in points])
+        self._torso_body_id = int(m.jnt_bodyid[0])  # the body of the free joint
         self._kp = jnp.asarray(np.tile(self.config.pd_kp, robot.NUM_LEGS), jnp.float32)
         self._kd = jnp.asarray(np.tile(self.config.pd_kd, robot.NUM_LEGS), jnp.float32)
         self._tau_max = jnp.asarray(robot.TORQUE_LIMIT, jnp.float32)
@@ -511,6 +530,15 @@ class FaultQuadEnv:
             eq_active=locked0,
             time=jnp.zeros_like(self._home_data.time),
         )
+        if cfg.yaw_torque_max > 0:  # a static branch, as the heading noise's
+            torque = jax.random.uniform(
+                jax.random.fold_in(noise_rng, 2), (),
+                minval=-cfg.yaw_torque_max, maxval=cfg.yaw_torque_max,
+            )  # fmt: skip
+            # xfrc_applied rows are (force, torque) in the world frame at the body's CoM; a state
+            # field of mjx.Data, so the torque holds for the whole episode.
+            xfrc = jnp.zeros_like(self._home_data.xfrc_applied)
+            data = data.replace(xfrc_applied=xfrc.at[self._torso_body_id, 5].set(torque))
         if kinematics:
             data = mjx.kinematics(model, data)
         foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)

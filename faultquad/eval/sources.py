@@ -32,8 +32,8 @@ REFERENCE = "reference"
 
 @dataclass
 class PolicySource:
-    """One method to evaluate: its env settings (those it trained with, without a training-only
-    heading noise), its agent spec and the agent's params.
+    """One method to evaluate: its env settings (those it trained with, without the training-only
+    perturbations), its agent spec and the agent's params.
 
     ``params`` is a pytree whose leaves on ``agent.seed_axes`` carry a leading axis of
     ``num_trained_seeds`` (the others, e.g. the observation normalisation, are shared)."""
@@ -48,10 +48,10 @@ class PolicySource:
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        # Every evaluator (sweeps, play, the probes) starts facing +x, as Table III's episodes
-        # do: a heading noise the policy trained with (``init_yaw_noise``) is not evaluated.
-        if self.env_config.init_yaw_noise:
-            self.env_config = dataclasses.replace(self.env_config, init_yaw_noise=0.0)
+        # Every evaluator (sweeps, play, the probes) runs Table III's episodes: the training-only
+        # perturbations a policy trained with (initial heading noise, yaw torque) are not
+        # evaluated.
+        self.env_config = self.env_config.for_evaluation()
 
     @property
     def latent_size(self) -> int:
