@@ -567,6 +567,24 @@ def test_context_probes_run_an_export(
 
 
 @pytest.mark.slow
+def test_gait_override_probe_evaluates_each_value(export_dir: Path, tmp_path: Path, capsys):
+    """experiments/gait_override_probe.py: one row per source and value, the trained value
+    marked, a cell per lock; a field that is no float GaitConfig field is refused by name."""
+    probe = _experiment("gait_override_probe")
+    out = tmp_path / "g.md"
+    argv = [export_dir.as_posix(), "--field", "yaw_stride_gain", "--values", "0,2"]
+    argv += ["--locks", "none,HR_knee", "--seeds", "1", "--episodes", "1", "--out", str(out)]
+    assert probe.main(argv) == 0
+    rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| policy |")]
+    assert [r[1] for r in rows] == ["0 (trained)", "2"]
+    assert all(len(r) == 4 and 0.0 <= float(r[2].split(" / ")[0]) <= 1.0 for r in rows)
+    with pytest.raises(SystemExit):
+        probe.main([*argv[:1], "--field", "gait", "--values", "1", "--out", str(tmp_path / "b.md")])
+    assert "--field gait: not a float GaitConfig field" in capsys.readouterr().err
+    assert not (tmp_path / "b.md").exists()
+
+
+@pytest.mark.slow
 def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
     merges job folders into one results directory with the paper side by side."""

@@ -1,0 +1,82 @@
+"""Is it the generator setting at test time or what the policy learnt? Evaluate trained policies
+with one generator field (``GaitConfig``) as trained and overridden, e.g. the heading feedback
+switched off at evaluation only; the paper's protocol, one row per source, value and lock.
+
+    python experiments/gait_override_probe.py RUN [RUN ...] --field yaw_stride_gain \
+        --values 2,0 --locks none,FL_knee,FR_knee,HL_hip,HR_hip --out OUT.md
+
+A trained field value whose override leaves the outcome unchanged says the policy carries the
+behaviour; an outcome that moves with the value says the generator does at test time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from faultquad.envs import faults, gait
+from faultquad.eval.sources import load_source
+from faultquad.eval.sweep import evaluate_source
+
+GAIT_FIELDS = tuple(f.name for f in dataclasses.fields(gait.GaitConfig) if f.type in ("float",))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("sources", nargs="+", help="run or export directories of PEARL/SAC methods")
+    p.add_argument("--field", required=True, help=f"GaitConfig field, one of {GAIT_FIELDS}")
+    p.add_argument("--values", required=True, help="comma-separated values of the field")
+    p.add_argument("--locks", default="none,FL_knee,FR_knee,HL_hip,HR_hip", help="fault specs")
+    p.add_argument("--seeds", type=int, default=3, help="evaluation rng streams per source")
+    p.add_argument("--episodes", type=int, default=8, help="episodes per stream and lock")
+    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    args = p.parse_args(argv)
+    if args.field not in GAIT_FIELDS:
+        p.error(f"--field {args.field}: not a float GaitConfig field; one of {GAIT_FIELDS}")
+    try:
+        values = [float(v) for v in args.values.split(",")]
+    except ValueError:
+        p.error(f"--values {args.values}: comma-separated numbers expected")
+    fault_set = faults.parse_fault_set(args.locks)
+    lines = [
+        f"# {args.field} overridden at evaluation",
+        "",
+        f"{args.seeds} rng streams × {args.episodes} episodes per row and lock, the paper's "
+        "protocol; cells: falls / x (m) / mean |yaw| (rad). `trained` is the run's own value.",
+        "",
+        "| source | " + args.field + " | " + " | ".join(fault_set.names) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in fault_set.names) + " |",
+    ]
+    for spec in args.sources:
+        source = load_source(spec)
+        trained = getattr(source.env_config.gait, args.field)
+        for value in values:
+            try:
+                g = dataclasses.replace(source.env_config.gait, **{args.field: value})
+            except ValueError as err:
+                p.error(f"--values {value:g}: {err}")
+            env_config = dataclasses.replace(source.env_config, gait=g)
+            res = evaluate_source(
+                dataclasses.replace(source, env_config=env_config), fault_set,
+                seeds=args.seeds, episodes=args.episodes,
+            )  # fmt: skip
+            cells = [
+                f"{np.mean(res.per_episode[n]['fall_rate']):.2f} / "
+                f"{np.mean(res.per_episode[n]['x_distance']):.2f} / "
+                f"{np.mean(res.per_episode[n]['yaw']):.3f}"
+                for n in fault_set.names
+            ]
+            label = f"{value:g}" + (" (trained)" if value == trained else "")
+            lines.append(f"| {Path(spec).name} | {label} | " + " | ".join(cells) + " |")
+            print(lines[-1], flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
