@@ -13,13 +13,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
-
-import numpy as np
 
 from faultquad.envs import faults, gait
 from faultquad.eval.sources import load_source
 from faultquad.eval.sweep import evaluate_source
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from probe_common import criteria, write_markdown  # noqa: E402
 
 GAIT_FIELDS = tuple(f.name for f in dataclasses.fields(gait.GaitConfig) if f.type in ("float",))
 
@@ -64,17 +66,11 @@ def main(argv: list[str] | None = None) -> int:
                 dataclasses.replace(source, env_config=env_config), fault_set,
                 seeds=args.seeds, episodes=args.episodes,
             )  # fmt: skip
-            cells = [
-                f"{np.mean(res.per_episode[n]['fall_rate']):.2f} / "
-                f"{np.mean(res.per_episode[n]['x_distance']):.2f} / "
-                f"{np.mean(res.per_episode[n]['yaw']):.3f}"
-                for n in fault_set.names
-            ]
+            cells = [criteria(res.per_episode[n], sep=" / ") for n in fault_set.names]
             label = f"{value:g}" + (" (trained)" if value == trained else "")
             lines.append(f"| {Path(spec).name} | {label} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_markdown(args.out, lines)
     return 0
 
 
