@@ -10,8 +10,10 @@ puts them together:
 
 writes ``table.md`` (ours, Table III layout, mean ± std over seeds as the paper gives it),
 ``seeds.md`` (mean ± 95 % CI over the trained seeds, every seed's row and the walking bar per
-seed: ``seed_table.py`` on the jobs' ``episodes.npz``), ``comparison.md`` (ours next to the
-paper's),
+seed: ``seed_table.py`` on the jobs' ``episodes.npz``), ``ordering.md`` (``ordering.py``: each
+method over the test and the training locks, the paper's claimed orderings checked with a Welch
+CI, and how each run was trained: locks, seeds, wall-clock, env steps, reward weights),
+``comparison.md`` (ours next to the paper's),
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
 ``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and the training curves of
 every run (its ``metrics.jsonl``, mean and min-max band over its seeds) over env steps per seed,
@@ -33,17 +35,10 @@ import numpy as np
 from faultquad.eval import figures, metrics, report
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ordering  # noqa: E402
 import seed_table  # noqa: E402
 
-# The paper's method names for ours (the comparison table pairs them).
-PAPER_NAMES = {
-    "ref_metarl": "Ref+MetaRL",
-    "ref_sac": "Ref+SAC",
-    "noref_sac": "NoRef+SAC",
-    "noref_metarl": "NoRef+MetaRL",
-    "grbal": "GrBAL",
-    "rebal": "ReBAL",
-}
+PAPER_NAMES = ordering.PAPER_NAMES  # the paper's method names for ours
 ORDER = ("reference", "noref_sac", "noref_metarl", "ref_sac", "ref_metarl", "grbal", "rebal")
 
 
@@ -132,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     tree = json.loads(paths["json"].read_text(encoding="utf-8"))
     tree["_meta"] = meta
     paths["json"].write_text(json.dumps(tree, indent=2) + "\n", encoding="utf-8")
-    if args.paper:
-        paper = metrics.load_paper_table3(args.paper)
+    paper = metrics.load_paper_table3(args.paper) if args.paper else None
+    if paper is not None:
         ours = {PAPER_NAMES.get(m, m): v for m, v in results.items()}
         merged = metrics.merge_results(ours, paper)
         order = [n for pair in ((k, f"{k} (paper)") for k in ours) for n in pair] + [
@@ -157,6 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         title, rest = seed_table.markdown(per_seed).split("\n", 1)
         text = f"{title}\n\nThe seeds of each method: {axes}.\n{rest}"
         (out / "seeds.md").write_text(text, encoding="utf-8")
+        (out / "ordering.md").write_text(
+            ordering.markdown(per_seed, paper, ordering.training_budgets(job_dirs)),
+            encoding="utf-8",
+        )
     for x, name, label in (
         ("env_steps", "fig3_rewards.png", "environment steps per seed"),
         ("wall_s", "fig3_rewards_wall.png", "wall-clock (s, compilation included)"),

@@ -622,8 +622,73 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     seeds = (out / "seeds.md").read_text()
     assert "The seeds of each method: reference: evaluation rng seeds" in seeds
     assert "| run | HR_knee |" in seeds and "## Every seed" in seeds
+    ordered = (out / "ordering.md").read_text()  # the sweep has no whole lock group
+    assert "no claimed pair has both methods" in ordered
     for fig in ("fig2_trajectories.png", "fig3_rewards.png", "fig3_rewards_wall.png"):
         assert (out / fig).read_bytes()[:8] == PNG, fig
     shutil.copytree(sweep, jobs / "b" / "eval")  # the same methods twice: refused
     with pytest.raises(SystemExit, match="already came from job a"):
         merge.main([str(jobs), "--out", str(out)])
+
+
+def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) -> None:
+    """experiments/ordering.py: group means over the test and training locks per trained seed;
+    a claim is decided only where the Welch interval excludes zero; the paper's own difference
+    is given where its Table III has both methods; the training table names each run's locks,
+    budget and reward, and flags rewards that differ."""
+    order = _experiment("ordering")
+    locks = ["none", "FL_hip", "FL_knee", "FR_hip", "FR_knee", "HL_hip", "HL_knee", "HR_hip",
+             "HR_knee"]  # fmt: skip
+    yaw_by_seed = {"ref_metarl": [0.05, 0.06, 0.07], "ref_sac": [0.30, 0.40, 0.35],
+                   "grbal": [0.055, 0.065]}  # fmt: skip
+    arrays = {}
+    for method, yaws in yaw_by_seed.items():
+        seeds = len(yaws)
+        for lock in locks:
+            per = dict(x_distance=2.5, cos_theta=0.999, fall_rate=0.0, distance_ratio=1.0)
+            for c, v in per.items():
+                arrays[f"{method}/{lock}/{c}"] = np.full((seeds, 4), v)
+            arrays[f"{method}/{lock}/yaw"] = np.repeat(np.array(yaws)[:, None], 4, axis=1)
+    jobs = tmp_path / "jobs"
+    for job, methods in (("pearl", ("ref_metarl", "ref_sac")), ("mb", ("grbal",))):
+        (jobs / job / "eval").mkdir(parents=True)
+        np.savez(jobs / job / "eval" / "episodes.npz",
+                 **{k: v for k, v in arrays.items() if k.split("/")[0] in methods})  # fmt: skip
+        for m in methods:
+            run = jobs / job / f"run_{m}"
+            run.mkdir()
+            reward = {"velocity_tracking": 1.0, "heading": 1.0 if m != "grbal" else 0.0}
+            cfg = {"train_locks": "all8" if m == "ref_sac" else "train",
+                   "num_seeds": len(yaw_by_seed[m]), "env": {"reward": reward}}  # fmt: skip
+            (run / "config.json").write_text(json.dumps(cfg))
+            last = {"env_steps": 3000 * len(yaw_by_seed[m]), "wall_s": 301.4}
+            (run / "metrics.jsonl").write_text(json.dumps({"env_steps": 1}) + "\n"
+                                               + json.dumps(last) + "\n")  # fmt: skip
+    data = order.seed_table.load([jobs / "pearl" / "eval", jobs / "mb" / "eval"])
+    g = order.group_means(data["ref_metarl"], order.GROUPS["test (hind-leg) locks"])
+    np.testing.assert_allclose(g["yaw"], [0.05, 0.06, 0.07])
+    assert order.bar_cells(data["ref_metarl"], ("HL_hip", "HR_hip")) == (6, 6)
+    paper = order.metrics.load_paper_table3(Path(__file__).parents[1] / "docs" / "paper_table3.csv")
+    out = tmp_path / "ordering.md"
+    assert order.main([str(jobs / "pearl" / "eval"), str(jobs / "mb" / "eval"), "--paper",
+                       str(Path(__file__).parents[1] / "docs" / "paper_table3.csv"),
+                       "--out", str(out)]) == 0  # fmt: skip
+    text = out.read_text()
+    diff, half = order.metrics.difference_interval95([0.05, 0.06, 0.07], [0.30, 0.40, 0.35])
+    claim = f"| test | ref_metarl > ref_sac | yaw | {diff:+.3f} ± {half:.3f} | ref_metarl ahead |"
+    assert claim in text
+    assert "| test | ref_metarl > grbal | yaw | +0.000 ± 0.033 | within the spread |" in text
+    hind = ("HL_hip", "HL_knee", "HR_hip", "HR_knee")
+    paper_diff = np.mean([paper["Ref+MetaRL"][k]["yaw"][0] - paper["GrBAL"][k]["yaw"][0]
+                          for k in hind])  # fmt: skip
+    assert (
+        text.split("ref_metarl > grbal | yaw |")[1]
+        .split("\n")[0]
+        .endswith(f"| {paper_diff:+.3f} |")
+    )
+    assert "| ref_metarl > ref_sac | x_distance | +0.00 ± 0.00 | within the spread | — |" in text
+    assert "| ref_sac | pearl | all8 | 3 | 301 | 3e+03 | heading 1, velocity_tracking 1 |" in text
+    assert "| grbal | mb | train | 2 | 301 | 3e+03 | velocity_tracking 1 |" in text
+    assert "**2 different reward weightings**" in text
+    row = "| ref_metarl | 3 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.060 ± 0.025 | 0.00 ± 0.00 | 12/12 |"
+    assert row in text  # 0.060 ± 4.303 * 0.01 / sqrt(3)

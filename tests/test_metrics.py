@@ -241,3 +241,26 @@ def test_confidence_interval95_against_the_t_quantile() -> None:
     assert math.isnan(metrics.confidence_interval95([1.0])[1])
     with pytest.raises(ValueError, match="expected"):
         metrics.confidence_interval95(np.zeros((2, 2, 2)))
+
+
+def test_difference_interval95_is_welchs_interval() -> None:
+    """Against scipy's Student t at the Welch-Satterthwaite df rounded down; equal sizes and
+    variances give the pooled interval's df 2n − 2; one seed has no interval; bad shapes are
+    refused."""
+    stats = pytest.importorskip("scipy.stats")
+    a = np.array([2.1, 2.4, 2.2, 2.6, 2.3])
+    b = np.array([1.0, 1.9, 1.2])
+    diff, half = metrics.difference_interval95(a, b)
+    qa, qb = a.var(ddof=1) / 5, b.var(ddof=1) / 3
+    df = (qa + qb) ** 2 / (qa**2 / 4 + qb**2 / 2)
+    assert diff == pytest.approx(a.mean() - b.mean())
+    assert half == pytest.approx(stats.t.ppf(0.975, math.floor(df)) * math.sqrt(qa + qb), rel=1e-3)
+    c = np.array([1.0, 2.0, 3.0])
+    _, half_equal = metrics.difference_interval95(c, c + 5.0)  # df = 4, s² = 1 each
+    assert half_equal == pytest.approx(2.776 * math.sqrt(2.0 / 3.0))
+    per_ep = np.stack([a, a], axis=1)
+    assert metrics.difference_interval95(per_ep, b) == pytest.approx((diff, half))
+    assert math.isnan(metrics.difference_interval95([1.0], b)[1])
+    assert metrics.difference_interval95([1.0, 1.0], [0.0, 0.0]) == (1.0, 0.0)
+    with pytest.raises(ValueError, match="expected"):
+        metrics.difference_interval95(np.zeros((2, 2, 2)), b)

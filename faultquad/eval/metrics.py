@@ -178,8 +178,36 @@ def confidence_interval95(values: Array) -> tuple[float, float]:
     n = v.size
     if n == 1:
         return float(v[0]), float("nan")
-    t = _T975[n - 2] if n - 1 <= len(_T975) else 1.960
-    return float(v.mean()), float(t * v.std(ddof=1) / np.sqrt(n))
+    return float(v.mean()), float(_t975(n - 1) * v.std(ddof=1) / np.sqrt(n))
+
+
+def _t975(df: float) -> float:
+    """Two-sided 95 % Student-t quantile; a fractional df is rounded down (a wider interval)."""
+    k = int(np.floor(df))
+    if k < 1:
+        raise ValueError(f"degrees of freedom must be at least 1, got {df}")
+    return _T975[k - 1] if k <= len(_T975) else 1.960
+
+
+def difference_interval95(a: Array, b: Array) -> tuple[float, float]:
+    """(mean(a) − mean(b), half-width) of the Welch 95 % confidence interval of the difference
+    of two groups' means, from per-seed values ``(S,)`` (or ``(S, E)``, averaged per seed
+    first). The Welch-Satterthwaite degrees of freedom are rounded down; the half-width is NaN
+    when either group has a single seed, 0 when both groups are constant."""
+    va, vb = (np.asarray(x, dtype=np.float64) for x in (a, b))
+    va, vb = (v.mean(axis=1) if v.ndim == 2 else v for v in (va, vb))
+    if va.ndim != 1 or vb.ndim != 1 or va.size == 0 or vb.size == 0:
+        raise ValueError(
+            f"expected (seeds,) or (seeds, episodes) values, got {va.shape} and {vb.shape}"
+        )
+    diff = float(va.mean() - vb.mean())
+    if va.size == 1 or vb.size == 1:
+        return diff, float("nan")
+    qa, qb = va.var(ddof=1) / va.size, vb.var(ddof=1) / vb.size
+    if qa + qb == 0.0:
+        return diff, 0.0
+    df = (qa + qb) ** 2 / (qa**2 / (va.size - 1) + qb**2 / (vb.size - 1))
+    return diff, float(_t975(df) * np.sqrt(qa + qb))
 
 
 def summarize(

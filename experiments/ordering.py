@@ -1,0 +1,237 @@
+"""Does our data give the paper's ordering? Method against method, with the seed spread.
+
+    python experiments/ordering.py results/matrix/jobs/*/eval --paper docs/paper_table3.csv \
+        --out results/matrix/ordering.md
+
+(``merge_results.py`` writes the same file as ``ordering.md``.) For every method and trained
+seed, each criterion is averaged over a lock group (the test, hind-leg, locks and the training,
+front-leg, locks) from the seed's per-lock means; the table gives the group's mean ± 95 % CI
+over the seeds and the seed × lock cells at the walking bar. Then each ordering the paper
+claims (A ahead of B) is checked per criterion: A − B with a Welch 95 % CI over the two methods'
+seeds, and the verdict "A ahead" or "B ahead" only where that interval excludes zero, else
+"within the spread". Where the paper's Table III has both methods, its own difference over the
+same locks is given beside ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from faultquad.eval import metrics
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import seed_table  # noqa: E402
+
+GROUPS = {
+    "test (hind-leg) locks": ("HL_hip", "HL_knee", "HR_hip", "HR_knee"),
+    "training (front-leg) locks": ("FL_hip", "FL_knee", "FR_hip", "FR_knee"),
+}
+# The scored criteria and the direction that is better (the paper's arrows).
+BETTER = {"x_distance": 1.0, "cos_theta": 1.0, "yaw": -1.0, "fall_rate": -1.0}
+HEADS = {"x_distance": "x (m) ↑", "cos_theta": "cos θ ↑", "yaw": "yaw (rad) ↓",
+         "fall_rate": "falls ↓"}  # fmt: skip
+DECIMALS = seed_table.DECIMALS
+# The orderings the paper claims on the test locks: Ref+MetaRL ahead of Ref+SAC, Ref+SAC ahead of
+# the NoRef variants, Ref+MetaRL ahead of GrBAL and ReBAL; and what the context adds (Ref+SAC
+# trained on the front-leg locks only, the training set of Ref+MetaRL).
+CLAIMS = (
+    ("ref_metarl", "ref_sac"),
+    ("ref_metarl", "ref_sac_train"),
+    ("ref_sac", "noref_sac"),
+    ("ref_sac", "noref_metarl"),
+    ("ref_metarl", "grbal"),
+    ("ref_metarl", "rebal"),
+)
+# The paper's method names for ours (its Table III and the comparison table pair them).
+PAPER_NAMES = {"ref_metarl": "Ref+MetaRL", "ref_sac": "Ref+SAC", "noref_sac": "NoRef+SAC",
+               "noref_metarl": "NoRef+MetaRL", "grbal": "GrBAL", "rebal": "ReBAL"}  # fmt: skip
+
+PerSeed = Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]
+
+
+def group_means(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
+                ) -> dict[str, np.ndarray]:  # fmt: skip
+    """``{criterion: (seeds,)}``: each seed's mean over ``locks`` of its per-lock episode means."""
+    missing = [lock for lock in locks if lock not in by_lock]
+    if missing:
+        raise ValueError(f"locks {missing} were not evaluated (have {sorted(by_lock)})")
+    return {
+        c: np.mean([np.asarray(by_lock[lock][c]).mean(axis=1) for lock in locks], axis=0)
+        for c in BETTER
+    }
+
+
+def bar_cells(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
+              ) -> tuple[int, int]:  # fmt: skip
+    """(cells at the bar, cells): one cell per trained seed and lock."""
+    met = total = 0
+    for lock in locks:
+        crits = by_lock[lock]
+        for s in range(crits["x_distance"].shape[0]):
+            met += seed_table.meets_bar({c: float(crits[c][s].mean()) for c in seed_table.CRITERIA})
+            total += 1
+    return met, total
+
+
+def _last_record(run: Path) -> dict[str, Any]:
+    """The last record of a run's ``metrics.jsonl`` (or its gzipped copy); {} if none."""
+    if (run / "metrics.jsonl").is_file():
+        text = (run / "metrics.jsonl").read_text(encoding="utf-8")
+    elif (run / "metrics.jsonl.gz").is_file():
+        text = gzip.decompress((run / "metrics.jsonl.gz").read_bytes()).decode("utf-8")
+    else:
+        return {}
+    lines = [line for line in text.splitlines() if line.strip()]
+    return json.loads(lines[-1]) if lines else {}
+
+
+def training_budgets(job_dirs: list[Path]) -> dict[str, dict[str, Any]]:
+    """``{run name: {job, train_locks, seeds, wall_s, env_steps_per_seed, reward}}`` of every
+    ``<job>/run_<name>`` folder (its ``config.json`` and the last ``metrics.jsonl`` record)."""
+    out: dict[str, dict[str, Any]] = {}
+    for job in job_dirs:
+        for run in sorted(job.glob("run_*")):
+            if not (run / "config.json").is_file():
+                continue
+            cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
+            last = _last_record(run)
+            seeds = int(cfg.get("num_seeds") or 1)
+            steps = last.get("env_steps")
+            out[run.name.removeprefix("run_")] = {
+                "job": job.name,
+                "train_locks": cfg.get("train_locks"),
+                "seeds": seeds,
+                "wall_s": last.get("wall_s"),
+                "env_steps_per_seed": None if steps is None else float(steps) / seeds,
+                "reward": cfg.get("env", {}).get("reward", {}),
+            }
+    return out
+
+
+def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    lines = ["", "## Training: locks, budget and reward per method", "",
+             "| method | job | train locks | trained seeds | training wall-clock (s) | "
+             "env steps per seed | reward weights (non-zero) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for name, b in budgets.items():
+        weights = ", ".join(f"{k} {v:g}" for k, v in sorted(b["reward"].items()) if v)
+        wall = "?" if b["wall_s"] is None else f"{b['wall_s']:.0f}"
+        steps = "?" if b["env_steps_per_seed"] is None else f"{b['env_steps_per_seed']:.3g}"
+        lines.append(f"| {name} | {b['job']} | {b['train_locks']} | {b['seeds']} | {wall} | "
+                     f"{steps} | {weights} |")  # fmt: skip
+    rewards = {json.dumps({k: v for k, v in sorted(b["reward"].items()) if v})
+               for b in budgets.values()}  # fmt: skip
+    same = (
+        "the same reward weights"
+        if len(rewards) == 1
+        else (
+            f"**{len(rewards)} different reward weightings**: the comparison is not like for like"
+        )
+    )
+    lines += ["", f"The methods were trained with {same}."]
+    return lines
+
+
+def verdict(diff: float, half: float, better: float, a: str, b: str) -> str:
+    """Which of A, B is ahead on a criterion whose better direction is ``better`` (±1)."""
+    if np.isnan(half):
+        return "one seed: no interval"
+    if abs(diff) <= half:
+        return "within the spread"
+    return f"{a} ahead" if diff * better > 0 else f"{b} ahead"
+
+
+def _paper_group(paper: Mapping[str, Mapping[str, Mapping[str, tuple[float, float]]]],
+                 method: str, locks: tuple[str, ...], crit: str) -> float | None:  # fmt: skip
+    by_lock = paper.get(PAPER_NAMES.get(method, method))
+    if by_lock is None or any(crit not in by_lock.get(lock, {}) for lock in locks):
+        return None
+    return float(np.mean([by_lock[lock][crit][0] for lock in locks]))
+
+
+def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[float, float]]]]
+             | None = None, budgets: Mapping[str, Mapping[str, Any]] | None = None
+             ) -> str:  # fmt: skip
+    """The ordering report of ``data`` (``seed_table.load``'s layout); ``budgets``
+    (``training_budgets``) adds the table of how each method was trained."""
+    lines = [
+        "# Does our data give the paper's ordering?",
+        "",
+        "Per method: each criterion averaged over the lock group per trained seed, mean ± 95 % "
+        "CI over seeds; bar cells = seed × lock cells at the walking bar (x 2.2-2.75 m, "
+        "cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls). Claims: A − B with a Welch 95 % CI; "
+        "a side is ahead only where the interval excludes zero. In the paper's protocol Ref+SAC "
+        "and NoRef+SAC train on locks drawn from all 8, so the hind-leg locks are not unseen "
+        "for them; the other methods train on the front-leg locks only (the training table "
+        "below gives each run's locks).",
+    ]
+    if budgets:  # in the tables' order, then any run the sweeps did not name
+        ordered = [m for m in data if m in budgets] + [m for m in budgets if m not in data]
+        lines += _budget_lines({m: budgets[m] for m in ordered})
+    means: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for group, locks in GROUPS.items():
+        lines += ["", f"## {group}: {', '.join(locks)}", "",
+                  "| method | seeds | " + " | ".join(HEADS[c] for c in BETTER)
+                  + " | bar cells |", "| --- | --- | " + " | ".join("---" for _ in BETTER)
+                  + " | --- |"]  # fmt: skip
+        for method, by_lock in data.items():
+            if any(lock not in by_lock for lock in locks):
+                continue
+            g = means.setdefault(group, {})[method] = group_means(by_lock, locks)
+            cells = []
+            for c in BETTER:
+                m, h = metrics.confidence_interval95(g[c])
+                cells.append(f"{m:.{DECIMALS[c]}f} ± {h:.{DECIMALS[c]}f}")
+            met, total = bar_cells(by_lock, locks)
+            seeds = len(g["x_distance"])
+            lines.append(f"| {method} | {seeds} | " + " | ".join(cells) + f" | {met}/{total} |")
+    lines += ["", "## The paper's orderings, per criterion", "",
+              "| lock group | claim (A ahead of B) | criterion | A − B (95 % CI) | ours | "
+              "paper's A − B |", "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    found = 0
+    for group, locks in GROUPS.items():
+        g = means.get(group, {})
+        for a, b in CLAIMS:
+            if a not in g or b not in g:
+                continue
+            found += 1
+            for c, better in BETTER.items():
+                diff, half = metrics.difference_interval95(g[a][c], g[b][c])
+                pa = _paper_group(paper or {}, a, locks, c)
+                pb = _paper_group(paper or {}, b, locks, c)
+                ref = "—" if pa is None or pb is None else f"{pa - pb:+.{DECIMALS[c]}f}"
+                lines.append(
+                    f"| {group.split(' ')[0]} | {a} > {b} | {c} | {diff:+.{DECIMALS[c]}f} ± "
+                    f"{half:.{DECIMALS[c]}f} | {verdict(diff, half, better, a, b)} | {ref} |"
+                )
+    if not found:
+        lines.append("| — | no claimed pair has both methods in the data | | | | |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
+    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    p.add_argument("--paper", type=Path, default=None, help="the paper's Table III CSV")
+    args = p.parse_args(argv)
+    paper = metrics.load_paper_table3(args.paper) if args.paper else None
+    budgets = training_budgets(sorted({d.resolve().parent for d in args.eval_dirs}))
+    text = markdown(seed_table.load(args.eval_dirs), paper, budgets)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
