@@ -226,10 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     paper = metrics.load_paper_table3(args.paper) if args.paper else None
     budgets = training_budgets(sorted({d.resolve().parent for d in args.eval_dirs}))
-    text = markdown(seed_table.load(args.eval_dirs), paper, budgets)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding="utf-8")
-    print(text)
+    seed_table.write_report(args.out, markdown(seed_table.load(args.eval_dirs), paper, budgets))
     return 0
 
 

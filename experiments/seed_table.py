@@ -98,6 +98,13 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
     return "\n".join(lines + per_seed_lines) + "\n"
 
 
+def write_report(path: Path, text: str) -> None:
+    """Write the markdown ``text`` to ``path`` (its folder made) and print it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text, encoding="utf-8")
+    print(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -117,10 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not arm:
             raise SystemExit(f"--pool {spec!r}: expected ARM=METHOD,METHOD,...")
         pool(data, arm, names.split(","))
-    text = markdown(data)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding="utf-8")
-    print(text)
+    write_report(args.out, markdown(data))
     return 0
 
 
