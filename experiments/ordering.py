@@ -93,27 +93,50 @@ def _last_record(run: Path) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines else {}
 
 
+def run_budget(run: Path, job: str) -> dict[str, Any]:
+    """``{job, train_locks, seeds, wall_s, env_steps_per_seed, reward}`` of one run folder (its
+    ``config.json`` and the last ``metrics.jsonl`` record)."""
+    cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
+    last = _last_record(run)
+    seeds = int(cfg.get("num_seeds") or 1)
+    steps = last.get("env_steps")
+    return {
+        "job": job,
+        "train_locks": cfg.get("train_locks"),
+        "seeds": seeds,
+        "wall_s": last.get("wall_s"),
+        "env_steps_per_seed": None if steps is None else float(steps) / seeds,
+        "reward": cfg.get("env", {}).get("reward", {}),
+    }
+
+
 def training_budgets(job_dirs: list[Path]) -> dict[str, dict[str, Any]]:
-    """``{run name: {job, train_locks, seeds, wall_s, env_steps_per_seed, reward}}`` of every
-    ``<job>/run_<name>`` folder (its ``config.json`` and the last ``metrics.jsonl`` record)."""
-    out: dict[str, dict[str, Any]] = {}
-    for job in job_dirs:
-        for run in sorted(job.glob("run_*")):
-            if not (run / "config.json").is_file():
-                continue
-            cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
-            last = _last_record(run)
-            seeds = int(cfg.get("num_seeds") or 1)
-            steps = last.get("env_steps")
-            out[run.name.removeprefix("run_")] = {
-                "job": job.name,
-                "train_locks": cfg.get("train_locks"),
-                "seeds": seeds,
-                "wall_s": last.get("wall_s"),
-                "env_steps_per_seed": None if steps is None else float(steps) / seeds,
-                "reward": cfg.get("env", {}).get("reward", {}),
-            }
-    return out
+    """``{run name: run_budget}`` of every ``<job>/run_<name>`` folder with a config.json."""
+    return {
+        run.name.removeprefix("run_"): run_budget(run, job.name)
+        for job in job_dirs
+        for run in sorted(job.glob("run_*"))
+        if (run / "config.json").is_file()
+    }
+
+
+def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str]) -> None:
+    """Replace the single-seed ``runs`` in ``budgets`` by ``arm`` (seeds summed, wall-clock and
+    env steps the runs' mean); refused where their locks or rewards differ."""
+    members = [budgets.pop(r) for r in runs if r in budgets]
+    if not members:
+        return
+    for key in ("train_locks", "reward"):
+        if any(m[key] != members[0][key] for m in members):
+            raise SystemExit(f"--pool {arm}: the runs {runs} differ in {key}")
+
+    def mean(key: str) -> float | None:
+        vals = [m[key] for m in members]
+        return None if None in vals else float(np.mean(vals))
+
+    budgets[arm] = {**members[0], "job": ", ".join(sorted({m["job"] for m in members})),
+                    "seeds": sum(m["seeds"] for m in members), "wall_s": mean("wall_s"),
+                    "env_steps_per_seed": mean("env_steps_per_seed")}  # fmt: skip
 
 
 def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -223,10 +246,36 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     p.add_argument("--paper", type=Path, default=None, help="the paper's Table III CSV")
+    p.add_argument(
+        "--runs",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="training run folders (config.json, metrics.jsonl) for the training table; "
+        "default: the run_* folders beside each eval folder",
+    )
+    p.add_argument(
+        "--pool",
+        action="append",
+        default=[],
+        metavar="ARM=A,B,...",
+        help="treat the single-seed methods A, B, ... (and their runs) as trained seeds of ARM",
+    )
     args = p.parse_args(argv)
     paper = metrics.load_paper_table3(args.paper) if args.paper else None
-    budgets = training_budgets(sorted({d.resolve().parent for d in args.eval_dirs}))
-    seed_table.write_report(args.out, markdown(seed_table.load(args.eval_dirs), paper, budgets))
+    if args.runs is None:
+        budgets = training_budgets(sorted({d.resolve().parent for d in args.eval_dirs}))
+    else:
+        missing = [str(r) for r in args.runs if not (r / "config.json").is_file()]
+        if missing:
+            raise SystemExit(f"--runs: no config.json in {missing}")
+        budgets = {r.name.removeprefix("run_"): run_budget(r, r.parent.name) for r in args.runs}
+    data = seed_table.load(args.eval_dirs)
+    for spec in args.pool:
+        arm, names = seed_table.parse_pool(spec)
+        seed_table.pool(data, arm, names)
+        pool_budgets(budgets, arm, names)
+    seed_table.write_report(args.out, markdown(data, paper, budgets))
     return 0
 
 

@@ -50,6 +50,14 @@ def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
     return out
 
 
+def parse_pool(spec: str) -> tuple[str, list[str]]:
+    """``"ARM=A,B,C"`` -> ``("ARM", ["A", "B", "C"])``; SystemExit on another shape."""
+    arm, sep, names = spec.partition("=")
+    if not sep or not arm or not names:
+        raise SystemExit(f"--pool {spec!r}: expected ARM=METHOD,METHOD,...")
+    return arm, names.split(",")
+
+
 def pool(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: list[str]) -> None:
     """Replace ``methods`` (one trained seed each) in ``data`` by ``arm``, whose seed k is
     ``methods[k]`` with its (streams, episodes) flattened to one row of episodes."""
@@ -120,10 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     data = load(args.eval_dirs)
     for spec in args.pool:
-        arm, sep, names = spec.partition("=")
-        if not sep or not arm:
-            raise SystemExit(f"--pool {spec!r}: expected ARM=METHOD,METHOD,...")
-        pool(data, arm, names.split(","))
+        pool(data, *parse_pool(spec))
     write_report(args.out, markdown(data))
     return 0
 

@@ -692,3 +692,33 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     assert "**2 different reward weightings**" in text
     row = "| ref_metarl | 3 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.060 ± 0.025 | 0.00 ± 0.00 | 12/12 |"
     assert row in text  # 0.060 ± 4.303 * 0.01 / sqrt(3)
+
+
+def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, capsys) -> None:
+    """ordering.py --pool ARM=a,b --runs: two single-seed runs become ARM's two trained seeds,
+    in the group table and in the training table (seeds summed, wall-clock the mean); runs
+    trained on different locks are refused by name."""
+    order = _experiment("ordering")
+    crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz",
+             **{f"{r}/{lock}/{c}": np.full((2, 3), v) for r in ("a", "b") for lock in locks
+                for c, v in crit.items()})  # fmt: skip
+    runs = []
+    for r, wall, locks_spec in (("a", 100.0, "train"), ("b", 200.0, "train"), ("b", 1.0, "all8")):
+        run = tmp_path / f"runs_{locks_spec}" / r
+        run.mkdir(parents=True)
+        cfg = {"train_locks": locks_spec, "env": {"reward": {"pose": 0.3}}}
+        (run / "config.json").write_text(json.dumps(cfg))
+        (run / "metrics.jsonl").write_text(json.dumps({"env_steps": 500, "wall_s": wall}) + "\n")
+        runs.append(str(run))
+    out = tmp_path / "o.md"
+    argv = [str(tmp_path / "eval"), "--runs", *runs[:2], "--pool", "arm=a,b", "--out", str(out)]
+    assert order.main(argv) == 0
+    text = out.read_text()
+    assert "| arm | runs_train | train | 2 | 150 | 500 | pose 0.3 |" in text
+    assert "| arm | 2 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.020 ± 0.000 | 0.00 ± 0.00 | 8/8 |" in text
+    with pytest.raises(SystemExit, match="differ in train_locks"):
+        order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[2], "--pool", "arm=a,b",
+                    "--out", str(out)])  # fmt: skip
