@@ -39,6 +39,10 @@ BETTER = {"x_distance": 1.0, "cos_theta": 1.0, "yaw": -1.0, "fall_rate": -1.0}
 HEADS = {"x_distance": "x (m) ↑", "cos_theta": "cos θ ↑", "yaw": "yaw (rad) ↓",
          "fall_rate": "falls ↓"}  # fmt: skip
 DECIMALS = seed_table.DECIMALS
+# A method whose mean x-distance over a lock group is below this (m; a tenth of the 2.5 m of the
+# commanded speed) does not walk there: its heading criteria say nothing of steering.
+WALK_MIN_X_M = 0.25
+HEADING_CRITERIA = ("cos_theta", "yaw")
 # The orderings the paper claims on the test locks: Ref+MetaRL ahead of Ref+SAC, Ref+SAC ahead of
 # the NoRef variants, Ref+MetaRL ahead of GrBAL and ReBAL; and what the context adds (Ref+SAC
 # trained on the front-leg locks only, the training set of Ref+MetaRL).
@@ -191,10 +195,11 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
         "Per method: each criterion averaged over the lock group per trained seed, mean ± 95 % "
         "CI over seeds; bar cells = seed × lock cells at the walking bar (x 2.2-2.75 m, "
         "cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls). Claims: A − B with a Welch 95 % CI; "
-        "a side is ahead only where the interval excludes zero. In the paper's protocol Ref+SAC "
-        "and NoRef+SAC train on locks drawn from all 8, so the hind-leg locks are not unseen "
-        "for them; the other methods train on the front-leg locks only (the training table "
-        "below gives each run's locks).",
+        "a side is ahead only where the interval excludes zero; cos θ and yaw are not compared "
+        f"where a method does not walk (x below {WALK_MIN_X_M} m over the group). In the "
+        "paper's protocol Ref+SAC and NoRef+SAC train on locks drawn from all 8, so the hind-leg "
+        "locks are not unseen for them; the other methods train on the front-leg locks only "
+        "(the training table below gives each run's locks).",
     ]
     if budgets:  # in the tables' order, then any run the sweeps did not name
         ordered = [m for m in data if m in budgets] + [m for m in budgets if m not in data]
@@ -226,14 +231,18 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
             if a not in g or b not in g:
                 continue
             found += 1
+            standing = [m for m in (a, b) if float(np.mean(g[m]["x_distance"])) < WALK_MIN_X_M]
             for c, better in BETTER.items():
                 diff, half = metrics.difference_interval95(g[a][c], g[b][c])
+                said = verdict(diff, half, better, a, b)
+                if standing and c in HEADING_CRITERIA:
+                    said = f"not comparable: {' and '.join(standing)} does not walk"
                 pa = _paper_group(paper or {}, a, locks, c)
                 pb = _paper_group(paper or {}, b, locks, c)
                 ref = "—" if pa is None or pb is None else f"{pa - pb:+.{DECIMALS[c]}f}"
                 lines.append(
                     f"| {group.split(' ')[0]} | {a} > {b} | {c} | {diff:+.{DECIMALS[c]}f} ± "
-                    f"{half:.{DECIMALS[c]}f} | {verdict(diff, half, better, a, b)} | {ref} |"
+                    f"{half:.{DECIMALS[c]}f} | {said} | {ref} |"
                 )
     if not found:
         lines.append("| — | no claimed pair has both methods in the data | | | | |")

@@ -640,7 +640,7 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     locks = ["none", "FL_hip", "FL_knee", "FR_hip", "FR_knee", "HL_hip", "HL_knee", "HR_hip",
              "HR_knee"]  # fmt: skip
     yaw_by_seed = {"ref_metarl": [0.05, 0.06, 0.07], "ref_sac": [0.30, 0.40, 0.35],
-                   "grbal": [0.055, 0.065]}  # fmt: skip
+                   "grbal": [0.055, 0.065], "noref_sac": [0.01, 0.01]}  # fmt: skip
     arrays = {}
     for method, yaws in yaw_by_seed.items():
         seeds = len(yaws)
@@ -649,8 +649,10 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
             for c, v in per.items():
                 arrays[f"{method}/{lock}/{c}"] = np.full((seeds, 4), v)
             arrays[f"{method}/{lock}/yaw"] = np.repeat(np.array(yaws)[:, None], 4, axis=1)
+    for lock in locks:  # noref_sac stands still: its yaw and cos θ say nothing of steering
+        arrays[f"noref_sac/{lock}/x_distance"] = np.full((2, 4), 0.02)
     jobs = tmp_path / "jobs"
-    for job, methods in (("pearl", ("ref_metarl", "ref_sac")), ("mb", ("grbal",))):
+    for job, methods in (("pearl", ("ref_metarl", "ref_sac", "noref_sac")), ("mb", ("grbal",))):
         (jobs / job / "eval").mkdir(parents=True)
         np.savez(jobs / job / "eval" / "episodes.npz",
                  **{k: v for k, v in arrays.items() if k.split("/")[0] in methods})  # fmt: skip
@@ -690,6 +692,9 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     assert "| ref_sac | pearl | all8 | 3 | 301 | 3e+03 | heading 1, velocity_tracking 1 |" in text
     assert "| grbal | mb | train | 2 | 301 | 3e+03 | velocity_tracking 1 |" in text
     assert "**2 different reward weightings**" in text
+    assert "| ref_sac > noref_sac | yaw | +0.340 ± " in text
+    assert "| not comparable: noref_sac does not walk | — |" in text
+    assert "| test | ref_sac > noref_sac | x_distance | +2.48 ± 0.00 | ref_sac ahead | — |" in text
     row = "| ref_metarl | 3 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.060 ± 0.025 | 0.00 ± 0.00 | 12/12 |"
     assert row in text  # 0.060 ± 4.303 * 0.01 / sqrt(3)
 
