@@ -80,13 +80,10 @@ def group_means(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[st
 def bar_cells(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
               ) -> tuple[int, int]:  # fmt: skip
     """(cells at the bar, cells): one cell per trained seed and lock."""
-    met = total = 0
-    for lock in locks:
-        crits = by_lock[lock]
-        for s in range(crits["x_distance"].shape[0]):
-            met += seed_table.meets_bar({c: float(crits[c][s].mean()) for c in seed_table.CRITERIA})
-            total += 1
-    return met, total
+    cells = [
+        seed_table.meets_bar(m) for lock in locks for m in seed_table.seed_means(by_lock[lock])
+    ]
+    return sum(cells), len(cells)
 
 
 def _last_record(run: Path) -> dict[str, Any]:
@@ -267,12 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         help="training run folders (config.json, metrics.jsonl) for the training table; "
         "default: the run_* folders beside each eval folder",
     )
-    p.add_argument(
-        "--pool",
-        action="append",
-        default=[],
-        metavar="ARM=A,B,...",
-        help="treat the single-seed methods A, B, ... (and their runs) as trained seeds of ARM",
+    seed_table.add_pool_argument(
+        p, "treat the single-seed methods A, B, ... (and their runs) as trained seeds of ARM"
     )
     args = p.parse_args(argv)
     paper = metrics.load_paper_table3(args.paper) if args.paper else None

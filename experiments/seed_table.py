@@ -37,6 +37,13 @@ def meets_bar(seed: dict[str, float]) -> bool:
     )
 
 
+def seed_means(crits: dict[str, np.ndarray]) -> list[dict[str, float]]:
+    """Each trained seed's mean over its episodes of every criterion, from one method and lock's
+    ``{criterion: (seeds, episodes)}``."""
+    seeds = crits["x_distance"].shape[0]
+    return [{c: float(np.mean(crits[c][s])) for c in CRITERIA} for s in range(seeds)]
+
+
 def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
     """``{method: {lock: {criterion: (seeds, episodes)}}}`` from the folders' episodes.npz."""
     out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
@@ -48,6 +55,11 @@ def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
                     raise SystemExit(f"{key} appears in two folders")
                 out.setdefault(method, {}).setdefault(lock, {})[crit] = np.asarray(ep[key])
     return out
+
+
+def add_pool_argument(p: argparse.ArgumentParser, help_text: str) -> None:
+    """The repeatable ``--pool ARM=A,B,...`` option (read back with `parse_pool`)."""
+    p.add_argument("--pool", action="append", default=[], metavar="ARM=A,B,...", help=help_text)
 
 
 def parse_pool(spec: str) -> tuple[str, list[str]]:
@@ -94,8 +106,8 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
             for c in CRITERIA:
                 mean, half = metrics.confidence_interval95(crits[c])
                 cells.append(f"{mean:.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}")
-            seeds = crits["x_distance"].shape[0]
-            means = [{c: float(crits[c][s].mean()) for c in CRITERIA} for s in range(seeds)]
+            means = seed_means(crits)
+            seeds = len(means)
             ok = [meets_bar(m) for m in means]
             lines.append(f"| {method} | {lock} | " + " | ".join(cells) + f" | {sum(ok)}/{seeds} |")
             for s, m in enumerate(means):
@@ -118,13 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
-    p.add_argument(
-        "--pool",
-        action="append",
-        default=[],
-        metavar="ARM=A,B,...",
-        help="treat the single-seed methods A, B, ... as trained seeds of ARM",
-    )
+    add_pool_argument(p, "treat the single-seed methods A, B, ... as trained seeds of ARM")
     args = p.parse_args(argv)
     data = load(args.eval_dirs)
     for spec in args.pool:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seed_table import CRITERIA, load, meets_bar  # noqa: E402
+from seed_table import load, meets_bar, seed_means  # noqa: E402
 
 
 def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
@@ -39,9 +39,7 @@ def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
     for i, step in enumerate(steps):
         cells = data[by_step[step]]
         for k, lock in enumerate(locks):
-            for s in range(n_seeds):
-                means = {c: float(np.mean(cells[lock][c][s])) for c in CRITERIA}
-                at_bar[i, s, k] = meets_bar(means)
+            at_bar[i, :, k] = [meets_bar(m) for m in seed_means(cells[lock])]
     return steps, locks, at_bar
 
 
