@@ -12,20 +12,17 @@ stochastic policy's on the run's own training locks, not an evaluation.
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 from pathlib import Path
 
 import numpy as np
 
 from faultquad.eval import figures, metrics
+from faultquad.training import metrics_log
 
 
 def load(path: Path) -> dict[str, np.ndarray]:
     """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl."""
-    opener = gzip.open if path.suffix == ".gz" else open  # stored runs keep it gzipped
-    with opener(path, "rt", encoding="utf-8") as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+    rows = metrics_log.read_metrics(path)  # stored runs keep it gzipped
     seeds = sorted(k for k in rows[0] if k.startswith("episode_return/seed"))
     if not seeds:  # a single-seed run logs only the mean
         seeds = ["episode_return"]

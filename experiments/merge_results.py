@@ -106,7 +106,7 @@ def curves(
     out: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for job in job_dirs:
         for run in sorted(job.glob("run_*")):
-            if (run / "metrics.jsonl").is_file():
+            if any((run / f).is_file() for f in ("metrics.jsonl", "metrics.jsonl.gz")):
                 out[run.name.removeprefix("run_")] = report.reward_curves(run, x)
     return out
 

@@ -20,7 +20,6 @@ single-seed runs the trained seeds of one arm, as in ``seed_table.py``.
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import sys
 from collections.abc import Mapping
@@ -29,7 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from faultquad.envs import faults
 from faultquad.eval import metrics
+from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import seed_table  # noqa: E402
@@ -88,29 +89,47 @@ def bar_cells(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str,
 
 def _last_record(run: Path) -> dict[str, Any]:
     """The last record of a run's ``metrics.jsonl`` (or its gzipped copy); {} if none."""
-    if (run / "metrics.jsonl").is_file():
-        text = (run / "metrics.jsonl").read_text(encoding="utf-8")
-    elif (run / "metrics.jsonl.gz").is_file():
-        text = gzip.decompress((run / "metrics.jsonl.gz").read_bytes()).decode("utf-8")
-    else:
+    try:
+        records = metrics_log.read_metrics(run)
+    except FileNotFoundError:
         return {}
-    lines = [line for line in text.splitlines() if line.strip()]
-    return json.loads(lines[-1]) if lines else {}
+    return records[-1] if records else {}
+
+
+def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float | None, int | None]:
+    """(gradient steps per seed, transitions per gradient step) of a PEARL/SAC run: every
+    iteration after the warm-up takes ``grad_steps_per_iteration`` steps, each on
+    ``batch_size`` transitions of each of ``meta_batch`` tasks (0: every training task).
+    (None, None) for a config without these fields (the model-based baselines)."""
+    keys = ("grad_steps_per_iteration", "warmup_iterations", "meta_batch")
+    if (
+        iterations is None
+        or any(k not in cfg for k in keys)
+        or "batch_size" not in cfg.get("agent", {})
+    ):
+        return None, None
+    grad_steps = max(0, iterations - cfg["warmup_iterations"]) * cfg["grad_steps_per_iteration"]
+    tasks = cfg["meta_batch"] or faults.parse_fault_set(cfg["train_locks"]).size
+    return float(grad_steps), int(cfg["agent"]["batch_size"]) * tasks
 
 
 def run_budget(run: Path, job: str) -> dict[str, Any]:
-    """``{job, train_locks, seeds, wall_s, env_steps_per_seed, reward}`` of one run folder (its
-    ``config.json`` and the last ``metrics.jsonl`` record)."""
+    """``{job, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
+    batch_per_grad_step, reward}`` of one run folder (its ``config.json`` and the last
+    ``metrics.jsonl`` record)."""
     cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
     last = _last_record(run)
     seeds = int(cfg.get("num_seeds") or 1)
     steps = last.get("env_steps")
+    grad_steps, batch = _grad_budget(cfg, last.get("iteration"))
     return {
         "job": job,
         "train_locks": cfg.get("train_locks"),
         "seeds": seeds,
         "wall_s": last.get("wall_s"),
         "env_steps_per_seed": None if steps is None else float(steps) / seeds,
+        "grad_steps_per_seed": grad_steps,
+        "batch_per_grad_step": batch,
         "reward": cfg.get("env", {}).get("reward", {}),
     }
 
@@ -127,11 +146,19 @@ def training_budgets(job_dirs: list[Path]) -> dict[str, dict[str, Any]]:
 
 def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str]) -> None:
     """Replace the single-seed ``runs`` in ``budgets`` by ``arm`` (seeds summed, wall-clock and
-    env steps the runs' mean); refused where their locks or rewards differ."""
-    members = [budgets.pop(r) for r in runs if r in budgets]
-    if not members:
+    env/gradient steps the runs' mean); refused where their locks, rewards or transitions per
+    gradient step differ, or where only some of the runs are there (an arm with none of its
+    run folders keeps no training row)."""
+    missing = [r for r in runs if r not in budgets]
+    if len(missing) == len(runs):
         return
-    for key in ("train_locks", "reward"):
+    if missing:
+        raise SystemExit(
+            f"--pool {arm}: no run folder for {missing} of {runs}; pass every run of the arm "
+            "or none"
+        )
+    members = [budgets.pop(r) for r in runs]
+    for key in ("train_locks", "reward", "batch_per_grad_step"):
         if any(m[key] != members[0][key] for m in members):
             raise SystemExit(f"--pool {arm}: the runs {runs} differ in {key}")
 
@@ -141,20 +168,26 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str]) 
 
     budgets[arm] = {**members[0], "job": ", ".join(sorted({m["job"] for m in members})),
                     "seeds": sum(m["seeds"] for m in members), "wall_s": mean("wall_s"),
-                    "env_steps_per_seed": mean("env_steps_per_seed")}  # fmt: skip
+                    "env_steps_per_seed": mean("env_steps_per_seed"),
+                    "grad_steps_per_seed": mean("grad_steps_per_seed")}  # fmt: skip
 
 
 def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
     lines = ["", "## Training: locks, budget and reward per method", "",
              "| method | job | train locks | trained seeds | training wall-clock (s) | "
-             "env steps per seed | reward weights (non-zero) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+             "env steps per seed | gradient steps per seed | transitions per gradient step | "
+             "reward weights (non-zero) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+
+    def cell(value: float | None, fmt: str, missing: str = "?") -> str:
+        return missing if value is None else format(value, fmt)
+
     for name, b in budgets.items():
         weights = ", ".join(f"{k} {v:g}" for k, v in sorted(b["reward"].items()) if v)
-        wall = "?" if b["wall_s"] is None else f"{b['wall_s']:.0f}"
-        steps = "?" if b["env_steps_per_seed"] is None else f"{b['env_steps_per_seed']:.3g}"
-        lines.append(f"| {name} | {b['job']} | {b['train_locks']} | {b['seeds']} | {wall} | "
-                     f"{steps} | {weights} |")  # fmt: skip
+        lines.append(f"| {name} | {b['job']} | {b['train_locks']} | {b['seeds']} | "
+                     f"{cell(b['wall_s'], '.0f')} | {cell(b['env_steps_per_seed'], '.3g')} | "
+                     f"{cell(b.get('grad_steps_per_seed'), '.4g', '—')} | "
+                     f"{cell(b.get('batch_per_grad_step'), 'd', '—')} | {weights} |")  # fmt: skip
     rewards = {json.dumps({k: v for k, v in sorted(b["reward"].items()) if v})
                for b in budgets.values()}  # fmt: skip
     same = (
@@ -164,7 +197,12 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
             f"**{len(rewards)} different reward weightings**: the comparison is not like for like"
         )
     )
-    lines += ["", f"The methods were trained with {same}."]
+    lines += [
+        "",
+        f"The methods were trained with {same}. Gradient steps and transitions per "
+        "gradient step (batch size × tasks per step) are given for the PEARL/SAC runs (—: "
+        "a model-based baseline or a run without those fields).",
+    ]
     return lines
 
 

@@ -14,12 +14,12 @@ the bar for a seed when that seed's means meet it on every lock of the sweep
 from __future__ import annotations
 
 import argparse
-import gzip
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from seed_table import load, meets_bar, seed_means  # noqa: E402
@@ -45,15 +45,11 @@ def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
 
 def wall_at_steps(metrics_jsonl: Path) -> dict[int, float]:
     """``{step: wall_s}`` of a run's metrics records (``metrics.jsonl`` or ``.jsonl.gz``)."""
-    raw = metrics_jsonl.read_bytes()
-    text = gzip.decompress(raw) if metrics_jsonl.suffix == ".gz" else raw
-    out = {}
-    for line in text.decode().splitlines():
-        if line.strip():
-            rec = json.loads(line)
-            if "wall_s" in rec:
-                out[int(rec["step"])] = float(rec["wall_s"])
-    return out
+    return {
+        int(rec["step"]): float(rec["wall_s"])
+        for rec in metrics_log.read_metrics(metrics_jsonl)
+        if "wall_s" in rec
+    }
 
 
 def markdown(steps: list[int], locks: list[str], at_bar: np.ndarray, wall: dict[int, float]) -> str:

@@ -7,6 +7,7 @@ programs (a run and its export hit the same cached sweep).
 
 from __future__ import annotations
 
+import gzip
 import json
 import shutil
 from pathlib import Path
@@ -603,9 +604,11 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
                                                 for k in range(seeds) if seeds > 1}}
                 for i in (1, 2, 3)]  # fmt: skip
         (jobs / "a" / f"run_{name}").mkdir()
-        (jobs / "a" / f"run_{name}" / "metrics.jsonl").write_text(
-            "".join(json.dumps(r) + "\n" for r in recs)
-        )
+        text = "".join(json.dumps(r) + "\n" for r in recs).encode()
+        if name == "grbal":  # a landed job keeps its logs gzipped
+            (jobs / "a" / f"run_{name}" / "metrics.jsonl.gz").write_bytes(gzip.compress(text))
+        else:
+            (jobs / "a" / f"run_{name}" / "metrics.jsonl").write_bytes(text)
     merge = _experiment("merge_results")
     curves = merge.curves([jobs / "a"], "wall_s")
     assert sorted(curves) == ["grbal", "ref_metarl"] and len(curves["ref_metarl"]) == 2
@@ -689,8 +692,9 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
         .endswith(f"| {paper_diff:+.3f} |")
     )
     assert "| ref_metarl > ref_sac | x_distance | +0.00 ± 0.00 | within the spread | — |" in text
-    assert "| ref_sac | pearl | all8 | 3 | 301 | 3e+03 | heading 1, velocity_tracking 1 |" in text
-    assert "| grbal | mb | train | 2 | 301 | 3e+03 | velocity_tracking 1 |" in text
+    row = "| ref_sac | pearl | all8 | 3 | 301 | 3e+03 | — | — | heading 1, velocity_tracking 1 |"
+    assert row in text
+    assert "| grbal | mb | train | 2 | 301 | 3e+03 | — | — | velocity_tracking 1 |" in text
     assert "**2 different reward weightings**" in text
     assert "| ref_sac > noref_sac | yaw | +0.340 ± " in text
     assert "| not comparable: noref_sac does not walk | — |" in text
@@ -701,8 +705,9 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
 
 def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, capsys) -> None:
     """ordering.py --pool ARM=a,b --runs: two single-seed runs become ARM's two trained seeds,
-    in the group table and in the training table (seeds summed, wall-clock the mean); runs
-    trained on different locks are refused by name."""
+    in the group table and in the training table (seeds summed, wall-clock the mean, gradient
+    steps and transitions per step from the config); runs trained on different locks, and a
+    pool with only some of its run folders, are refused by name."""
     order = _experiment("ordering")
     crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
     locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
@@ -714,16 +719,23 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     for r, wall, locks_spec in (("a", 100.0, "train"), ("b", 200.0, "train"), ("b", 1.0, "all8")):
         run = tmp_path / f"runs_{locks_spec}" / r
         run.mkdir(parents=True)
-        cfg = {"train_locks": locks_spec, "env": {"reward": {"pose": 0.3}}}
+        cfg = {"train_locks": locks_spec, "env": {"reward": {"pose": 0.3}},
+               "grad_steps_per_iteration": 25, "warmup_iterations": 2, "meta_batch": 0,
+               "agent": {"batch_size": 256}}  # fmt: skip
         (run / "config.json").write_text(json.dumps(cfg))
-        (run / "metrics.jsonl").write_text(json.dumps({"env_steps": 500, "wall_s": wall}) + "\n")
+        record = {"env_steps": 500, "wall_s": wall, "iteration": 10}
+        (run / "metrics.jsonl").write_text(json.dumps(record) + "\n")
         runs.append(str(run))
     out = tmp_path / "o.md"
     argv = [str(tmp_path / "eval"), "--runs", *runs[:2], "--pool", "arm=a,b", "--out", str(out)]
     assert order.main(argv) == 0
     text = out.read_text()
-    assert "| arm | runs_train | train | 2 | 150 | 500 | pose 0.3 |" in text
+    # (10 - 2 warm-up iterations) x 25 gradient steps; 256 transitions x the 4 training tasks
+    assert "| arm | runs_train | train | 2 | 150 | 500 | 200 | 1024 | pose 0.3 |" in text
     assert "| arm | 2 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.020 ± 0.000 | 0.00 ± 0.00 | 8/8 |" in text
     with pytest.raises(SystemExit, match="differ in train_locks"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[2], "--pool", "arm=a,b",
+                    "--out", str(out)])  # fmt: skip
+    with pytest.raises(SystemExit, match=r"no run folder for \['b'\]"):
+        order.main([str(tmp_path / "eval"), "--runs", runs[0], "--pool", "arm=a,b",
                     "--out", str(out)])  # fmt: skip

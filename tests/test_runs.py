@@ -5,6 +5,7 @@ seeding."""
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import logging
 import os
@@ -43,7 +44,12 @@ from faultquad.training.config import (
     parse_args_and_config,
     parse_config,
 )
-from faultquad.training.metrics_log import MetricsLogger, ProgressTracker, format_progress
+from faultquad.training.metrics_log import (
+    MetricsLogger,
+    ProgressTracker,
+    format_progress,
+    read_metrics,
+)
 from faultquad.training.rundir import LOCK_NAME, RunDir, RunLock, RunLockedError
 from faultquad.training.seeding import host_rng, seed_everything
 
@@ -378,6 +384,28 @@ def test_metrics_resume_truncates_and_repairs(tmp_path: Path) -> None:
     recs = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [(r["step"], r["x"]) for r in recs] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 40.0)]
     assert [r["x"] for r in _read_csv(tmp_path / "metrics.csv")] == ["1.0", "2.0", "3.0", "40.0"]
+
+
+def test_read_metrics_reads_plain_and_gzipped_logs_and_skips_a_torn_last_line(
+    tmp_path: Path,
+) -> None:
+    with MetricsLogger(tmp_path / "run", tensorboard=False) as log:
+        for s in range(1, 4):
+            log.log(s, {"x": float(s)})
+    plain = tmp_path / "run" / "metrics.jsonl"
+    assert [r["x"] for r in read_metrics(tmp_path / "run")] == [1.0, 2.0, 3.0]
+    stored = tmp_path / "stored"
+    stored.mkdir()
+    (stored / "metrics.jsonl.gz").write_bytes(gzip.compress(plain.read_bytes()))
+    assert read_metrics(stored) == read_metrics(plain) == read_metrics(stored / "metrics.jsonl.gz")
+    with open(plain, "a") as fh:
+        fh.write('{"step": 4, "x"')  # a live run's record half written
+    assert [r["step"] for r in read_metrics(plain)] == [1, 2, 3]
+    plain.write_text('{"step": 1}\n{"step": 2\n{"step": 3}\n')
+    with pytest.raises(ValueError, match="line 2 is not valid JSON"):
+        read_metrics(plain)
+    with pytest.raises(FileNotFoundError, match="metrics.jsonl.gz"):
+        read_metrics(tmp_path)
 
 
 def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path) -> None:

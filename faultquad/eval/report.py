@@ -19,6 +19,7 @@ from faultquad.envs import faults
 from faultquad.eval import metrics
 from faultquad.eval.agents import EvaluationError, MBSpec, Protocol
 from faultquad.eval.sweep import SweepResult
+from faultquad.training import metrics_log
 from faultquad.training.rundir import writable_dir_problem
 
 TRAJECTORY_STRIDE = 5  # control steps between the saved trajectory points (0.1 s)
@@ -101,7 +102,8 @@ def results_meta(
 
 
 def reward_curves(run_dir: str | Path, x: str = "env_steps") -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per-seed (x, episode return) curves from a run's ``metrics.jsonl``; ``x`` is
+    """Per-seed (x, episode return) curves from a run's ``metrics.jsonl`` (or the gzipped copy
+    ``metrics.jsonl.gz`` of stored results); ``x`` is
     ``"env_steps"`` (that seed's env steps) or ``"wall_s"`` (the run's wall-clock seconds since
     its start, compilation included, shared by its seeds).
 
@@ -110,10 +112,11 @@ def reward_curves(run_dir: str | Path, x: str = "env_steps") -> list[tuple[np.nd
     """
     if x not in ("env_steps", "wall_s"):
         raise ValueError(f"x must be 'env_steps' or 'wall_s', got {x!r}")
-    path = Path(run_dir) / "metrics.jsonl"
-    if not path.is_file():
-        raise EvaluationError(f"{path} not found (no training metrics)")
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    path = Path(run_dir)
+    try:
+        recs = metrics_log.read_metrics(path)
+    except FileNotFoundError as e:
+        raise EvaluationError(f"{e} (no training metrics)") from None
     seed_keys = sorted(
         {k for r in recs for k in r if k.startswith("episode_return/seed")},
         key=lambda k: int(k.rsplit("seed", 1)[1]),

@@ -1,12 +1,14 @@
 """Metric logs and progress lines of a training run.
 
 `MetricsLogger` appends each record to ``metrics.jsonl`` (the source of truth), ``metrics.csv``
-and TensorBoard ``tb/``; `ProgressTracker` and `format_progress` make the terminal's lines.
+and TensorBoard ``tb/``; `read_metrics` reads the records back (also gzipped, as stored results
+keep them); `ProgressTracker` and `format_progress` make the terminal's lines.
 """
 
 from __future__ import annotations
 
 import csv
+import gzip
 import io
 import json
 import logging
@@ -23,7 +25,53 @@ import numpy as np
 
 from faultquad.training.atomic_files import _atomic_write_bytes
 
-__all__ = ["MetricsLogger", "ProgressTracker", "format_progress", "seed_mean_metrics"]
+__all__ = [
+    "MetricsLogger",
+    "ProgressTracker",
+    "format_progress",
+    "read_metrics",
+    "seed_mean_metrics",
+]
+
+METRICS_FILE = "metrics.jsonl"
+
+
+def _parse_records(text: str, source: Path) -> tuple[list[dict[str, Any]], bool, bool]:
+    """(records, blank_lines, torn_last) of a metrics log's text: blank lines and a last line
+    that is not valid JSON (a torn write of a killed process, or a record a live run is
+    writing) are left out; any other invalid line is a ValueError naming ``source`` and the
+    line."""
+    lines = text.splitlines()
+    records: list[dict[str, Any]] = []
+    blank = torn = False
+    for i, line in enumerate(lines):
+        if not line.strip():
+            blank = True
+            continue
+        try:
+            records.append(json.loads(line))
+        except ValueError:
+            if i < len(lines) - 1:
+                raise ValueError(f"{source}: line {i + 1} is not valid JSON") from None
+            torn = True
+    return records, blank, torn
+
+
+def read_metrics(run_or_file: str | Path) -> list[dict[str, Any]]:
+    """The records of a run's metrics log, oldest first.
+
+    ``run_or_file``: a run directory (its ``metrics.jsonl``, else the gzipped copy
+    ``metrics.jsonl.gz`` that stored results keep) or either file itself (``.gz``: gzipped).
+    A last line that is not valid JSON (a record being written by a live run) is left out; any
+    other is a ValueError. FileNotFoundError names the paths tried."""
+    path = Path(run_or_file)
+    tried = [path / METRICS_FILE, path / f"{METRICS_FILE}.gz"] if path.is_dir() else [path]
+    for candidate in tried:
+        if candidate.is_file():
+            raw = candidate.read_bytes()
+            text = gzip.decompress(raw) if candidate.suffix == ".gz" else raw
+            return _parse_records(text.decode("utf-8"), candidate)[0]
+    raise FileNotFoundError(f"no metrics log: none of {[str(t) for t in tried]} exists")
 
 
 class _TBWriter:
@@ -94,7 +142,7 @@ class MetricsLogger:
     ) -> None:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.jsonl_path = self.dir / "metrics.jsonl"
+        self.jsonl_path = self.dir / METRICS_FILE
         self.csv_path = self.dir / "metrics.csv"
         records = self._load_existing(truncate_after)
         self.last_record: dict[str, Any] | None = records[-1] if records else None
@@ -120,30 +168,18 @@ class MetricsLogger:
     def _load_existing(self, truncate_after: int | None) -> list[dict[str, Any]]:
         if not self.jsonl_path.exists():
             return []
-        lines = self.jsonl_path.read_text(encoding="utf-8").splitlines()
-        records: list[dict[str, Any]] = []
-        changed = False
-        for i, line in enumerate(lines):
-            if not line.strip():
-                changed = True
-                continue
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                if i == len(lines) - 1:  # torn write from a killed process
-                    warnings.warn(
-                        f"{self.jsonl_path}: dropping incomplete last line",
-                        RuntimeWarning,
-                        stacklevel=3,
-                    )
-                    changed = True
-                    continue
-                raise ValueError(f"{self.jsonl_path}: line {i + 1} is not valid JSON") from None
-            if truncate_after is not None and rec.get("step", -1) > truncate_after:
-                changed = True
-                continue
-            records.append(rec)
-        if changed:
+        records, changed, torn = _parse_records(
+            self.jsonl_path.read_text(encoding="utf-8"), self.jsonl_path
+        )
+        if torn:  # a killed process's last write
+            warnings.warn(
+                f"{self.jsonl_path}: dropping incomplete last line", RuntimeWarning, stacklevel=3
+            )
+        if truncate_after is not None:
+            kept = [r for r in records if r.get("step", -1) <= truncate_after]
+            changed = changed or len(kept) < len(records)
+            records = kept
+        if changed or torn:
             text = "".join(json.dumps(r) + "\n" for r in records)
             _atomic_write_bytes(self.jsonl_path, text.encode())
         return records
