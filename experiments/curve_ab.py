@@ -1,9 +1,12 @@
 """A/B of training runs by their learning curves at equal wall-clock: per-seed training return
 (``episode_return/seed<k>`` of ``metrics.jsonl``) averaged over a window around each time,
-mean ± 95 % CI over the vmapped seeds, and the curves over wall-clock and env steps.
+mean ± 95 % CI over the seeds, and the curves over wall-clock and env steps. An arm's seeds are
+the vmapped seeds of its run, or several single-seed runs joined by commas (each seed on its own
+clock).
 
     python experiments/curve_ab.py A=DIR/run_a/metrics.jsonl B=DIR/run_b/metrics.jsonl.gz \
         --at 60,120,180,240,290 --out DIR/ab
+    python experiments/curve_ab.py A=runs/a_s0,runs/a_s1,runs/a_s2 B=runs/b_s0,runs/b_s1 ...
 
 writes ``DIR/ab.md`` and ``DIR/ab_wall.png`` / ``DIR/ab_steps.png``. The training return is the
 stochastic policy's on the run's own training locks, not an evaluation.
@@ -23,7 +26,8 @@ from faultquad.training import metrics_log
 def load(path: Path) -> dict[str, np.ndarray]:
     """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl."""
     rows = metrics_log.read_metrics(path)  # stored runs keep it gzipped
-    seeds = sorted(k for k in rows[0] if k.startswith("episode_return/seed"))
+    seeds = sorted((k for k in rows[0] if k.startswith("episode_return/seed")),
+                   key=lambda k: int(k.rsplit("seed", 1)[1]))  # fmt: skip
     if not seeds:  # a single-seed run logs only the mean
         seeds = ["episode_return"]
     returns = np.array([[r.get(k, np.nan) for r in rows] for k in seeds], float)
@@ -35,18 +39,24 @@ def load(path: Path) -> dict[str, np.ndarray]:
     }
 
 
-def at_time(run: dict[str, np.ndarray], t: float, window_s: float) -> np.ndarray:
-    """Per-seed mean return over the iterations with wall_s in [t - window_s, t]."""
-    sel = (run["wall_s"] <= t) & (run["wall_s"] >= t - window_s)
-    if not sel.any():
-        raise SystemExit(f"no iteration logged in [{t - window_s}, {t}] s")
-    return np.nanmean(run["returns"][:, sel], axis=1)
+def at_time(runs: list[dict[str, np.ndarray]], t: float, window_s: float) -> np.ndarray:
+    """Per-seed mean return over the iterations with wall_s in [t - window_s, t], the seeds of
+    every run of an arm in turn."""
+    out = []
+    for run in runs:
+        sel = (run["wall_s"] <= t) & (run["wall_s"] >= t - window_s)
+        if not sel.any():
+            raise SystemExit(f"no iteration logged in [{t - window_s}, {t}] s")
+        out.append(np.nanmean(run["returns"][:, sel], axis=1))
+    return np.concatenate(out)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("runs", nargs="+", help="NAME=path/to/metrics.jsonl")
+    p.add_argument("runs", nargs="+",
+                   help="NAME=PATH[,PATH...]: a run's metrics.jsonl(.gz) or run folder; several "
+                   "single-seed runs joined by commas are one arm's seeds")  # fmt: skip
     p.add_argument("--at", default="60,120,180,240,290", help="wall-clock times (s)")
     p.add_argument("--window-s", type=float, default=20.0, help="averaging window (s)")
     p.add_argument("--out", type=Path, required=True, help="output prefix")
@@ -56,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         name, sep, path = spec.partition("=")
         if not sep:
             p.error(f"run {spec!r}: expected NAME=path/to/metrics.jsonl")
-        runs[name] = load(Path(path))
+        runs[name] = [load(Path(one)) for one in path.split(",")]
     times = [float(t) for t in args.at.split(",")]
     lines = [
         f"# Training return at equal wall-clock (mean over the {args.window_s:g} s before each "
@@ -71,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         for t in times:
             mean, half = metrics.confidence_interval95(at_time(run, t, args.window_s))
             cells.append(f"{mean:.1f} ± {half:.1f}")
-        lines.append(f"| {name} | {run['returns'].shape[0]} | " + " | ".join(cells) + " |")
+        seeds = sum(r["returns"].shape[0] for r in run)
+        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
         last = at_time(run, times[-1], args.window_s)
         per_seed.append(f"- {name}: " + ", ".join(f"{v:.1f}" for v in last))
     text = "\n".join(lines + per_seed) + "\n"
@@ -79,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.with_suffix(".md").write_text(text, encoding="utf-8")
     for x, suffix, label in (("wall_s", "wall", "wall-clock (s, compilation included)"),
                              ("env_steps", "steps", "environment steps per seed")):  # fmt: skip
-        curves = {n: [(r[x], ys) for ys in r["returns"]] for n, r in runs.items()}
+        curves = {n: [(r[x], ys) for r in arm for ys in r["returns"]] for n, arm in runs.items()}
         figures.plot_reward_curves(curves, f"{args.out}_{suffix}.png", xlabel=label,
                                    ylabel="training return")  # fmt: skip
     print(text)
