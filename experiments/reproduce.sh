@@ -2,9 +2,10 @@
 # The method's experiments (docs/training.md) as GPU jobs of at most 10 minutes each.
 #
 # Each JOB is one GPU call (carry .whl, see experiments/gpu_job.sh); it trains what it names,
-# evaluates it with the common sweep (none + the 8 single locks, 3 seeds x 16 episodes, the
-# default explore protocol) and packs everything into $OUT/job.tar.gz. Unpack each job's tarball
-# as results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then merge on any CPU:
+# evaluates it with the common sweep (none + the 8 single locks, every trained seed x 32
+# episodes, the default explore protocol) and packs everything into $OUT/job.tar.gz. Unpack each
+# job's tarball as results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then
+# merge on any CPU:
 #
 #   bash experiments/reproduce.sh ref_metarl        # on the GPU machine, one job per call
 #   mkdir -p results/jobs/ref_metarl && tar xzf job.tar.gz -C results/jobs/ref_metarl
