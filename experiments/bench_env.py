@@ -7,7 +7,7 @@ For each ``num_envs``:
       PD, observation, reward; no NaN handling, no auto-reset), to attribute the cost of (b);
   (b) full: ``VecEnv.step`` (per-env lock model, trot generator, residual actions, PD at every
       physics step, observation, six reward terms, NaN check, auto-reset with a fresh fault drawn
-      from ``all8``), random policy actions.
+      from ``--locks``, default ``all8``), random policy actions.
 Both run ``--steps`` control steps inside one jitted call; the first call (compile) is not timed;
 the best of ``--repeats`` timed calls is reported as control steps per second, with the ratio b/a.
 
@@ -45,10 +45,14 @@ def _bare_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int):
     return lambda: fn(data0, ctrl).qpos
 
 
-def _env_fn(env: fq_env.FaultQuadEnv, num_envs: int, steps: int, auto_reset: bool = True):
+def _env_fn(
+    env: fq_env.FaultQuadEnv, num_envs: int, steps: int, auto_reset: bool = True,
+    locks: str = "all8",
+):  # fmt: skip
     """(b) ``VecEnv.step`` or, with ``auto_reset=False``, (c) the vmapped ``step_unchecked``,
-    over ``steps`` control steps of random actions from the same all8 batch."""
-    vec = fq_env.VecEnv(env, faults.parse_fault_set("all8"), num_envs)
+    over ``steps`` control steps of random actions from the same batch, its faults drawn from
+    ``locks``."""
+    vec = fq_env.VecEnv(env, faults.parse_fault_set(locks), num_envs)
     state0 = jax.jit(vec.reset)(jax.random.PRNGKey(0))
     step = vec.step if auto_reset else (lambda s, a: jax.vmap(env.step_unchecked)(s, a)[0])
 
@@ -119,15 +123,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--no-timing", action="store_true", help="skip the timed runs (with --xla-cost)"
     )
+    parser.add_argument(
+        "--locks", default="all8",
+        help="fault spec the full step's envs draw their locks from (faults.py syntax)",
+    )  # fmt: skip
     parser.add_argument("--out", default=None, help="write the Markdown table to this file")
     args = parser.parse_args(argv)
+    try:  # a bad spec fails here, before any compilation
+        faults.parse_fault_set(args.locks)
+    except faults.FaultSpecError as e:
+        parser.error(f"--locks: {e}")
     sizes = [int(s) for s in args.num_envs.split(",")]
     env = fq_env.FaultQuadEnv()
     device = jax.devices()[0]
     name = getattr(device, "device_kind", device.platform)
     rows = [
         f"device: {name} ({device.platform}), jax {jax.__version__}, {env.n_substeps} physics "
-        f"steps per control step, {args.steps} control steps per call",
+        f"steps per control step, {args.steps} control steps per call, locks drawn from "
+        f"{args.locks}",
         "",
         "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) "
         "| ratio b/a |" + (" step only (c) | ratio c/a |" if args.breakdown else ""),
@@ -138,10 +151,10 @@ def main(argv: list[str] | None = None) -> None:
     print("\n".join(rows), flush=True)
     for n in [] if args.no_timing else sizes:
         bare = n * args.steps / _time(_bare_fn(env, n, args.steps), args.repeats)
-        full = n * args.steps / _time(_env_fn(env, n, args.steps), args.repeats)
+        full = n * args.steps / _time(_env_fn(env, n, args.steps, locks=args.locks), args.repeats)
         row = f"| {n} | {bare:,.0f} | {full:,.0f} | {full / bare:.3f} |"
         if args.breakdown:
-            only_fn = _env_fn(env, n, args.steps, auto_reset=False)
+            only_fn = _env_fn(env, n, args.steps, auto_reset=False, locks=args.locks)
             only = n * args.steps / _time(only_fn, args.repeats)
             row += f" {only:,.0f} | {only / bare:.3f} |"
         rows.append(row)
