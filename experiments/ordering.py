@@ -12,9 +12,10 @@ seeds, and the verdict "A ahead" or "B ahead" only where that interval excludes 
 "within the spread"; cos θ and yaw are not compared where a method does not walk over the group
 (x below ``WALK_MIN_X_M``). Where the paper's Table III has both methods, its own difference
 over the same locks is given beside ours. The training table gives each run's locks, seeds,
-wall-clock, env steps and reward weights (``--runs``: run folders, default the ``run_*``
-folders beside each eval folder) and flags rewards that differ; ``--pool ARM=A,B,C`` makes
-single-seed runs the trained seeds of one arm, as in ``seed_table.py``.
+wall-clock, env and gradient steps, transitions per gradient step and reward weights
+(``--runs``: run folders, default the ``run_*`` folders beside each eval folder) and flags
+rewards that differ; ``--pool ARM=A,B,C`` makes single-seed runs the trained seeds of one arm,
+as in ``seed_table.py``.
 """
 
 from __future__ import annotations
