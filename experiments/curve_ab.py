@@ -26,10 +26,7 @@ from faultquad.training import metrics_log
 def load(path: Path) -> dict[str, np.ndarray]:
     """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl."""
     rows = metrics_log.read_metrics(path)  # stored runs keep it gzipped
-    seeds = sorted((k for k in rows[0] if k.startswith("episode_return/seed")),
-                   key=lambda k: int(k.rsplit("seed", 1)[1]))  # fmt: skip
-    if not seeds:  # a single-seed run logs only the mean
-        seeds = ["episode_return"]
+    seeds = metrics_log.seed_return_keys(rows)
     returns = np.array([[r.get(k, np.nan) for r in rows] for k in seeds], float)
     return {
         "wall_s": np.array([r["wall_s"] for r in rows], float),

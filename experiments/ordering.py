@@ -29,9 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from faultquad.envs import faults
+from faultquad.agents.pearl.train import TrainConfig
 from faultquad.eval import metrics
 from faultquad.training import metrics_log
+from faultquad.training.config import config_from_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import seed_table  # noqa: E402
@@ -109,9 +110,9 @@ def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float 
         or "batch_size" not in cfg.get("agent", {})
     ):
         return None, None
-    grad_steps = max(0, iterations - cfg["warmup_iterations"]) * cfg["grad_steps_per_iteration"]
-    tasks = cfg["meta_batch"] or faults.parse_fault_set(cfg["train_locks"]).size
-    return float(grad_steps), int(cfg["agent"]["batch_size"]) * tasks
+    train = config_from_dict(TrainConfig, cfg, source="config.json", stored=True)
+    grad_steps = max(0, iterations - train.warmup_iterations) * train.grad_steps_per_iteration
+    return float(grad_steps), train.agent.batch_size * train.tasks_per_grad_step
 
 
 def run_budget(run: Path, job: str) -> dict[str, Any]:

@@ -117,11 +117,7 @@ def reward_curves(run_dir: str | Path, x: str = "env_steps") -> list[tuple[np.nd
         recs = metrics_log.read_metrics(path)
     except FileNotFoundError as e:
         raise EvaluationError(f"{e} (no training metrics)") from None
-    seed_keys = sorted(
-        {k for r in recs for k in r if k.startswith("episode_return/seed")},
-        key=lambda k: int(k.rsplit("seed", 1)[1]),
-    )
-    keys = seed_keys or ["episode_return"]
+    keys = metrics_log.seed_return_keys(recs)
     if x == "wall_s":
         if any("wall_s" not in r for r in recs):
             raise EvaluationError(f"{path}: a record has no wall_s (no wall-clock curve)")

@@ -31,9 +31,11 @@ __all__ = [
     "format_progress",
     "read_metrics",
     "seed_mean_metrics",
+    "seed_return_keys",
 ]
 
 METRICS_FILE = "metrics.jsonl"
+SEED_RETURN_PREFIX = "episode_return/seed"  # + k: seed k's return in a vmapped run's records
 
 
 def _parse_records(text: str, source: Path) -> tuple[list[dict[str, Any]], bool, bool]:
@@ -74,6 +76,14 @@ def read_metrics(run_or_file: str | Path) -> list[dict[str, Any]]:
     raise FileNotFoundError(f"no metrics log: none of {[str(t) for t in tried]} exists")
 
 
+def seed_return_keys(records: Iterable[Mapping[str, Any]]) -> list[str]:
+    """The keys of each seed's training return in a run's records, in seed order
+    (``episode_return/seed0``, ``.../seed1``, ...); ``["episode_return"]`` for a single-seed
+    run, which logs only the mean."""
+    keys = {k for r in records for k in r if k.startswith(SEED_RETURN_PREFIX)}
+    return sorted(keys, key=lambda k: int(k.removeprefix(SEED_RETURN_PREFIX))) or ["episode_return"]
+
+
 class _TBWriter:
     """TensorBoard scalars through tensorboardX's public ``SummaryWriter`` (no TensorFlow)."""
 
@@ -106,7 +116,7 @@ def seed_mean_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
         out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
         if k == "episode_return" and v.size > 1:
             for i, x in enumerate(v):
-                out[f"episode_return/seed{i}"] = float(x)
+                out[f"{SEED_RETURN_PREFIX}{i}"] = float(x)
     return out
 
 

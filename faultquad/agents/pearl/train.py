@@ -226,6 +226,12 @@ class TrainConfig:
     def fault_set(self) -> faults.FaultSet:
         return faults.parse_fault_set(self.train_locks)
 
+    @property
+    def tasks_per_grad_step(self) -> int:
+        """Tasks each gradient step draws its batch from: ``meta_batch``, 0 meaning every
+        training task."""
+        return self.meta_batch or self.fault_set.size
+
     def check_divisible(self, num_devices: int) -> None:
         """ValueError unless the sharded sizes are multiples of ``num_devices``."""
         for what, value in (
@@ -641,7 +647,7 @@ class Trainer:
         every device and the gradients are averaged (``sgd_step(axis_name=...)``)."""
         cfg = self.config
         rng, k_steps = jax.random.split(ts.rng)
-        meta_batch = cfg.meta_batch or self.num_tasks
+        meta_batch = cfg.tasks_per_grad_step
         replay = ts.replay
         shards = cfg.num_envs // ts.episode_return.shape[0]
         batch_size = cfg.agent.batch_size // shards
