@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,8 +24,9 @@ from faultquad.eval import figures, metrics
 from faultquad.training import metrics_log
 
 
-def load(path: Path) -> dict[str, np.ndarray]:
-    """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl."""
+def load(path: Path) -> dict[str, Any]:
+    """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl, and
+    the ``path`` it came from."""
     rows = metrics_log.read_metrics(path)  # stored runs keep it gzipped
     seeds = metrics_log.seed_return_keys(rows)
     returns = np.array([[r.get(k, np.nan) for r in rows] for k in seeds], float)
@@ -33,17 +35,23 @@ def load(path: Path) -> dict[str, np.ndarray]:
         "env_steps": np.array([r["env_steps"] for r in rows], float) / len(seeds),
         "returns": returns,
         "fall_rate": np.array([r.get("fall_rate", np.nan) for r in rows], float),
+        "path": str(path),
     }
 
 
-def at_time(runs: list[dict[str, np.ndarray]], t: float, window_s: float) -> np.ndarray:
+def at_time(runs: list[dict[str, Any]], t: float, window_s: float) -> np.ndarray:
     """Per-seed mean return over the iterations with wall_s in [t - window_s, t], the seeds of
     every run of an arm in turn."""
     out = []
     for run in runs:
         sel = (run["wall_s"] <= t) & (run["wall_s"] >= t - window_s)
         if not sel.any():
-            raise SystemExit(f"no iteration logged in [{t - window_s}, {t}] s")
+            wall = run["wall_s"]
+            raise SystemExit(
+                f"{run['path']}: no iteration logged in [{t - window_s:g}, {t:g}] s (its log "
+                f"covers {wall.min():.0f}-{wall.max():.0f} s); pass --at times inside every run "
+                "or a wider --window-s"
+            )
         out.append(np.nanmean(run["returns"][:, sel], axis=1))
     return np.concatenate(out)
 

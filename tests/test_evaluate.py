@@ -535,6 +535,44 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
         table.pool(table.load([tmp_path / "eval"]), "arm", ["a", "c"])
 
 
+def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
+    """experiments/curve_ab.py: a vmapped 2-seed run against an arm of two single-seed runs
+    (one gzipped); each seed's return averaged over the window before each time; a time outside
+    a run's log names that run."""
+    import gzip
+
+    ab = _experiment("curve_ab")
+
+    def write(path: Path, returns: list[float], wall: list[float]) -> None:
+        rows = [
+            {"step": i + 1, "wall_s": w, "env_steps": 100 * (i + 1) * len(returns),
+             **{f"episode_return/seed{k}": r + i for k, r in enumerate(returns)}}
+            for i, w in enumerate(wall)
+        ]  # fmt: skip
+        text = "".join(json.dumps(r) + "\n" for r in rows)
+        path.mkdir()
+        if path.name.endswith("gz"):
+            (path / "metrics.jsonl.gz").write_bytes(gzip.compress(text.encode()))
+        else:
+            (path / "metrics.jsonl").write_text(text)
+
+    write(tmp_path / "a", [0.0, 10.0], [5.0, 15.0, 25.0])  # returns 0,1,2 and 10,11,12
+    write(tmp_path / "b0", [4.0], [5.0, 15.0, 25.0])
+    write(tmp_path / "b1gz", [6.0], [8.0, 18.0])
+    out = tmp_path / "ab"
+    argv = [f"A={tmp_path / 'a'}", f"B={tmp_path / 'b0'},{tmp_path / 'b1gz'}", "--at", "20",
+            "--window-s", "10", "--out", str(out)]  # fmt: skip
+    assert ab.main(argv) == 0
+    text = (tmp_path / "ab.md").read_text()
+    # A: seeds 1.0 and 11.0 (iteration 2 alone in [10, 20] s) -> 6.0 ± 12.706 * 5
+    assert "| A | 2 | 6.0 ± 63.5 |" in text
+    # B: run b0 5.0, run b1gz 7.0 (its iteration 2 at 18 s) -> 6.0 ± 12.706 * 1
+    assert "| B | 2 | 6.0 ± 12.7 |" in text and "- B: 5.0, 7.0" in text
+    assert (tmp_path / "ab_wall.png").is_file() and (tmp_path / "ab_steps.png").is_file()
+    with pytest.raises(SystemExit, match="b1gz: no iteration logged in \\[23, 28\\] s"):
+        ab.main(argv[:2] + ["--at", "28", "--window-s", "5", "--out", str(out)])
+
+
 @pytest.mark.slow
 def test_context_probes_run_an_export(
     export_dir: Path, sweep: Path, tmp_path: Path, capsys
