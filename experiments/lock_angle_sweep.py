@@ -50,23 +50,24 @@ def main(argv: list[str] | None = None) -> int:
     angles = [float(a) for a in args.angles.split(",")]
     specs = [f"{j}@{a:g}" for j in joints for a in angles]
     fault_set = faults.parse_fault_set(specs)  # checks names and ranges before any rollout
+    sources = [load_source(export) for export in args.exports]
+    lengths = " / ".join(sorted({f"{s.env_config.episode_length_s:g}" for s in sources}))
     lines = [
         "# Lock angle against the policy's posture",
         "",
         f"`python experiments/lock_angle_sweep.py {' '.join(args.exports)} --joints "
         f"{args.joints} --angles={args.angles} --episodes {args.episodes}`; {args.episodes} "
-        "episodes per cell, the paper's protocol (1 s exploration, then the scored 5 s "
-        "episode). Posture: the joint's mean measured angle while walking healthy; Σ(q − "
-        "J_init)²: the whole posture's distance from the standing pose (rad², mean over those "
-        "steps). Cells: falls / x (m) / mean |yaw| (rad).",
+        "episodes per cell, the paper's protocol (an exploration for the context, then the "
+        f"scored {lengths} s episode). Posture: the joint's mean measured angle while walking "
+        "healthy; Σ(q − J_init)²: the whole posture's distance from the standing pose (rad², "
+        "mean over those steps). Cells: falls / x (m) / mean |yaw| (rad).",
         "",
         "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | "
         + " | ".join(f"@{a:g}" for a in angles)
         + " |",
         "| --- | --- | --- | --- | " + " | ".join("---" for _ in angles) + " |",
     ]
-    for export in args.exports:
-        source = load_source(export)
+    for export, source in zip(args.exports, sources, strict=True):
         own, pose = posture(source, joints, args.episodes)
         res = evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:

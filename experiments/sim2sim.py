@@ -58,8 +58,11 @@ CONDITIONS: dict[str, Callable[[mujoco.MjModel], None]] = {
 }
 
 
-def run(export: str, locks: list[str], episodes: int) -> dict[str, dict[str, dict[str, float]]]:
-    """{condition: {lock: {criterion: mean over episodes}}} in MuJoCo C."""
+def run(
+    export: str, locks: list[str], episodes: int
+) -> tuple[dict[str, dict[str, dict[str, float]]], str]:
+    """({condition: {lock: {criterion: mean over episodes}}} in MuJoCo C, the protocol in
+    words: the export's exploration and scored episode lengths)."""
     controller, cfg = play.load(export, protocol="explore")
     explore_s = (controller.explore_steps + 1) * cfg.ctrl_dt  # +1: the step that infers z
     out: dict[str, dict[str, dict[str, float]]] = {}
@@ -77,7 +80,11 @@ def run(export: str, locks: list[str], episodes: int) -> dict[str, dict[str, dic
                 rows.append(scored.metrics(cfg.target_velocity))
             out[cond][lock] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
             print(cond, lock, {k: round(v, 3) for k, v in out[cond][lock].items()}, flush=True)
-    return out
+    protocol = (
+        f"{explore_s:g} s exploration ({controller.explore_steps} transitions of context), then "
+        f"the scored {cfg.episode_length_s:g} s episode with the posterior-mean z"
+    )
+    return out, protocol
 
 
 def mjx_column(eval_dir: Path, method: str, seed: int, locks: list[str]) -> dict[str, dict]:
@@ -101,16 +108,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     args = p.parse_args(argv)
     locks = list(faults.parse_fault_set(args.locks).names)
-    table = run(args.export, locks, args.episodes)
+    table, protocol = run(args.export, locks, args.episodes)
     if args.mjx is not None:
         mjx = mjx_column(args.mjx, args.method, args.seed_index, locks)
         table = {"MJX (its GPU sweep)": mjx, **table}
     lines = [
         f"# Sim-to-sim of {args.export}: x-distance (m) / falls / mean |yaw| (rad)",
         "",
-        f"{args.episodes} episodes per cell in MuJoCo C (paper protocol: 1 s exploration, then "
-        "the scored 5 s episode with the posterior-mean z); `python experiments/sim2sim.py` "
-        "(module docstring).",
+        f"{args.episodes} episodes per cell in MuJoCo C (paper protocol: {protocol}); "
+        "`python experiments/sim2sim.py` (module docstring).",
         "",
         "| lock | " + " | ".join(table) + " |",
         "| --- | " + " | ".join("---" for _ in table) + " |",

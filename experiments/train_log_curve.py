@@ -17,11 +17,42 @@ import numpy as np
 
 from faultquad.eval import figures
 
-LINE = re.compile(
-    r"step ([\d,]+)/.*?\| (?:sps|env steps/s) ([\d.]+)(k?) \| episode_return (\S+) \| "
-    r"fall_rate (\S+)"
-    r"(?: \| loss/critic (\S+) \| kl (\S+))? \| elapsed (\d+):(\d+):(\d+)"
-)
+STEP = re.compile(r"step ([\d,]+)\b")
+ELAPSED = re.compile(r"(?:(\d+)d )?(\d+):(\d+):(\d+)")
+SUFFIX = {"k": 1e3, "M": 1e6}  # the progress line's number format (metrics_log._fmt_num)
+
+
+def number(token: str) -> str:
+    """A progress line's number as the CSV writes it: as printed, or expanded where it has the
+    k / M suffix of large values."""
+    if token[-1:] in SUFFIX:
+        return f"{float(token[:-1]) * SUFFIX[token[-1]]:.6g}"
+    return token
+
+
+def parse_line(line: str) -> dict[str, str] | None:
+    """``{"iteration", "elapsed_s", key: value ...}`` of one progress line (``step N/... | ...
+    | key value | ... | elapsed HH:MM:SS | eta ...``), values as :func:`number` writes them;
+    None for any other line."""
+    parts = line.rstrip("\n").split(" | ")
+    m = STEP.match(parts[0])
+    if not m:
+        return None
+    out = {"iteration": m.group(1).replace(",", "")}
+    for part in parts[1:]:
+        key, _, value = part.rpartition(" ")
+        if key == "elapsed" or key.startswith("elapsed "):
+            t = ELAPSED.fullmatch(part.removeprefix("elapsed "))
+            if t is None:
+                return None
+            d, h, mi, sec = (int(g or 0) for g in t.groups())
+            out["elapsed_s"] = str(((d * 24 + h) * 60 + mi) * 60 + sec)
+        elif key and value:
+            out[key] = number(value)
+    return out if "elapsed_s" in out else None
+
+
+COLUMNS = ("loss/critic", "kl")  # PEARL/SAC losses, empty for the other trainers
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,18 +67,23 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     with opener(args.log, "rt") as f:
         for line in f:
-            m = LINE.match(line)
-            if not m:
+            rec = parse_line(line)
+            if rec is None or "episode_return" not in rec:
                 continue
-            it = int(m.group(1).replace(",", ""))
+            it = int(rec["iteration"])
             if it % args.every and it > 30:
                 continue
-            sps = float(m.group(2)) * (1000 if m.group(3) else 1)
-            elapsed = int(m.group(8)) * 3600 + int(m.group(9)) * 60 + int(m.group(10))
+            sps = float(rec.get("env steps/s", rec.get("sps", "nan")))
             rows.append(
-                (it, elapsed, it * args.envs_per_iteration, f"{sps:.0f}", m.group(4), m.group(5),
-                 m.group(6) or "", m.group(7) or "")
+                (it, rec["elapsed_s"], it * args.envs_per_iteration, f"{sps:.0f}",
+                 rec["episode_return"], rec.get("fall_rate", ""),
+                 *(rec.get(k, "") for k in COLUMNS))
             )  # fmt: skip
+    if not rows:
+        raise SystemExit(
+            f"{args.log}: no progress line with an episode_return (expected the trainer's "
+            "'step N/... | env steps/s ... | episode_return ... | elapsed HH:MM:SS' lines)"
+        )
     with open(args.out + ".csv", "w") as f:
         f.write("iteration,elapsed_s,env_steps,env_steps_per_s,episode_return,fall_rate,"
                 "loss_critic,kl\n")  # fmt: skip

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from experiment_module import load_experiment
 from tiny_configs import tiny_train_config
 
 from faultquad import evaluate
@@ -466,21 +467,10 @@ def test_freeze_at_done_real_env() -> None:
     assert np.all(res.per_episode["none"]["fall_rate"] == 1.0)
 
 
-def _experiment(name: str):
-    """The module of ``experiments/<name>.py``."""
-    import importlib.util
-
-    path = Path(__file__).parents[1] / "experiments" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_time_to_bar_finds_the_first_checkpoint_at_the_bar(tmp_path: Path) -> None:
     """experiments/time_to_bar.py on a synthetic --checkpoints sweep (2 seeds, 2 locks, 3
     checkpoints): seed 0 meets the bar on both locks from iteration 20, seed 1 from 30."""
-    ttb = _experiment("time_to_bar")
+    ttb = load_experiment("time_to_bar")
     good = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
     bad = dict(good, yaw=0.2)  # yaw alone misses the bar
     at_bar = {  # (step, lock) -> per seed
@@ -515,7 +505,7 @@ def test_time_to_bar_finds_the_first_checkpoint_at_the_bar(tmp_path: Path) -> No
 def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
     """experiments/seed_table.py --pool ARM=a,b: two single-seed runs (2 streams x 3 episodes
     each) become seeds 0 and 1 of ARM, whose CI is over their two means."""
-    table = _experiment("seed_table")
+    table = load_experiment("seed_table")
     crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
     arrays = {
         f"{run}/none/{c}": np.full((2, 3), v + (0.1 if run == "b" and c == "yaw" else 0.0))
@@ -539,9 +529,7 @@ def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
     """experiments/curve_ab.py: a vmapped 2-seed run against an arm of two single-seed runs
     (one gzipped); each seed's return averaged over the window before each time; a time outside
     a run's log names that run."""
-    import gzip
-
-    ab = _experiment("curve_ab")
+    ab = load_experiment("curve_ab")
 
     def write(path: Path, returns: list[float], wall: list[float]) -> None:
         rows = [
@@ -583,12 +571,12 @@ def test_context_probes_run_an_export(
     lat = str(sweep / "latents.npz")
     common = [export_dir.as_posix(), lat, "--method", "export", "--episodes", "1"]
     out = tmp_path / "z.md"
-    zsub = _experiment("z_substitution")
+    zsub = load_experiment("z_substitution")
     assert zsub.main([*common, "--locks", "HR_knee", "--out", str(out)]) == 0
     rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [r[1] for r in rows] == ["own", "none", "zero"]
     assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
-    mask = _experiment("locked_obs_masking")
+    mask = load_experiment("locked_obs_masking")
     assert mask.main([*common, "--locks", "HR_knee", "--out", str(tmp_path / "m.md")]) == 0
     rows = [r.split(" | ")[1:3] for r in (tmp_path / "m.md").read_text().splitlines()
             if r.startswith("| HR_knee |")]  # fmt: skip
@@ -609,7 +597,7 @@ def test_context_probes_run_an_export(
 def test_gait_override_probe_evaluates_each_value(export_dir: Path, tmp_path: Path, capsys):
     """experiments/gait_override_probe.py: one row per source and value, the trained value
     marked, a cell per lock; a field that is no float GaitConfig field is refused by name."""
-    probe = _experiment("gait_override_probe")
+    probe = load_experiment("gait_override_probe")
     out = tmp_path / "g.md"
     argv = [export_dir.as_posix(), "--field", "yaw_stride_gain", "--values", "0,2"]
     argv += ["--locks", "none,HR_knee", "--seeds", "1", "--episodes", "1", "--out", str(out)]
@@ -647,7 +635,7 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
             (jobs / "a" / f"run_{name}" / "metrics.jsonl.gz").write_bytes(gzip.compress(text))
         else:
             (jobs / "a" / f"run_{name}" / "metrics.jsonl").write_bytes(text)
-    merge = _experiment("merge_results")
+    merge = load_experiment("merge_results")
     curves = merge.curves([jobs / "a"], "wall_s")
     assert sorted(curves) == ["grbal", "ref_metarl"] and len(curves["ref_metarl"]) == 2
     np.testing.assert_array_equal(curves["grbal"][0][0], [32.0, 34.0, 36.0])
@@ -677,7 +665,7 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     a claim is decided only where the Welch interval excludes zero; the paper's own difference
     is given where its Table III has both methods; the training table names each run's locks,
     budget and reward, and flags rewards that differ."""
-    order = _experiment("ordering")
+    order = load_experiment("ordering")
     locks = ["none", "FL_hip", "FL_knee", "FR_hip", "FR_knee", "HL_hip", "HL_knee", "HR_hip",
              "HR_knee"]  # fmt: skip
     yaw_by_seed = {"ref_metarl": [0.05, 0.06, 0.07], "ref_sac": [0.30, 0.40, 0.35],
@@ -746,7 +734,7 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     in the group table and in the training table (seeds summed, wall-clock the mean, gradient
     steps and transitions per step from the config); runs trained on different locks, and a
     pool with only some of its run folders, are refused by name."""
-    order = _experiment("ordering")
+    order = load_experiment("ordering")
     crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
     locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
     (tmp_path / "eval").mkdir()

@@ -1,0 +1,338 @@
+"""The experiment scripts that had no test (experiments/lock_angle_sweep.py, sim2sim.py,
+reference_gait.py, train_log_curve.py, bench_iteration.py, bench_env.py, bench_mpc.py), each run
+in-process on the tiniest inputs: the table it writes has the expected rows and columns, its
+numbers are finite and plausible, and bad input is refused before any rollout.
+
+sim2sim.py runs an export of random 16-unit networks (tests/tiny_exports.py) with 1.1 s scored
+episodes; lock_angle_sweep.py and reference_gait.py run the reference generator on one shared
+compiled sweep (same env config and batch shape); bench_iteration.py trains a 4-env, 16-unit
+ref_sac run per variant (``python -m faultquad.train`` subprocesses sharing the session's
+compilation cache).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from experiment_module import load_experiment
+from tiny_exports import tiny_policy_export
+
+from faultquad.agents.pearl import train as pearl_train
+from faultquad.envs import env as fq_env
+from faultquad.envs import faults
+from faultquad.training import metrics_log
+
+REPO = Path(__file__).parents[1]
+PNG = b"\x89PNG\r\n\x1a\n"
+STORED_RUN = REPO / "benchmarks" / "gpu_h100_ref_metarl_1seed"  # a killed H100 run's log
+
+
+def _rows(text: str, first_cell: str) -> list[list[str]]:
+    """The cells of the markdown rows whose first cell is ``first_cell``."""
+    return [
+        [c.strip() for c in line.strip().strip("|").split("|")]
+        for line in text.splitlines()
+        if line.startswith(f"| {first_cell} |")
+    ]
+
+
+def _floats(cell: str, sep: str = " / ") -> list[float]:
+    return [float(x.replace(",", "")) for x in cell.split(sep)]
+
+
+def _assert_criteria(falls: float, x: float, yaw: float, max_x: float) -> None:
+    """Plausible per-cell means of a short episode: a fall rate, an x-distance a robot can walk
+    in the episode, a mean |yaw|."""
+    assert 0.0 <= falls <= 1.0
+    assert math.isfinite(x) and -max_x < x < max_x
+    assert 0.0 <= yaw < 1.0
+
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # the shortest episode the export's config allows: 55 steps, more than its 50 explore steps
+    env = fq_env.EnvConfig(episode_length_s=1.1)
+    return tiny_policy_export(tmp_path_factory.mktemp("scripts") / "policy", env=env)[0]
+
+
+# --------------------------------------------------------------------------- lock_angle_sweep
+
+
+@pytest.mark.slow
+def test_lock_angle_sweep_one_row_per_joint_one_cell_per_angle(tmp_path: Path) -> None:
+    """The reference generator (its 5 s episodes): one row per (source, joint) with the healthy
+    posture, near the stored GPU sweep's (results/ab_hindhip/lock_angle_sweep.md: HL_hip -1.11
+    rad, Σ 0.39 rad², 16 episodes), and a falls / x / |yaw| cell per lock angle, no falls; an
+    unknown joint is refused before any rollout, nothing written."""
+    sweep = load_experiment("lock_angle_sweep")
+    out = tmp_path / "angles.md"
+    argv = ["reference", "--joints", "HL_hip", "--angles=-1.2,-0.6", "--episodes", "2"]
+    assert sweep.main([*argv, "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | @-1.2 | @-0.6 |" in text
+    assert "then the scored 5 s episode)" in text  # the source's own episode length
+    (row,) = _rows(text, "reference")
+    assert len(row) == 6 and row[2] == "HL_hip"
+    assert float(row[1]) == pytest.approx(0.39, abs=0.1)
+    assert float(row[3]) == pytest.approx(-1.11, abs=0.1)
+    for cell in row[4:]:
+        falls, x, yaw = _floats(cell)
+        assert falls == 0.0 and 0.5 < x < 2.5 and 0.0 <= yaw < 1.0  # stored: 1.64, 1.30 m
+    with pytest.raises(faults.FaultSpecError, match="unknown motor 'HL_hop'"):
+        sweep.main(["reference", "--joints", "HL_hop", "--out", str(tmp_path / "bad.md")])
+    assert not (tmp_path / "bad.md").exists()
+
+
+# --------------------------------------------------------------------------- sim2sim
+
+
+def test_sim2sim_conditions_change_the_model() -> None:
+    """Each MuJoCo-C condition changes what its name says, and only that; the training solver
+    is the scene's own (train_solver's docstring: Newton, 4 iterations, 8 line-search,
+    pyramidal, no eulerdamp)."""
+    s2s = load_experiment("sim2sim")
+    base = fq_env.FaultQuadEnv().mj_model
+    models = {}
+    for name, modify in s2s.CONDITIONS.items():
+        m = copy.deepcopy(base)
+        modify(m)
+        models[name] = m
+    torso, floor = base.body("torso").id, base.geom("floor").id
+    same = models["C, training solver"]
+    assert same.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    assert (same.opt.iterations, same.opt.ls_iterations) == (4, 8)
+    assert same.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert same.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    np.testing.assert_array_equal(same.body_mass, base.body_mass)
+    default = models["C, MuJoCo default solver"]
+    assert (default.opt.iterations, default.opt.ls_iterations) == (100, 50)
+    assert default.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    assert not default.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+    heavy = models["C, torso +20 %"]
+    assert heavy.body_mass[torso] == pytest.approx(1.2 * base.body_mass[torso])
+    np.testing.assert_allclose(heavy.body_inertia[torso], 1.2 * base.body_inertia[torso])
+    others = np.arange(base.nbody) != torso
+    np.testing.assert_array_equal(heavy.body_mass[others], base.body_mass[others])
+    slippery = models["C, friction 0.5"]
+    assert base.npair > 0 and np.all(slippery.pair_friction[:, :2] == 0.5)
+    assert slippery.geom_friction[floor, 0] == 0.5 and base.geom_friction[floor, 0] != 0.5
+
+
+@pytest.mark.slow
+def test_sim2sim_table_has_the_mjx_column_and_every_condition(
+    tiny_export: Path, tmp_path: Path
+) -> None:
+    """A row per lock with the MJX sweep's seed slot first, then one x / falls / |yaw| cell per
+    MuJoCo-C condition, each plausible for a 1.1 s episode."""
+    s2s = load_experiment("sim2sim")
+    crit = ("x_distance", "cos_theta", "yaw", "fall_rate")
+    seed0, seed1 = (1.0, 0.99, 0.1, 0.5), (2.4, 0.999, 0.05, 1 / 3)  # 2 seeds x 3 episodes
+    arrays = {
+        f"tiny/none/{c}": np.array([[a] * 3, [b] * 3])
+        for c, a, b in zip(crit, seed0, seed1, strict=True)
+    }
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz", **arrays)
+    out = tmp_path / "s2s.md"
+    argv = [tiny_export.as_posix(), "--mjx", str(tmp_path / "eval"), "--method", "tiny"]
+    argv += ["--seed-index", "1", "--locks", "none", "--episodes", "1", "--out", str(out)]
+    assert s2s.main(argv) == 0
+    text = out.read_text()
+    assert "| lock | MJX (its GPU sweep) | " + " | ".join(s2s.CONDITIONS) + " |" in text
+    # the export's own protocol: 50 explore steps + the one that infers z, 1.1 s scored
+    assert "1.02 s exploration (50 transitions of context), then the scored 1.1 s" in text
+    (row,) = _rows(text, "none")
+    assert row[1] == "2.40 / 0.33 / 0.050"  # seed slot 1's means
+    assert len(row) == 2 + len(s2s.CONDITIONS)
+    for cell in row[2:]:
+        x, falls, yaw = _floats(cell)
+        _assert_criteria(falls, x, yaw, max_x=1.0)
+    with pytest.raises(faults.FaultSpecError, match="unknown motor"):
+        s2s.main([tiny_export.as_posix(), "--locks", "HL_hop", "--out", str(tmp_path / "b.md")])
+    assert not (tmp_path / "b.md").exists()
+
+
+# --------------------------------------------------------------------------- reference_gait
+
+
+@pytest.mark.slow
+def test_reference_gait_table_per_condition(tmp_path: Path) -> None:
+    """A mean ± std row per condition (the healthy one labelled so), the returned text is the
+    file written; the generator alone meets the docstring's bar on the healthy robot (stored
+    H100 table: 2.00 m) and a locked front hip slows it (stored: 0.58 m). 2 conditions x 2
+    episodes of 5 s: the program lock_angle_sweep's test compiled."""
+    ref = load_experiment("reference_gait")
+    out = tmp_path / "sub" / "ref.md"
+    text = ref.main(["--episodes", "2", "--conditions", "none,FL_hip", "--out", str(out)])
+    assert out.read_text(encoding="utf-8") == text
+    assert text.startswith("Reference generator alone (zero residual), 5 s episodes, v_d = 0.5")
+    assert "mean ± std over 2 episodes per condition" in text
+    stats = {}
+    for label in ("healthy", "FL_hip"):
+        (row,) = _rows(text, label)
+        stats[label] = [_floats(cell, " ± ") for cell in row[1:]]  # x, cos θ, |yaw|, falls
+        assert len(stats[label]) == 4 and all(std >= 0.0 for _, std in stats[label])
+        (_, _), (cos, _), (yaw, _), (falls, _) = stats[label]
+        assert -1.0 <= cos <= 1.0 and 0.0 <= yaw < 1.0 and falls == 0.0
+    x, cos = stats["healthy"][0][0], stats["healthy"][1][0]
+    assert 1.5 <= x <= 2.5 and cos >= 0.95
+    assert 0.2 < stats["FL_hip"][0][0] < x - 0.5
+    with pytest.raises(faults.FaultSpecError, match="unknown motor"):
+        ref.main(["--conditions", "none,FL_kne", "--out", str(tmp_path / "bad.md")])
+    assert not (tmp_path / "bad.md").exists()
+
+
+# --------------------------------------------------------------------------- train_log_curve
+
+
+def test_train_log_curve_reproduces_the_stored_curve(tmp_path: Path) -> None:
+    """The stored H100 log (the progress lines of an older trainer, 'sps') gives back the
+    stored learning_curve.csv byte for byte, and a PNG."""
+    curve = load_experiment("train_log_curve")
+    out = tmp_path / "curve"
+    argv = [str(STORED_RUN / "train.log.gz"), "--envs-per-iteration", "20480", "--every", "25"]
+    curve.main([*argv, "--label", "ref_metarl (1 seed, H100)", "--out", str(out)])
+    assert out.with_suffix(".csv").read_text() == (STORED_RUN / "learning_curve.csv").read_text()
+    assert out.with_suffix(".png").read_bytes()[:8] == PNG
+
+
+def test_train_log_curve_reads_the_trainers_progress_lines(tmp_path: Path) -> None:
+    """Lines formatted as the training loop prints them now (metrics_log.format_progress with
+    'env steps/s' and the PEARL trainer's progress keys; losses absent while warming up): every
+    kept iteration is a row, 'k' scaled, the others dropped, noise lines ignored."""
+    curve = load_experiment("train_log_curve")
+    keys = pearl_train.SPEC.progress_keys(pearl_train.TrainConfig())
+    lines = ["compiling the training iteration ...", "some warning"]
+    steps = ((1, 812.3, 25), (2, 19_700.0, 26), (40, 31.5, 30), (1000, 2e5, 3700),
+             (1500, 1.2e6, 90_000))  # fmt: skip
+    for it, sps, elapsed in steps:
+        host = {"episode_return": -37.5 + it, "fall_rate": 0.25, "loss/critic": 1.5, "kl": 0.0625}
+        shown = {k: host[k] for k in keys if it > 1 or k not in ("loss/critic", "kl")}
+        lines.append(metrics_log.format_progress(
+            it, 2000, steps_per_s=1.0, elapsed_s=elapsed, metrics={"env steps/s": sps, **shown}
+        ))  # fmt: skip
+    log = tmp_path / "train.log"
+    log.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "c"
+    curve.main([str(log), "--envs-per-iteration", "10", "--every", "500", "--out", str(out)])
+    assert out.with_suffix(".csv").read_text().splitlines() == [
+        "iteration,elapsed_s,env_steps,env_steps_per_s,episode_return,fall_rate,loss_critic,kl",
+        "1,25,10,812,-36.5,0.25,,",
+        "2,26,20,19700,-35.5,0.25,1.5,0.0625",  # 19.7k
+        "1000,3700,10000,200000,962.5,0.25,1.5,0.0625",  # 200.0k; iteration 40 left out
+        "1500,90000,15000,1200000,1462.5,0.25,1.5,0.0625",  # 1.20M; elapsed 1d 01:00:00
+    ]
+    assert out.with_suffix(".png").read_bytes()[:8] == PNG
+    # a model-based trainer's line (its own loss keys): a row, the PEARL loss columns empty
+    grbal = metrics_log.format_progress(
+        7, 10, steps_per_s=1.0, elapsed_s=61.0,
+        metrics={"env steps/s": 5e3, "episode_return": 3.25, "fall_rate": 0.0,
+                 "model/meta_loss": 0.5},
+    )  # fmt: skip
+    log.write_text(grbal + "\n")
+    curve.main([str(log), "--envs-per-iteration", "10", "--out", str(out)])
+    assert out.with_suffix(".csv").read_text().splitlines()[1] == "7,61,70,5000,3.25,0,,"
+    log.write_text("compiling the training iteration ...\n")
+    with pytest.raises(SystemExit, match="train.log: no progress line with an episode_return"):
+        curve.main([str(log), "--envs-per-iteration", "10", "--out", str(out)])
+
+
+# --------------------------------------------------------------------------- bench_iteration
+
+# tests/tiny_configs.py as flags; one iteration program (no warm-up one)
+TINY_TRAIN_FLAGS = [
+    "--method", "ref_sac", "--num-envs", "4", "--env-steps-per-iteration", "4",
+    "--grad-steps-per-iteration", "1", "--warmup-iterations", "0",
+    "--critic-warmup-iterations", "0", "--replay-capacity", "64", "--explore-steps", "3",
+    "--context-windows", "4", "--checkpoint-every", "100", "--keep-checkpoints", "1",
+    "--agent.encoder-hidden", "16,16", "--agent.actor-hidden", "16,16",
+    "--agent.critic-hidden", "16,16", "--agent.value-hidden", "16,16",
+    "--agent.batch-size", "8", "--agent.context-size", "4",
+]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_bench_iteration_times_each_variant(tmp_path: Path, capsys) -> None:
+    """Two variants of 3 tiny ref_sac iterations (the second with a host-side flag only, so its
+    subprocess loads the first one's programs from the compilation cache): a row each, the
+    iterations after --skip timed, mean >= min > 0, the reference's ratio 1, the other's the
+    ratio of the means; bad options refused before any training."""
+    bench = load_experiment("bench_iteration")
+    out = tmp_path / "it.md"
+    argv = ["--iterations", "3", "--skip", "1", "--variant", "ref="]
+    argv += ["--variant", "tl=--time-limit-s 600"]  # host-side only: the same programs
+    assert bench.main([*argv, "--out", str(out), "--", *TINY_TRAIN_FLAGS]) == 0
+    text = out.read_text(encoding="utf-8")
+    assert "3 iterations per variant, iterations 2-3 timed." in text
+    assert text.startswith("Common flags: `--method ref_sac --num-envs 4 ")
+    rows = {r[0]: r[1:] for name in ("ref", "tl") for r in _rows(text, name)}
+    assert rows["ref"][0] == "``" and rows["tl"][0] == "`--time-limit-s 600`"
+    for _, mean, least, _ in rows.values():
+        assert 0.0 < float(least) <= float(mean) < 30.0  # s; tiny: ~0.01-0.1 s
+    assert rows["ref"][3] == "1.00"
+    ratio = float(rows["tl"][1]) / float(rows["ref"][1])
+    assert float(rows["tl"][3]) == pytest.approx(ratio, rel=0.02, abs=0.01)
+    capsys.readouterr()
+    for bad, message in (
+        (["--iterations", "3", "--skip", "3", "--variant", "a="], "--skip 3 must be below"),
+        (["--variant", "noflags"], "--variant 'noflags': expected NAME=\"FLAGS\""),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            bench.main(bad)
+        assert exc.value.code == 2
+        assert message in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- bench_env
+
+
+@pytest.mark.slow
+def test_bench_env_row_per_batch_size(tmp_path: Path, capsys) -> None:
+    """A row for the one batch size: both throughputs positive and the ratio theirs; a bad
+    --locks is a usage error before any compilation, naming the option."""
+    bench = load_experiment("bench_env")
+    out = tmp_path / "env.md"
+    argv = ["--num-envs", "2", "--steps", "2", "--repeats", "1", "--locks", "train"]
+    bench.main([*argv, "--out", str(out)])
+    text = out.read_text()
+    assert "2 control steps per call, locks drawn from train" in text
+    assert "| num_envs | bare mjx.step (ctrl steps/s) | full faultquad step (ctrl steps/s) " in text
+    (row,) = _rows(text, "2")
+    bare, full, ratio = (float(c.replace(",", "")) for c in row[1:])
+    assert bare > 0 and full > 0
+    assert ratio == pytest.approx(full / bare, rel=0.01, abs=2e-3)
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--locks", "FL_kne", "--out", str(tmp_path / "bad.md")])
+    assert exc.value.code == 2
+    assert "--locks: unknown motor 'FL_kne'" in capsys.readouterr().err
+    assert not (tmp_path / "bad.md").exists()
+
+
+# --------------------------------------------------------------------------- bench_mpc
+
+
+@pytest.mark.slow
+def test_bench_mpc_row_per_method_and_batch(tmp_path: Path) -> None:
+    """GrBAL and ReBAL (their default model sizes; the script has no flag for them) planning 8
+    candidates x horizon 2 for 2 envs: a row each, median >= best > 0, per-env = median / 2;
+    a bad planner size or method is a ValueError naming it."""
+    bench = load_experiment("bench_mpc")
+    out = tmp_path / "mpc.md"
+    argv = ["--num-envs", "2", "--num-candidates", "8", "--horizon", "2", "--repeats", "2"]
+    text = bench.main([*argv, "--out", str(out)])
+    assert out.read_text() == text
+    assert "8 candidates x horizon 2, CEM rounds 0" in text and "median / best of 2 calls" in text
+    for method in ("grbal", "rebal"):
+        (row,) = _rows(text, method)
+        n, median, best, per_env, compile_s = (float(c) for c in row[1:])
+        assert n == 2 and 0.0 < best <= median and compile_s > 0.0
+        assert per_env == pytest.approx(median / 2, abs=6e-3)
+    with pytest.raises(ValueError, match="horizon must be a positive int"):
+        bench.main(["--horizon", "0"])
+    with pytest.raises(ValueError, match="method must be one of"):
+        bench.main(["--methods", "magic", "--num-envs", "1"])
