@@ -36,7 +36,7 @@
 #
 # The device returns at most 8 files from $OUT, so the steps write into a staging folder that is
 # packed into $OUT/job.tar.gz after every step (a job cut short keeps what its finished steps
-# made); unpack it as results/jobs/<job>/. FQ_NO_INSTALL=1 skips the wheel install (a dry run
+# made); land it with experiments/land_job.py. FQ_NO_INSTALL=1 skips the wheel install (a dry run
 # on a workstation that has faultquad installed).
 set -euo pipefail
 cd "$(dirname "$0")/.."

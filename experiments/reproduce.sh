@@ -3,13 +3,14 @@
 #
 # Each JOB is one GPU call (carry .whl, see experiments/gpu_job.sh); it trains what it names,
 # evaluates it with the common sweep (none + the 8 single locks, every trained seed x 32
-# episodes, the default explore protocol) and packs everything into $OUT/job.tar.gz. Unpack each
-# job's tarball as results/jobs/<JOB>/ (tables, curves, small exports; never checkpoints), then
-# merge on any CPU:
+# episodes, the default explore protocol) and packs everything into $OUT/job.tar.gz. Land each
+# job's tarball as results/<folder>/<JOB>/ (tables, curves, small exports; never checkpoints;
+# experiments/land_job.py gzips the logs, --keep-trajectories for Fig. 2), then merge on any CPU:
 #
 #   bash experiments/reproduce.sh ref_metarl        # on the GPU machine, one job per call
-#   mkdir -p results/jobs/ref_metarl && tar xzf job.tar.gz -C results/jobs/ref_metarl
-#   python experiments/merge_results.py results/jobs --out results --paper docs/paper_table3.csv
+#   python experiments/land_job.py job.tar.gz results/jobs_matrix/ref_metarl --keep-trajectories
+#   python experiments/merge_results.py results/jobs_matrix --out results/matrix \
+#     --paper docs/paper_table3.csv
 #
 # Jobs:
 #   ref_metarl ref_sac noref_sac noref_metarl   SEEDS vmapped seeds (default 5 for ref_metarl

@@ -336,3 +336,59 @@ def test_bench_mpc_row_per_method_and_batch(tmp_path: Path) -> None:
         bench.main(["--horizon", "0"])
     with pytest.raises(ValueError, match="method must be one of"):
         bench.main(["--methods", "magic", "--num-envs", "1"])
+
+
+# --------------------------------------------------------------------------- land_job
+
+
+def _tarball(path: Path, files: dict[str, bytes]) -> Path:
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w:gz") as tar:
+        for name, data in files.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return path
+
+
+def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys) -> None:
+    """A job's tarball lands as the stored jobs are kept: metrics.jsonl and the training log
+    gzipped (same bytes), metrics.csv and trajectories.npz left out (kept with
+    --keep-trajectories), the rest as it came; an existing folder and a member outside the
+    folder are refused, nothing written."""
+    import gzip
+
+    from faultquad.training import metrics_log as ml
+
+    land = load_experiment("land_job")
+    rows = b'{"step": 1, "wall_s": 2.0}\n{"step": 2, "wall_s": 3.0}\n'
+    files = {
+        "./gpu.txt": b"NVIDIA H200, 143771 MiB\n", "./steps.txt": b"=== train 00:00:01\n",
+        "./train_a.log": b"step 1/2\n", "./run_a/metrics.jsonl": rows,
+        "./run_a/metrics.csv": b"step,wall_s\n", "./run_a/config.json": b"{}",
+        "./eval/episodes.npz": b"npz", "./eval/trajectories.npz": b"big",
+    }  # fmt: skip
+    tarball = _tarball(tmp_path / "job.tar.gz", files)
+    dest = tmp_path / "results" / "jobs" / "a"
+    assert land.main([str(tarball), str(dest)]) == 0
+    landed = sorted(str(f.relative_to(dest)) for f in dest.rglob("*") if f.is_file())
+    assert landed == ["eval/episodes.npz", "gpu.txt", "run_a/config.json",
+                      "run_a/metrics.jsonl.gz", "steps.txt", "train_a.log.gz"]  # fmt: skip
+    assert gzip.decompress((dest / "run_a" / "metrics.jsonl.gz").read_bytes()) == rows
+    assert [r["step"] for r in ml.read_metrics(dest / "run_a")] == [1, 2]
+    assert gzip.decompress((dest / "train_a.log.gz").read_bytes()) == b"step 1/2\n"
+    assert "gpu.txt: NVIDIA H200" in capsys.readouterr().out
+    assert list((tmp_path / "results" / "jobs").iterdir()) == [dest]  # no staging folder left
+    kept = tmp_path / "kept"
+    assert land.main([str(tarball), str(kept), "--keep-trajectories"]) == 0
+    assert (kept / "eval" / "trajectories.npz").read_bytes() == b"big"
+    with pytest.raises(SystemExit):
+        land.main([str(tarball), str(dest)])
+    assert "exists; a landed job is never overwritten" in capsys.readouterr().err
+    evil = _tarball(tmp_path / "evil.tar.gz", {"./ok.txt": b"", "../escape.txt": b"x"})
+    with pytest.raises(SystemExit):
+        land.main([str(evil), str(tmp_path / "evil")])
+    assert "'../escape.txt' would land outside" in capsys.readouterr().err
+    assert not (tmp_path / "evil").exists() and not (tmp_path / "escape.txt").exists()
