@@ -392,3 +392,44 @@ def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys) -> None:
         land.main([str(evil), str(tmp_path / "evil")])
     assert "'../escape.txt' would land outside" in capsys.readouterr().err
     assert not (tmp_path / "evil").exists() and not (tmp_path / "escape.txt").exists()
+
+
+# --------------------------------------------------------------------------- yaw_vs_z
+
+
+def test_yaw_vs_z_separates_seed_and_episode_yaw(tmp_path: Path) -> None:
+    """Synthetic sweep, 3 seeds x 6 episodes, latent size 2: the training locks' mean z at the
+    corners of a unit square; HL_hip's z beside FL_knee's, its distance growing with the
+    episode, and its yaw = a per-seed offset (0.1, 0.2, 0.3) + a small rise with that distance
+    (seed 0) or against it (seeds 1, 2): share between seeds and within-seed SD as computed by
+    hand, rho +1 / -1 / -1, every episode nearest FL_knee."""
+    yaw_vs_z = load_experiment("yaw_vs_z")
+    corners = {"FL_hip": (0, 0), "FL_knee": (1, 0), "FR_hip": (0, 1), "FR_knee": (1, 1)}
+    seeds, episodes = 3, 6
+    steps = np.arange(episodes) * 0.02  # the episodes' distance from FL_knee's mean
+    z = {lock: np.tile(np.asarray(c, float), (seeds, episodes, 1)) for lock, c in corners.items()}
+    z["HL_hip"] = np.tile(np.stack([1.0 + steps, np.zeros(episodes)], -1), (seeds, 1, 1))
+    sign = np.array([1.0, -1.0, -1.0])[:, None]
+    hl_yaw = np.array([0.1, 0.2, 0.3])[:, None] + 0.01 * sign * np.arange(episodes)
+    arrays = {f"m/{lock}/yaw": np.full((seeds, episodes), 0.02) for lock in corners}
+    arrays["m/HL_hip/yaw"] = hl_yaw
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz", **arrays)
+    np.savez(tmp_path / "eval" / "latents.npz", **{f"m/{k}": v for k, v in z.items()})
+    r = yaw_vs_z.lock_rows(z, hl_yaw, "HL_hip", list(corners))
+    within = hl_yaw.var(axis=1, ddof=1).mean()
+    between = hl_yaw.mean(axis=1).var(ddof=1)
+    assert r["between_share"] == pytest.approx(between / (between + within))
+    assert r["within_sd"] == pytest.approx(np.sqrt(within))
+    np.testing.assert_allclose(r["rho"], [1.0, -1.0, -1.0])
+    assert r["nearest"] == {"FL_knee": seeds * episodes}
+    out = tmp_path / "yz.md"
+    assert yaw_vs_z.main([str(tmp_path / "eval"), "--locks", "HL_hip", "--out", str(out)]) == 0
+    (row,) = _rows(out.read_text(), "m")
+    assert row[1:4] == ["HL_hip", "3 × 6", "0.125 0.175 0.275"]
+    assert row[7] == "-1.00 [-1.00, +1.00]" and row[8] == "FL_knee 18"
+    with pytest.raises(SystemExit, match="has no episodes of \\['HR_hip'\\]"):
+        yaw_vs_z.main([str(tmp_path / "eval"), "--locks", "HR_hip", "--out", str(out)])
+    (tmp_path / "eval" / "latents.npz").unlink()  # a sweep of methods without a latent
+    with pytest.raises(SystemExit, match="eval: no latents.npz"):
+        yaw_vs_z.main([str(tmp_path / "eval"), "--out", str(out)])

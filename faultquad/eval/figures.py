@@ -203,15 +203,11 @@ def latent_pca(z: np.ndarray, fit_rows: np.ndarray | None = None) -> tuple[np.nd
     return (z - mean) @ axes.T, frac
 
 
-def latent_separation(
+def latent_means(
     by_lock: Mapping[str, Any], train_locks: Sequence[str]
-) -> dict[str, dict[str, float]]:
-    """How far each lock's mean z lies from the training locks' means, for one trained seed.
-
-    ``by_lock``: ``{lock: (episodes, L) z}``. Per lock: ``nearest`` (distance of its mean to the
-    nearest training lock's mean other than itself) and ``spread`` (RMS distance of its
-    episodes to its own mean), both in units of the mean pairwise distance between the
-    training locks' means (scale-free: each trained seed has its own latent space)."""
+) -> tuple[dict[str, np.ndarray], float]:
+    """({lock: mean z over its episodes}, the mean pairwise distance between the training
+    locks' means: the latent unit of one trained seed) of ``{lock: (episodes, L) z}``."""
     means = {
         k: np.asarray(v, float).reshape(-1, np.shape(v)[-1]).mean(0) for k, v in by_lock.items()
     }
@@ -221,7 +217,20 @@ def latent_separation(
     pair = [
         np.linalg.norm(means[a] - means[b]) for i, a in enumerate(train) for b in train[i + 1 :]
     ]
-    unit = max(float(np.mean(pair)), 1e-12)
+    return means, max(float(np.mean(pair)), 1e-12)
+
+
+def latent_separation(
+    by_lock: Mapping[str, Any], train_locks: Sequence[str]
+) -> dict[str, dict[str, float]]:
+    """How far each lock's mean z lies from the training locks' means, for one trained seed.
+
+    ``by_lock``: ``{lock: (episodes, L) z}``. Per lock: ``nearest`` (distance of its mean to the
+    nearest training lock's mean other than itself) and ``spread`` (RMS distance of its
+    episodes to its own mean), both in units of the mean pairwise distance between the
+    training locks' means (scale-free: each trained seed has its own latent space)."""
+    means, unit = latent_means(by_lock, train_locks)
+    train = [k for k in train_locks if k in means]
     out = {}
     for lock, v in by_lock.items():
         z = np.asarray(v, float).reshape(-1, np.shape(v)[-1])
