@@ -40,14 +40,15 @@ def parse_line(line: str) -> dict[str, str] | None:
         return None
     out = {"iteration": m.group(1).replace(",", "")}
     for part in parts[1:]:
-        key, _, value = part.rpartition(" ")
-        if key == "elapsed" or key.startswith("elapsed "):
+        if part.startswith("elapsed "):
             t = ELAPSED.fullmatch(part.removeprefix("elapsed "))
             if t is None:
                 return None
             d, h, mi, sec = (int(g or 0) for g in t.groups())
             out["elapsed_s"] = str(((d * 24 + h) * 60 + mi) * 60 + sec)
-        elif key and value:
+            continue
+        key, _, value = part.rpartition(" ")
+        if key and value:
             out[key] = number(value)
     return out if "elapsed_s" in out else None
 

@@ -20,6 +20,7 @@ missed by the inference of z.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,9 @@ import numpy as np
 
 from faultquad.envs import faults
 from faultquad.eval import figures
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import seed_table  # noqa: E402
 
 
 def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
@@ -48,10 +52,10 @@ def lock_rows(
     within_var = float(yaw.var(axis=1, ddof=1).mean())
     between_var = float(seed_means.var(ddof=1)) if seeds > 1 else float("nan")
     rhos, nearest = [], Counter()
+    names = [t for t in train_locks if t != lock]  # a training lock is not its own neighbour
     for s in range(seeds):
         means, unit = figures.latent_means({k: v[s] for k, v in z_by_lock.items()}, train_locks)
-        train = np.stack([means[t] for t in train_locks if t != lock])
-        names = [t for t in train_locks if t != lock]
+        train = np.stack([means[t] for t in names])
         dist = np.linalg.norm(z_by_lock[lock][s][:, None, :] - train[None], axis=-1) / unit
         rhos.append(rank_correlation(dist.min(axis=1), yaw[s]))
         nearest.update(names[i] for i in dist.argmin(axis=1))
@@ -62,7 +66,6 @@ def lock_rows(
         "between_share": between_var / (between_var + within_var),
         "rho": np.array(rhos),
         "nearest": nearest,
-        "episodes": int(yaw.size),
     }
 
 
@@ -74,12 +77,13 @@ def load(eval_dir: Path) -> dict[str, tuple[dict[str, np.ndarray], dict[str, np.
         if not (eval_dir / name).is_file():
             raise SystemExit(f"{eval_dir}: no {name} (a faultquad.evaluate sweep of a context "
                              "method has both)")  # fmt: skip
-    with np.load(eval_dir / "latents.npz") as zs, np.load(eval_dir / "episodes.npz") as ep:
+    episodes = seed_table.load([eval_dir])
+    with np.load(eval_dir / "latents.npz") as zs:
         for key in zs.files:
-            method, lock = key.split("/")
+            method, lock = key.rsplit("/", 1)
             z, yaw = out.setdefault(method, ({}, {}))
             z[lock] = zs[key]
-            yaw[lock] = ep[f"{method}/{lock}/yaw"]
+            yaw[lock] = episodes[method][lock]["yaw"]
     return out
 
 
