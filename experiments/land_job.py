@@ -58,9 +58,16 @@ def land(tarball: Path, dest: Path, keep_trajectories: bool = False) -> list[str
         stage = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
         try:
             tar.extractall(stage, members=members)
+            done = trim(stage, keep_trajectories)
+            stage.rename(dest)
         except BaseException:
-            shutil.rmtree(stage)
+            shutil.rmtree(stage, ignore_errors=True)
             raise
+    return done
+
+
+def trim(stage: Path, keep_trajectories: bool) -> list[str]:
+    """Trim an unpacked job in place (module docstring); returns what was changed."""
     done = []
     for run in sorted(stage.glob("run_*")):
         if (run / "metrics.csv").is_file():
@@ -76,7 +83,6 @@ def land(tarball: Path, dest: Path, keep_trajectories: bool = False) -> list[str
         for traj in sorted(stage.glob("**/trajectories.npz")):
             traj.unlink()
             done.append(f"left out {traj.relative_to(stage)}")
-    stage.rename(dest)
     return done
 
 

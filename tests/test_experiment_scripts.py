@@ -353,11 +353,11 @@ def _tarball(path: Path, files: dict[str, bytes]) -> Path:
     return path
 
 
-def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys) -> None:
+def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys, monkeypatch) -> None:
     """A job's tarball lands as the stored jobs are kept: metrics.jsonl and the training log
     gzipped (same bytes), metrics.csv and trajectories.npz left out (kept with
     --keep-trajectories), the rest as it came; an existing folder and a member outside the
-    folder are refused, nothing written."""
+    folder are refused, nothing written, and a failure while trimming leaves no folder."""
     import gzip
 
     from faultquad.training import metrics_log as ml
@@ -392,6 +392,16 @@ def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys) -> None:
         land.main([str(evil), str(tmp_path / "evil")])
     assert "'../escape.txt' would land outside" in capsys.readouterr().err
     assert not (tmp_path / "evil").exists() and not (tmp_path / "escape.txt").exists()
+
+    # a failure while trimming (here: the gzip of the log) leaves neither the folder nor a
+    # staging folder behind
+    def fail(path: Path) -> Path:
+        raise OSError(f"{path.name}: disk full")
+
+    monkeypatch.setattr(land, "gzip_file", fail)
+    with pytest.raises(OSError, match="disk full"):
+        land.land(tarball, tmp_path / "trimfail" / "a")
+    assert list((tmp_path / "trimfail").iterdir()) == []
 
 
 # --------------------------------------------------------------------------- yaw_vs_z
