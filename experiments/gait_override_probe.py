@@ -5,6 +5,9 @@ switched off at evaluation only; the paper's protocol, one row per source, value
     python experiments/gait_override_probe.py RUN [RUN ...] --field yaw_stride_gain \
         --values 2,0 --locks none,FL_knee,FR_knee,HL_hip,HR_hip --out OUT.md
 
+``--with FIELD=VALUE`` (repeatable) sets further fields together with every swept value other
+than the trained one, e.g. ``--with yaw_stride_max=0.2`` for the feedback's cap.
+
 A trained field value whose override leaves the outcome unchanged says the policy carries the
 behaviour; an outcome that moves with the value says the generator does at test time.
 """
@@ -32,6 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("sources", nargs="+", help="run or export directories of PEARL/SAC methods")
     p.add_argument("--field", required=True, help=f"GaitConfig field, one of {GAIT_FIELDS}")
     p.add_argument("--values", required=True, help="comma-separated values of the field")
+    p.add_argument(
+        "--with",
+        dest="also",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a further GaitConfig field set with every non-trained value (repeatable)",
+    )
     p.add_argument("--locks", default="none,FL_knee,FR_knee,HL_hip,HR_hip", help="fault specs")
     p.add_argument("--seeds", type=int, default=3, help="evaluation rng streams per source")
     p.add_argument("--episodes", type=int, default=8, help="episodes per stream and lock")
@@ -43,12 +54,24 @@ def main(argv: list[str] | None = None) -> int:
         values = [float(v) for v in args.values.split(",")]
     except ValueError:
         p.error(f"--values {args.values}: comma-separated numbers expected")
+    also: dict[str, float] = {}
+    for item in args.also:
+        name, sep, text = item.partition("=")
+        if not sep or name not in GAIT_FIELDS or name == args.field:
+            p.error(f"--with {item}: FIELD=VALUE expected, FIELD one of {GAIT_FIELDS} other "
+                    f"than --field")  # fmt: skip
+        try:
+            also[name] = float(text)
+        except ValueError:
+            p.error(f"--with {item}: {text!r} is not a number")
     fault_set = faults.parse_fault_set(args.locks)
+    extra = "".join(f", {k} {v:g}" for k, v in also.items())
     lines = [
         f"# {args.field} overridden at evaluation",
         "",
         f"{args.seeds} rng streams × {args.episodes} episodes per row and lock, the paper's "
-        "protocol; cells: falls / x (m) / mean |yaw| (rad). `trained` is the run's own value.",
+        "protocol; cells: falls / x (m) / mean |yaw| (rad). `trained` is the run's own value"
+        + (f"; every other value with{extra[1:]}." if also else "."),
         "",
         "| source | " + args.field + " | " + " | ".join(fault_set.names) + " |",
         "| --- | --- | " + " | ".join("---" for _ in fault_set.names) + " |",
@@ -57,17 +80,18 @@ def main(argv: list[str] | None = None) -> int:
         source = load_source(spec)
         trained = getattr(source.env_config.gait, args.field)
         for value in values:
+            fields = {args.field: value, **(also if value != trained else {})}
             try:
-                g = dataclasses.replace(source.env_config.gait, **{args.field: value})
+                g = dataclasses.replace(source.env_config.gait, **fields)
             except ValueError as err:
-                p.error(f"--values {value:g}: {err}")
+                p.error(f"--values {value:g}{extra}: {err}")
             env_config = dataclasses.replace(source.env_config, gait=g)
             res = evaluate_source(
                 dataclasses.replace(source, env_config=env_config), fault_set,
                 seeds=args.seeds, episodes=args.episodes,
             )  # fmt: skip
             cells = [criteria(res.per_episode[n], sep=" / ") for n in fault_set.names]
-            label = f"{value:g}" + (" (trained)" if value == trained else "")
+            label = f"{value:g}" + (" (trained)" if value == trained else extra)
             lines.append(f"| {Path(spec).name} | {label} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
     write_markdown(args.out, lines)

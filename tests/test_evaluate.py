@@ -594,21 +594,42 @@ def test_context_probes_run_an_export(
 
 
 @pytest.mark.slow
-def test_gait_override_probe_evaluates_each_value(export_dir: Path, tmp_path: Path, capsys):
+def test_gait_override_probe_evaluates_each_value(
+    export_dir: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
     """experiments/gait_override_probe.py: one row per source and value, the trained value
-    marked, a cell per lock; a field that is no float GaitConfig field is refused by name."""
+    marked, a cell per lock, ``--with`` fields set on the other values only; a field that is no
+    float GaitConfig field is refused by name."""
     probe = load_experiment("gait_override_probe")
     out = tmp_path / "g.md"
     argv = [export_dir.as_posix(), "--field", "yaw_stride_gain", "--values", "0,2"]
     argv += ["--locks", "none,HR_knee", "--seeds", "1", "--episodes", "1", "--out", str(out)]
-    assert probe.main(argv) == 0
+    seen: list[tuple[float, float]] = []
+    real = probe.evaluate_source
+
+    def spy(source, *a, **kw):
+        seen.append((source.env_config.gait.yaw_stride_gain, source.env_config.gait.yaw_stride_max))
+        return real(source, *a, **kw)
+
+    monkeypatch.setattr(probe, "evaluate_source", spy)
+    assert probe.main([*argv, "--with", "yaw_stride_max=0.2"]) == 0
+    trained_max = sources.load_source(export_dir.as_posix()).env_config.gait.yaw_stride_max
+    assert trained_max != 0.2 and seen == [(0.0, trained_max), (2.0, 0.2)]
+    assert "every other value with yaw_stride_max 0.2." in out.read_text()
     rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| policy |")]
-    assert [r[1] for r in rows] == ["0 (trained)", "2"]
+    assert [r[1] for r in rows] == ["0 (trained)", "2, yaw_stride_max 0.2"]
     assert all(len(r) == 4 and 0.0 <= float(r[2].split(" / ")[0]) <= 1.0 for r in rows)
-    with pytest.raises(SystemExit):
-        probe.main([*argv[:1], "--field", "gait", "--values", "1", "--out", str(tmp_path / "b.md")])
-    assert "--field gait: not a float GaitConfig field" in capsys.readouterr().err
-    assert not (tmp_path / "b.md").exists()
+    bad = tmp_path / "b.md"
+    for flags, message in (
+        (["--field", "gait", "--values", "1"], "--field gait: not a float GaitConfig field"),
+        ([*argv[1:5], "--with", "yaw_stride_gain=1"], "--with yaw_stride_gain=1: FIELD=VALUE"),
+        ([*argv[1:5], "--with", "yaw_stride_max"], "--with yaw_stride_max: FIELD=VALUE"),
+        ([*argv[1:5], "--with", "yaw_stride_max=x"], "--with yaw_stride_max=x: 'x' is not a"),
+    ):
+        with pytest.raises(SystemExit):
+            probe.main([*argv[:1], *flags, "--out", str(bad)])
+        assert message in capsys.readouterr().err
+    assert not bad.exists()
 
 
 @pytest.mark.slow
