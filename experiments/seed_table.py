@@ -86,6 +86,17 @@ def pool(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: l
     }
 
 
+def select(data: dict[str, dict[str, dict[str, np.ndarray]]], names: list[str]) -> None:
+    """Keep only the methods or arms ``names`` of ``data``, in that order (``--only``)."""
+    missing = [n for n in names if n not in data]
+    if missing or not names:
+        raise SystemExit(f"--only {','.join(names)}: {missing or 'nothing'} not among the "
+                         f"loaded methods and arms ({', '.join(data)})")  # fmt: skip
+    kept = {n: data[n] for n in names}
+    data.clear()
+    data.update(kept)
+
+
 def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
     lines = [
         "# Per trained seed: mean ± 95 % CI (Student t over seeds), the bar per seed",
@@ -131,10 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     add_pool_argument(p, "treat the single-seed methods A, B, ... as trained seeds of ARM")
+    p.add_argument("--only", metavar="NAME,...", help="report only these methods or arms, "
+                   "in this order (after pooling); default: every one loaded")  # fmt: skip
     args = p.parse_args(argv)
     data = load(args.eval_dirs)
     for spec in args.pool:
         pool(data, *parse_pool(spec))
+    if args.only is not None:
+        select(data, args.only.split(","))
     write_report(args.out, markdown(data))
     return 0
 

@@ -523,6 +523,14 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
     assert "| 0.070 ± 0.635 |" in text and "| 1/2 |" in text  # t(1) = 12.706 * 0.05
     with pytest.raises(SystemExit, match="missing \\['c'\\]"):
         table.pool(table.load([tmp_path / "eval"]), "arm", ["a", "c"])
+    out = tmp_path / "only.md"  # --only keeps the named rows, in the order given
+    assert table.main([str(tmp_path / "eval"), "--only", "b,a", "--out", str(out)]) == 0
+    rows = [r.split(" | ")[0] for r in out.read_text().splitlines() if r.startswith("| a |")
+            or r.startswith("| b |")]  # fmt: skip
+    assert rows and rows[0] == "| b" and set(rows) == {"| a", "| b"}
+    with pytest.raises(SystemExit, match="\\['c'\\] not among the loaded methods"):
+        table.main([str(tmp_path / "eval"), "--only", "a,c", "--out", str(tmp_path / "x.md")])
+    assert not (tmp_path / "x.md").exists()
 
 
 def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
