@@ -53,7 +53,7 @@ def main() -> None:
     t = time.perf_counter()
     jax.jit(batched).trace(params, *sweep.flatten_lock_episode(fs.faults, keys))
     trace2 = time.perf_counter() - t
-    _, ep = sweep._build(src, env_cfg, proto, False)
+    _, ep = sweep._build(src, env_cfg, proto, False, False)
     over_e = jax.vmap(ep, in_axes=(None, None, 0))
     over_s = jax.vmap(over_e, in_axes=(src.agent.seed_axes, None, 0))
     three = jax.jit(jax.vmap(over_s, in_axes=(None, 0, None)))

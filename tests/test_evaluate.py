@@ -173,6 +173,41 @@ def test_episode_fn_runs_any_agent() -> None:
     assert "valid" not in rec and "out" not in rec
 
 
+class _FakeRewardEnv(_FakeResetEnv):
+    """_FakeResetEnv whose step n pays the terms ``reward/a`` = n and ``reward/b`` = -0.5."""
+
+    def reset(self, key: jax.Array | None = None, fault: object = None) -> fq_env.State:
+        zero = jnp.float32(0.0)
+        return super().reset().replace(metrics={"reward/a": zero, "reward/b": zero})
+
+    def step(self, state: fq_env.State, action: jax.Array) -> fq_env.State:
+        stepped = super().step(state, action)
+        n = stepped.info["step"].astype(jnp.float32)
+        return stepped.replace(metrics={"reward/a": n, "reward/b": jnp.float32(-0.5)})
+
+
+def test_episode_fn_records_the_reward_terms_until_the_episode_ends() -> None:
+    agent = agents.Agent(
+        init=lambda p, fault, keys: (jnp.int32(0), {}),
+        act=lambda p, c, state, k: jnp.zeros(1),
+        observe=lambda p, c, state, a, stepped, valid: c,
+        finish=lambda p, c: {},
+    )
+    env = _FakeRewardEnv(fall_at=3)
+    rec = jax.tree.map(
+        np.asarray,
+        jax.jit(fq_sweep.make_episode_fn(agent, env, record_reward=True))(
+            None, None, jax.random.PRNGKey(0)
+        ),
+    )
+    # the fall step (3) still counts; the two steps after it are frozen and pay nothing
+    np.testing.assert_array_equal(rec["reward/a"], [1, 2, 3, 0, 0])
+    np.testing.assert_array_equal(rec["reward/b"], [-0.5, -0.5, -0.5, 0, 0])
+    np.testing.assert_array_equal(rec["valid"], [1, 1, 1, 0, 0])
+    plain = jax.jit(fq_sweep.make_episode_fn(agent, env))(None, None, jax.random.PRNGKey(0))
+    assert set(plain) == set(rec) - {"reward/a", "reward/b", "valid"}
+
+
 def test_episode_keys_shared_and_distinct() -> None:
     k = np.asarray(fq_sweep.episode_keys(0, 2, 3))
     assert k.shape[:2] == (2, 3)

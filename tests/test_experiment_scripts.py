@@ -443,3 +443,64 @@ def test_yaw_vs_z_separates_seed_and_episode_yaw(tmp_path: Path) -> None:
     (tmp_path / "eval" / "latents.npz").unlink()  # a sweep of methods without a latent
     with pytest.raises(SystemExit, match="eval: no latents.npz"):
         yaw_vs_z.main([str(tmp_path / "eval"), "--out", str(out)])
+
+
+# --------------------------------------------------------------------------- reward_by_lock
+
+
+@pytest.mark.slow
+def test_reward_by_lock_returns_match_a_plain_rollout() -> None:
+    """The recorded terms of the generator's scored episodes sum, step by step until the
+    episode ends, to the return of a plain env.step loop from the same reset key (the
+    reference acts with a zero residual, so the loop needs no agent)."""
+    import jax
+    import jax.numpy as jnp
+
+    from faultquad.eval import sweep
+    from faultquad.eval.sources import reference_source
+
+    rbl = load_experiment("reward_by_lock")
+    env_cfg = fq_env.EnvConfig(episode_length_s=0.6)
+    source = reference_source(env_cfg)
+    fault_set = faults.parse_fault_set("none,FR_knee")
+    records = rbl.reward_records(source, fault_set, seeds=1, episodes=2)
+    terms = rbl.weighted_terms(source.env_config)
+    assert records["valid"].shape == (2, 1, 2, 30)
+    env = fq_env.FaultQuadEnv(source.env_config)
+    step = jax.jit(env.step)
+    keys = sweep.episode_keys(0, 1, 2)
+    for i in range(fault_set.size):
+        for e in range(2):
+            state = env.reset(jax.random.split(keys[0, e], 5)[3], fault_set[i])
+            total, steps = 0.0, 0
+            for _ in range(env.episode_steps):
+                state = step(state, jnp.zeros(env.action_size))
+                total, steps = total + float(state.reward), steps + 1
+                if float(state.done) > 0:
+                    break
+            recorded = sum(records[f"reward/{t}"][i, 0, e].sum() for t in terms)
+            assert int(records["valid"][i, 0, e].sum()) == steps
+            np.testing.assert_allclose(recorded, total, rtol=1e-4, atol=1e-4)
+    rows = rbl.lock_rows(records, tuple(fault_set.names), terms)
+    for r in rows:  # the term columns add up to the reward per step
+        np.testing.assert_allclose(sum(r[t] for t in terms), r["per_step"], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_reward_by_lock_table_per_source_and_lock(tiny_export: Path, tmp_path: Path) -> None:
+    rbl = load_experiment("reward_by_lock")
+    out = tmp_path / "rbl.md"
+    with pytest.raises(SystemExit):  # refused before any rollout
+        rbl.main([str(tiny_export), "--names", "a,b", "--out", str(out)])
+    with pytest.raises(SystemExit):
+        rbl.main([str(tiny_export), str(tmp_path / "nope"), "--out", str(out)])
+    assert not out.exists()
+    rbl.main([str(tiny_export), "--names", "tiny", "--locks", "none,HL_hip", "--seeds", "1",
+              "--episodes", "2", "--out", str(out)])  # fmt: skip
+    text = out.read_text()
+    assert "## tiny" in text and "velocity_tracking" in text
+    for lock in ("none", "HL_hip"):
+        (row,) = _rows(text, lock)
+        falls, steps, per_step, ret = float(row[1]), float(row[2]), float(row[3]), float(row[4])
+        assert 0.0 <= falls <= 1.0 and 0 < steps <= 55
+        assert math.isfinite(per_step) and math.isfinite(ret)

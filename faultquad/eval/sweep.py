@@ -28,13 +28,15 @@ _SWEEP_CACHE: dict[Hashable, tuple[fq_env.FaultQuadEnv, Callable[..., Any]]] = {
 
 
 def make_episode_fn(
-    agent: Agent, env: Any, record_qpos: bool = False
+    agent: Agent, env: Any, record_qpos: bool = False, record_reward: bool = False
 ) -> Callable[[Any, Any, jax.Array], dict[str, jax.Array]]:
     """``(params, fault, key) -> record`` of one scored episode of ``agent``, with the
     adaptation its ``init`` does first.
 
     ``jax.random.split(key, 5)``: the first three keys go to ``agent.init`` (an exploration
-    episode's reset, z and steps), the fourth resets the scored episode, the fifth steps it."""
+    episode's reset, z and steps), the fourth resets the scored episode, the fifth steps it.
+    ``record_reward`` adds the env's weighted reward terms ``"reward/<term>"`` (T,) of the
+    scored episode, 0 after it ended, and ``"valid"`` (T,), its steps before the end."""
     n_steps = env.episode_steps
 
     def episode(params: Any, fault: Any, key: jax.Array) -> dict[str, jax.Array]:
@@ -45,12 +47,21 @@ def make_episode_fn(
             return agent.act(params, c, state, k)
 
         def observe(c, state, action, stepped, valid):
-            return agent.observe(params, c, state, action, stepped, valid), None
+            terms = None
+            if record_reward:
+                terms = {
+                    k: jnp.where(valid, v, 0.0)
+                    for k, v in stepped.metrics.items()
+                    if k.startswith("reward/")
+                }
+            return agent.observe(params, c, state, action, stepped, valid), terms
 
         s0 = env.reset(k_reset, fault)
         rec, last = run_episode(env, s0, n_steps, act, observe, carry, k_scored, record_qpos)
-        rec.pop("out")
-        rec.pop("valid")
+        terms = rec.pop("out")
+        valid = rec.pop("valid")
+        if record_reward:
+            rec.update(terms, valid=valid)
         rec.update(extras)
         rec.update(agent.finish(params, last))
         return rec
@@ -59,19 +70,28 @@ def make_episode_fn(
 
 
 def _build(
-    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+    source: PolicySource,
+    env_config: fq_env.EnvConfig,
+    protocol: Protocol,
+    record_qpos: bool,
+    record_reward: bool,
 ) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
     env = fq_env.FaultQuadEnv(env_config)
-    return env, make_episode_fn(source.agent.make_agent(env, protocol), env, record_qpos)
+    agent = source.agent.make_agent(env, protocol)
+    return env, make_episode_fn(agent, env, record_qpos, record_reward)
 
 
 def batched_episode_fn(
-    source: PolicySource, env_config: fq_env.EnvConfig, protocol: Protocol, record_qpos: bool
+    source: PolicySource,
+    env_config: fq_env.EnvConfig,
+    protocol: Protocol,
+    record_qpos: bool,
+    record_reward: bool = False,
 ) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
     """``(env, f)``, ``f(params, faults (M, 12), keys (S, M)) -> records (S, M, ...)``: a vmap
     over seeds of a vmap over items (one lock and one episode key each) of
     :func:`make_episode_fn`, not jitted (:func:`sweep_fn` jits it)."""
-    env, ep = _build(source, env_config, protocol, record_qpos)
+    env, ep = _build(source, env_config, protocol, record_qpos, record_reward)
     over_m = jax.vmap(ep, in_axes=(None, 0, 0))
     return env, jax.vmap(over_m, in_axes=(source.agent.seed_axes, None, 0))
 
