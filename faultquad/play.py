@@ -57,7 +57,6 @@ def measure(
     obs = fq_env.observe(qpos, qvel, foot_contact)
     rpy = obs[fq_env.OBS_SLICES["rpy"]]
     feet_after = fq_env.feet_world_positions(qpos)
-    fallen = fq_env.has_fallen(cfg, qpos[2], rpy)
     q = fq_env.StepQuantities(
         base_vel_world=qvel[0:3],
         rpy=rpy,
@@ -66,9 +65,9 @@ def measure(
         point_heights=point_heights,
         foot_contact=foot_contact,
         joint_pos=qpos[7:],
-        fallen=fallen,
     )
     terms = fq_env.reward_terms(cfg, q)
+    fallen = fq_env.has_fallen(cfg, qpos[2], rpy)
     return {
         "obs": obs,
         "reward": sum(terms.values()),

@@ -18,8 +18,7 @@ from faultquad.envs import actions, faults, robot
 from faultquad.envs import env as E
 
 # Joint-angle actions: the test drives the PD targets directly.
-# the fall term on (weight 2, default 0) so that the fall test below sees it in the step
-CFG = E.EnvConfig(action=actions.ActionConfig(mode="joint"), reward=E.RewardConfig(fall=2.0))
+CFG = E.EnvConfig(action=actions.ActionConfig(mode="joint"))
 N_ENVS = 3  # the one batch size of vstep / vreset (each compiles once)
 
 
@@ -277,8 +276,6 @@ def test_termination_truncation_and_observation(env, vreset, vstep):
     state = vstep(state, _batch(robot.J_INIT))
     np.testing.assert_array_equal(np.asarray(state.info["terminated"])[:2], [0.0, 1.0])
     np.testing.assert_array_equal(np.asarray(state.info["truncated"])[:2], [0.0, 0.0])
-    # the fall term pays -weight at the falling step only
-    np.testing.assert_array_equal(np.asarray(state.metrics["reward/fall"])[:2], [0.0, -2.0])
     # Observation layout: joint angles and contacts where docs/architecture.md says.
     obs = np.asarray(state.obs[0])
     np.testing.assert_allclose(
@@ -518,15 +515,6 @@ def test_heading_term_closed_form_and_weight():
         obs, jnp.asarray(obs), off
     )
     assert float(diff) == pytest.approx(-1.0 * 0.09, abs=1e-6)
-
-
-def test_fall_term_closed_form_and_not_in_the_obs_reward():
-    """Our fall term is -1 at the step the robot falls, weight 0 by default; the observation
-    holds no torso height, so reward_from_obs (the MPC baselines' reward) leaves it out."""
-    assert E.EnvConfig().reward.fall == 0.0
-    assert "fall" in E.REWARD_TERMS and "fall" not in E.OBS_REWARD_TERMS
-    assert float(E.reward_fall(jnp.bool_(True))) == -1.0
-    assert float(E.reward_fall(jnp.bool_(False))) == 0.0
 
 
 def test_pose_term_closed_form_and_in_the_obs_reward():

@@ -40,12 +40,11 @@ REWARD_TERMS: tuple[str, ...] = (
     "heading",
     "overspeed",
     "pose",
-    "fall",
 )
 #: The terms a function of the observation alone (:func:`reward_from_obs`).
 OBS_REWARD_TERMS: tuple[str, ...] = tuple(
     t for t in REWARD_TERMS if t not in ("foot_forward", "foot_direction", "motor_cost",
-                                         "body_contact", "fall")
+                                         "body_contact")
 )  # fmt: skip
 
 
@@ -53,7 +52,7 @@ OBS_REWARD_TERMS: tuple[str, ...] = tuple(
 class RewardConfig:
     """Weights of the reward terms (docs/training.md, "Reward"): the paper's six (§III-A),
     terms (1) and (3) each in two forms (the default forms do not pay for running faster than
-    v_d), and ``heading``, ``overspeed``, ``pose`` and ``fall`` (ours); each term's unit is in its
+    v_d), and ``heading``, ``overspeed`` and ``pose`` (ours); each term's unit is in its
     docstring. A field added after runs were stored carries the weight those runs had in its
     ``stored_default`` metadata."""
 
@@ -110,14 +109,6 @@ class RewardConfig:
             "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
             "distance from the standing pose, where the locks sit (ours)",
             fields.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
-        },
-    )
-    fall: float = field(
-        default=0.0,
-        metadata={
-            "help": "weight of -1 at the control step the robot falls (fall_height, "
-            "fall_tilt), the step that ends the episode: a fall costs this much more than "
-            "the steps it forgoes (ours)"
         },
     )
 
@@ -328,13 +319,6 @@ def reward_overspeed(base_vel_world: jax.Array, target_velocity: float) -> jax.A
     return -((jnp.maximum(base_vel_world[0] - target_velocity, 0.0) / target_velocity) ** 2)
 
 
-def reward_fall(fallen: jax.Array) -> jax.Array:
-    """Ours (weight 0 by default): -1 at the control step the robot falls, else 0. Without it a
-    fall only forgoes the rest of the episode, which costs nothing where the other terms sum to
-    about 0 per step."""
-    return -fallen.astype(jnp.float32)
-
-
 def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.Array:
     """The part of the reward that is a function of the observation alone (for MPC baselines).
 
@@ -347,7 +331,7 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
     rpy = next_obs[OBS_SLICES["rpy"]]
     c, s = jnp.cos(rpy[2]), jnp.sin(rpy[2])
     v_w = jnp.array([c * v_b[0] - s * v_b[1], s * v_b[0] + c * v_b[1], 0.0])
-    q = StepQuantities(  # feet velocities, power, body points, height: placeholders
+    q = StepQuantities(  # feet velocities, power and body points are not observed: placeholders
         base_vel_world=v_w,
         rpy=rpy,
         foot_vel_x=jnp.zeros(4),
@@ -355,7 +339,6 @@ def reward_from_obs(obs: jax.Array, next_obs: jax.Array, cfg: EnvConfig) -> jax.
         point_heights=jnp.ones(8),
         foot_contact=next_obs[OBS_SLICES["foot_contact"]],
         joint_pos=next_obs[OBS_SLICES["joint_pos"]],
-        fallen=jnp.bool_(False),
     )
     terms = reward_terms(cfg, q)
     return sum(terms[k] for k in OBS_REWARD_TERMS)
@@ -372,7 +355,6 @@ class StepQuantities:
     point_heights: jax.Array  # (8,) m, torso corners and knees
     foot_contact: jax.Array  # (4,) 0/1
     joint_pos: jax.Array  # (12,) rad
-    fallen: jax.Array  # () bool, has_fallen after the step
 
 
 def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
@@ -391,7 +373,6 @@ def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
         "heading": reward_heading(q.rpy[2]),
         "overspeed": reward_overspeed(q.base_vel_world, v_d),
         "pose": reward_pose(q.joint_pos),
-        "fall": reward_fall(q.fallen),
     }
     return {k: getattr(w, k) * unweighted[k] for k in REWARD_TERMS}
 
@@ -622,7 +603,6 @@ class FaultQuadEnv:
         feet_after = feet_world_positions(data.qpos)
         foot_vel_x = (feet_after[:, 0] - feet_before[:, 0]) / cfg.ctrl_dt
         heights = data.site_xpos[self._body_point_ids, 2]
-        fallen = has_fallen(cfg, data.qpos[2], rpy)
         terms = reward_terms(
             cfg,
             StepQuantities(
@@ -633,12 +613,12 @@ class FaultQuadEnv:
                 point_heights=heights,
                 foot_contact=foot_contact,
                 joint_pos=data.qpos[7:],
-                fallen=fallen,
             ),
         )
         reward = sum(terms.values())
 
         step_count = info["step"] + 1
+        fallen = has_fallen(cfg, data.qpos[2], rpy)
         truncated = step_count >= self.episode_steps
         exploded = (
             ~jnp.all(jnp.isfinite(data.qpos))
