@@ -22,7 +22,7 @@ import numpy as np
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
 from faultquad.eval import sweep
-from faultquad.eval.agents import EvaluationError, Protocol
+from faultquad.eval.agents import EvaluationError
 from faultquad.eval.sources import PolicySource, load_source
 
 
@@ -30,21 +30,13 @@ def reward_records(
     source: PolicySource, fault_set: faults.FaultSet, seeds: int, episodes: int, seed: int = 0
 ) -> dict[str, np.ndarray]:
     """The scored episodes' records with the reward terms, ``(L, S, E, ...)``: ``fallen``
-    (T+1,), ``valid`` (T,) and ``reward/<term>`` (T,) (weighted, 0 after the episode ended)."""
-    n_seeds = min(seeds, source.num_trained_seeds) if source.num_trained_seeds > 1 else seeds
-    _, batched = sweep.batched_episode_fn(
-        source, source.env_config, Protocol(), record_qpos=False, record_reward=True
+    (T+1,), ``valid`` (T,) and ``reward/<term>`` (T,) (weighted, 0 after the episode ended);
+    the sweep of ``faultquad.evaluate`` (same keys, seeds and protocol), compiled once per
+    program."""
+    result = sweep.evaluate_source(
+        source, fault_set, seeds=seeds, episodes=episodes, seed=seed, record_reward=True
     )
-    keys = sweep.episode_keys(seed, n_seeds, episodes)
-    fault_m, keys_m = sweep.flatten_lock_episode(fault_set.faults, keys)
-    out = jax.device_get(jax.jit(batched)(sweep.seed_params(source, n_seeds), fault_m, keys_m))
-    num_locks = fault_set.size
-
-    def per_lock(x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x).reshape((n_seeds, num_locks, episodes) + np.shape(x)[2:])
-        return np.swapaxes(x, 0, 1)
-
-    return {k: per_lock(v) for k, v in out.items() if k in ("fallen", "valid") or "/" in k}
+    return {k: v for k, v in result.records.items() if k in ("fallen", "valid") or "/" in k}
 
 
 def lock_rows(

@@ -114,6 +114,7 @@ def sweep_fn(
     protocol: Protocol,
     record_qpos: bool,
     num_devices: int = 1,
+    record_reward: bool = False,
 ) -> tuple[fq_env.FaultQuadEnv, Callable[..., Any]]:
     """``(env, sweep)``, the jitted sweep ``(params, faults (L, 12), keys (S, E))`` -> numpy
     records ``(L, S, E, ...)`` (``params`` with a leading seed axis on
@@ -124,9 +125,9 @@ def sweep_fn(
     about twice as much per level). ``num_devices`` > 1 pads that axis to a multiple of the
     device count and splits it over a mesh (params replicated). Cached on what it depends on
     (``agent.program_key``), so a run and its export share one compiled program."""
-    key = (num_devices, source.agent.program_key(protocol), env_config, record_qpos)
+    key = (num_devices, source.agent.program_key(protocol), env_config, record_qpos, record_reward)
     if key not in _SWEEP_CACHE:
-        env, over_s = batched_episode_fn(source, env_config, protocol, record_qpos)
+        env, over_s = batched_episode_fn(source, env_config, protocol, record_qpos, record_reward)
         if num_devices > 1:
             mesh = distributed.make_mesh(num_devices)
             rep = distributed.replicated_sharding(mesh)
@@ -205,10 +206,12 @@ def evaluate_source(
     seed: int = 0,
     record_qpos: bool = False,
     num_devices: int = 1,
+    record_reward: bool = False,
 ) -> SweepResult:
     """Run one source's whole sweep (one jitted call) and compute the Table III criteria.
 
-    ``num_devices`` > 1 (0: all) shards the sweep over that many devices (:func:`sweep_fn`)."""
+    ``num_devices`` > 1 (0: all) shards the sweep over that many devices (:func:`sweep_fn`);
+    ``record_reward`` keeps the reward terms in ``records`` (:func:`make_episode_fn`)."""
     if seeds < 1 or episodes < 1:
         raise EvaluationError(f"seeds and episodes must be >= 1, got {seeds}, {episodes}")
     protocol = protocol or Protocol()
@@ -220,7 +223,7 @@ def evaluate_source(
         num_devices = distributed.resolve_num_devices(num_devices)
     except ValueError as e:
         raise EvaluationError(f"--devices: {e}") from None
-    env, fn = sweep_fn(source, env_config, protocol, record_qpos, num_devices)
+    env, fn = sweep_fn(source, env_config, protocol, record_qpos, num_devices, record_reward)
     if source.num_trained_seeds > 1:
         n_seeds = min(seeds, source.num_trained_seeds)
         seed_axis = f"trained seeds 0..{n_seeds - 1}"
