@@ -619,6 +619,27 @@ def test_context_probes_run_an_export(
     rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [r[1] for r in rows] == ["own", "none", "zero"]
     assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
+    assert all(len(r) == 6 for r in rows)  # lock, z, falls, x, yaw, fall step
+    # the first K steps on the zero z: the zero row is the same episodes either way
+    assert zsub.main([*common, "--locks", "HR_knee", "--prior-steps", "5", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "after 5 control steps with the zero z" in text
+    zero = [r.split(" | ") for r in text.splitlines() if r.startswith("| HR_knee | zero |")]
+    assert zero == [rows[2]]
+    steps = fq_env.FaultQuadEnv(sources.load_source(export_dir.as_posix()).env_config).episode_steps
+    assert (
+        zsub.main([*common, "--locks", "HR_knee", "--prior-steps", str(steps), "--out", str(out)])
+        == 0
+    )
+    whole = [
+        r.split(" | ")[2:] for r in out.read_text().splitlines() if r.startswith("| HR_knee |")
+    ]
+    assert whole == [rows[2][2:]] * 3  # the zero z all episode long: every row is the zero row
+    assert (
+        zsub.fall_steps({"fallen": np.array([[0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1]])})
+        == "2.5 [2, 3]"
+    )
+    assert zsub.fall_steps({"fallen": np.zeros((2, 4))}) == "—"
     mask = load_experiment("locked_obs_masking")
     assert mask.main([*common, "--locks", "HR_knee", "--out", str(tmp_path / "m.md")]) == 0
     rows = [r.split(" | ")[1:3] for r in (tmp_path / "m.md").read_text().splitlines()
@@ -629,6 +650,7 @@ def test_context_probes_run_an_export(
         (["--locks", "FL_hip"], "--locks FL_hip: ['FL_hip'] not in"),
         (["--seed-index", "2"], "--seed-index 2: export in"),
         (["--method", "reference"], "--method reference: not in"),
+        (["--locks", "HR_knee", "--prior-steps", "-1"], "--prior-steps -1: must be in 0.."),
     ):
         with pytest.raises(SystemExit):
             zsub.main([*common, *bad, "--out", str(tmp_path / "bad.md")])
