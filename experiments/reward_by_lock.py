@@ -21,7 +21,7 @@ import numpy as np
 
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
-from faultquad.eval import sweep
+from faultquad.eval import metrics, sweep
 from faultquad.eval.agents import EvaluationError
 from faultquad.eval.sources import PolicySource, load_source
 
@@ -48,7 +48,7 @@ def lock_rows(
     for i, lock in enumerate(lock_names):
         valid = records["valid"][i].astype(np.float64)  # (S, E, T)
         steps = valid.sum(-1)
-        fell = records["fallen"][i].max(-1) > 0
+        fell = metrics.fell(records["fallen"][i]) > 0
         per_term = {t: records[f"reward/{t}"][i].astype(np.float64) for t in terms}
         ret = sum(v.sum(-1) for v in per_term.values())
         per_step = ret / np.maximum(steps, 1)

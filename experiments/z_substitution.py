@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from faultquad.envs import faults
+from faultquad.eval import metrics
 from faultquad.eval.agents import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -83,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 def fall_steps(rec: dict) -> str:
     """Median [min, max] of the control step at which each falling episode fell; — if none
     fell (``rec["fallen"]`` (E, T+1) is 1 at the falling step, its index 0 the reset)."""
-    fallen = np.asarray(rec["fallen"]) > 0
-    steps = np.argmax(fallen, axis=1)[fallen.any(axis=1)]
+    fallen = np.asarray(rec["fallen"])
+    steps = np.argmax(fallen > 0, axis=1)[metrics.fell(fallen) > 0]
     if steps.size == 0:
         return "—"
     return f"{np.median(steps):g} [{steps.min()}, {steps.max()}]"
