@@ -7,8 +7,11 @@
 #     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
 #     --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl \
 #     mujoco==3.17.0 mujoco-mjx==3.17.0 trimesh==5.2.4 glfw==2.11.1 pyopengl==3.1.10 websockets==17.4
+# then drop the members no job imports (MuJoCo Studio, MJX's test models: 34 -> 13 MB), so that
+# the working tree with .whl stays under the device's 64 MiB carry limit:
+#   python experiments/slim_wheels.py .whl
 # glfw and pyopengl serve rendering only (fig4's snapshots); leave them out of .whl when the
-# working tree with .whl nears the device's 64 MiB carry limit (mujoco imports without them).
+# carry still nears the limit (mujoco imports without them).
 # and run, carrying .whl:   bash experiments/gpu_job.sh bench reference train:ref_metarl:300 eval
 #
 # Steps:

@@ -404,6 +404,50 @@ def test_land_job_trims_a_job_into_a_new_folder(tmp_path: Path, capsys, monkeypa
     assert list((tmp_path / "trimfail").iterdir()) == []
 
 
+# --------------------------------------------------------------------------- slim_wheels
+
+
+def test_slim_wheels_drops_the_unused_members_and_their_record_lines(
+    tmp_path: Path, capsys
+) -> None:
+    """A wheel loses its members under mujoco/experimental/ and mujoco/mjx/test_data/ and their
+    RECORD lines, keeps every other member byte for byte; a wheel with nothing to drop is left
+    untouched and a folder without wheels is refused."""
+    import zipfile
+
+    slim = load_experiment("slim_wheels")
+    kept = {"mujoco/__init__.py": b"import os\n", "mujoco/mjx/_src/io.py": b"x = 1\n"}
+    dropped = {
+        "mujoco/experimental/studio/app.so": b"\0" * 64,
+        "mujoco/mjx/test_data/a.xml": b"<m/>",
+    }
+    record_path = "mujoco-3.17.0.dist-info/RECORD"
+    record = "".join(f"{name},sha256=0,1\n" for name in [*kept, *dropped]) + f"{record_path},,\n"
+    wheel = tmp_path / "whl" / "mujoco-3.17.0-cp312-cp312-linux_x86_64.whl"
+    wheel.parent.mkdir()
+    with zipfile.ZipFile(wheel, "w") as z:
+        for name, data in {**kept, **dropped, record_path: record.encode()}.items():
+            z.writestr(name, data)
+    other = wheel.with_name("trimesh-5.2.4-py3-none-any.whl")
+    with zipfile.ZipFile(other, "w") as z:
+        z.writestr("trimesh/__init__.py", b"")
+    other_bytes = other.read_bytes()
+
+    slim.main([str(wheel.parent)])
+    with zipfile.ZipFile(wheel) as z:
+        assert sorted(z.namelist()) == sorted([*kept, record_path])
+        assert all(z.read(name) == data for name, data in kept.items())
+        lines = z.read(record_path).decode().splitlines()
+    assert [ln.split(",")[0] for ln in lines] == [*kept, record_path]
+    assert other.read_bytes() == other_bytes
+    out = capsys.readouterr().out
+    assert f"{wheel.name}: dropped 2 members" in out and f"{other.name}: dropped 0" in out
+    assert not list(wheel.parent.glob("*.tmp"))
+    with pytest.raises(SystemExit):
+        slim.main([str(tmp_path)])
+    assert "folder: no .whl files in" in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------- yaw_vs_z
 
 
