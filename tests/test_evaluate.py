@@ -608,9 +608,10 @@ def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
 def test_context_probes_run_an_export(
     export_dir: Path, sweep: Path, tmp_path: Path, capsys
 ) -> None:
-    """experiments/z_substitution.py and locked_obs_masking.py on the tiny export with its
-    sweep's latents: one row per z (own, every other lock of the sweep, zero), per observation
-    for the masking; a seed slot or lock the latents lack is refused, naming the argument."""
+    """experiments/z_substitution.py, yaw_torque_probe.py and locked_obs_masking.py on the tiny
+    export with its sweep's latents: one row per z (own, every other lock of the sweep, zero),
+    per torque (its signed yaw ordered with the torque), per observation for the masking; a seed
+    slot or lock the latents lack is refused, naming the argument."""
     lat = str(sweep / "latents.npz")
     common = [export_dir.as_posix(), lat, "--method", "export", "--episodes", "1"]
     out = tmp_path / "z.md"
@@ -618,6 +619,7 @@ def test_context_probes_run_an_export(
     assert zsub.main([*common, "--locks", "HR_knee", "--out", str(out)]) == 0
     rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [r[1] for r in rows] == ["own", "none", "zero"]
+    zsub_own = rows[0]
     assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
     assert all(len(r) == 6 for r in rows)  # lock, z, falls, x, yaw, fall step
     # the first K steps on the zero z: the zero row is the same episodes either way
@@ -646,6 +648,19 @@ def test_context_probes_run_an_export(
             if r.startswith("| HR_knee |")]  # fmt: skip
     assert rows == [["measured", "own"], ["measured", "zero"],
                     ["reference", "own"], ["reference", "zero"]]  # fmt: skip
+    # the yaw torque probe: torque 0 runs z_substitution's "own" episodes; a torque turns the
+    # nose its way (positive: left, positive yaw)
+    ytp = load_experiment("yaw_torque_probe")
+    out_t = tmp_path / "t.md"
+    assert ytp.main([*common, "--locks", "HR_knee", "--torques=-4,0,4", "--out", str(out_t)]) == 0
+    rows_t = [r.split(" | ") for r in out_t.read_text().splitlines() if r.startswith("| HR_knee |")]
+    assert [r[1] for r in rows_t] == ["-4", "0", "4"]
+    assert rows_t[1][2:5] == zsub_own[2:5]  # falls, x, yaw of the same episodes
+    signed = [float(r[5].strip(" |")) for r in rows_t]
+    assert signed[0] < signed[1] < signed[2]
+    with pytest.raises(SystemExit):
+        ytp.main([*common, "--locks", "HR_knee", "--torques", "2,x", "--out", str(out_t)])
+    assert "--torques '2,x': comma-separated numbers (N·m) expected" in capsys.readouterr().err
     for bad, message in (
         (["--locks", "FL_hip"], "--locks FL_hip: ['FL_hip'] not in"),
         (["--seed-index", "2"], "--seed-index 2: export in"),

@@ -1,0 +1,97 @@
+"""Does a trained actor hold its heading against a steady yaw moment? Run one exported seed with
+a constant torque about the world z axis on the torso (N·m, positive turns the nose left), the
+lock's own mean posterior z from a sweep's ``latents.npz``; deterministic policy. A hind-hip
+lock acts on the body much like such a moment: an actor that holds its heading here has the
+reflex the hind-hip locks need; one that turns with the torque lacks it.
+
+    python experiments/yaw_torque_probe.py EXPORT EVAL_DIR/latents.npz --seed-index 0 \
+        --locks none --torques=-4,-2,0,2,4 --episodes 16 --out OUT.md
+
+Per lock and torque: falls, x-distance (m), mean |yaw| (rad) and the mean signed yaw (rad) over
+all control steps of all episodes. Torque 0 runs the episodes of ``z_substitution.py``'s
+"own" row (same keys).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from faultquad.envs import faults
+from faultquad.eval.agents import run_episode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from probe_common import load_context_policy, probe_parser, record_criteria, write_markdown  # noqa: E402
+
+
+def parse_torques(text: str) -> list[float]:
+    """The comma-separated torques (N·m) of ``--torques``; ValueError naming what is wrong."""
+    try:
+        torques = [float(t) for t in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--torques {text!r}: comma-separated numbers (N·m) expected") from None
+    if not all(np.isfinite(torques)):
+        raise ValueError(f"--torques {text!r}: every torque must be finite")
+    return torques
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = probe_parser(__doc__, default_locks="none")
+    parser.add_argument(
+        "--torques", default="-4,-2,0,2,4",
+        help="torques about the world z axis on the torso, N·m, comma-separated",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    try:
+        torques = parse_torques(args.torques)
+    except ValueError as err:
+        parser.error(str(err))
+    policy = load_context_policy(parser, args)
+    env = policy.env
+    torso = int(env.mj_model.jnt_bodyid[0])  # the body of the free joint
+
+    def no_observe(carry, state, action, stepped, valid):
+        return carry, None
+
+    def episode(fault, z, torque, key):
+        def act(carry, state, k):
+            return policy.act(state.obs, z)
+
+        state0 = env.reset(key, fault)
+        # xfrc_applied rows are (force, torque) at the body's CoM in the world frame; a state
+        # field of mjx.Data, so the torque holds for the whole episode
+        xfrc = state0.data.xfrc_applied.at[torso, 5].set(torque)
+        state0 = state0.replace(data=state0.data.replace(xfrc_applied=xfrc))
+        rec, _ = run_episode(env, state0, env.episode_steps, act, no_observe, None, key)
+        return rec
+
+    run = jax.jit(jax.vmap(episode, in_axes=(None, None, None, 0)))
+    keys = jax.random.split(jax.random.PRNGKey(7), args.episodes)
+    lines = [
+        f"# Yaw torque probe: {args.export} (seed slot {args.seed_index}), z from "
+        f"{args.latents} ({policy.method})",
+        "",
+        f"{args.episodes} episodes of {env.episode_steps * env.config.ctrl_dt:g} s per row; a "
+        "constant torque about the world z axis on the torso (positive turns the nose left); "
+        "z = the lock's mean posterior z; signed yaw averaged over every control step.",
+        "",
+        "| lock | torque (N·m) | falls | x (m) | yaw (rad) | signed yaw (rad) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for lock in args.locks.split(","):
+        _, fault = faults.parse_fault(lock)
+        for torque in torques:
+            rec = jax.device_get(run(fault, policy.z("own", lock), jnp.float32(torque), keys))
+            signed = float(np.mean(rec["yaw"]))
+            lines.append(f"| {lock} | {torque:g} | {record_criteria(rec)} | {signed:+.3f} |")
+            print(lines[-1], flush=True)
+    write_markdown(args.out, lines)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
