@@ -23,7 +23,13 @@ from faultquad.envs import faults
 from faultquad.eval.agents import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from probe_common import load_context_policy, probe_parser, record_criteria, write_markdown  # noqa: E402
+from probe_common import (  # noqa: E402
+    episode_batch,
+    load_context_policy,
+    probe_parser,
+    record_criteria,
+    write_markdown,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,8 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return rec
 
-    run = jax.jit(jax.vmap(episode, in_axes=(None, None, None, 0)))
-    keys = jax.random.split(jax.random.PRNGKey(7), args.episodes)
+    run = episode_batch(episode, args.episodes)
     lines = [
         f"# Locked-joint observation replaced by the reference's: {args.export} (seed slot "
         f"{args.seed_index}), z from {args.latents}",
@@ -71,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         twins = [twin] if twin != lock and twin in policy.mean_z else []
         for mask_on in (False, True):
             for name in ["own", *twins, "zero"]:
-                rec = jax.device_get(run(fault, policy.z(name, lock), jnp.bool_(mask_on), keys))
+                rec = jax.device_get(run(fault, policy.z(name, lock), jnp.bool_(mask_on)))
                 shown = "reference" if mask_on else "measured"
                 lines.append(f"| {lock} | {shown} | {name} | {record_criteria(rec)} |")
                 print(lines[-1], flush=True)

@@ -1,12 +1,13 @@
 """What the probes of one exported context policy share (``z_substitution.py``,
-``locked_obs_masking.py``; ``lock_angle_sweep.py`` uses the output helpers): the command line,
-the actor with its observation normalisation and a sweep's mean posterior z per lock, one row's
-criteria and the markdown file."""
+``yaw_torque_probe.py``, ``locked_obs_masking.py``; ``lock_angle_sweep.py`` uses the output
+helpers): the command line, the actor with its observation normalisation and a sweep's mean
+posterior z per lock, the batch of episodes every probe runs, one row's criteria and the
+markdown file."""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,12 @@ import numpy as np
 from faultquad.agents.pearl import networks as nets
 from faultquad.envs import env as fq_env
 from faultquad.eval import metrics
+from faultquad.eval.agents import run_episode
 from faultquad.eval.sources import PolicySource, load_export_source
+
+#: The seed of the episode keys every probe runs: rows of different probes and of one probe
+#: are the same episodes (same reset poses, same noise) wherever their inputs agree.
+PROBE_KEY_SEED = 7
 
 
 def probe_parser(doc: str | None, default_locks: str) -> argparse.ArgumentParser:
@@ -103,6 +109,38 @@ def load_context_policy(parser: argparse.ArgumentParser, args: argparse.Namespac
         mean_z=mean_z,
         method=method,
     )
+
+
+def episode_batch(
+    episode: Callable[..., dict[str, Any]], episodes: int
+) -> Callable[..., dict[str, Any]]:
+    """``run(*args)``: ``episode(*args, key)`` over the probes' ``episodes`` shared keys, vmapped
+    and jitted; returns the records stacked over episodes."""
+    keys = jax.random.split(jax.random.PRNGKey(PROBE_KEY_SEED), episodes)
+
+    @jax.jit
+    def run(*args: Any) -> dict[str, Any]:
+        return jax.vmap(lambda key: episode(*args, key))(keys)
+
+    return run
+
+
+def policy_episode(
+    env: fq_env.FaultQuadEnv,
+    state0: fq_env.State,
+    act: Callable[[fq_env.State], jax.Array],
+    key: jax.Array,
+) -> dict[str, Any]:
+    """One episode from ``state0`` acting ``act(state) -> action``, nothing observed along the
+    way: ``run_episode``'s record."""
+
+    def no_observe(carry, state, action, stepped, valid):
+        return carry, None
+
+    rec, _ = run_episode(
+        env, state0, env.episode_steps, lambda c, state, k: act(state), no_observe, None, key
+    )
+    return rec
 
 
 def criteria(per_episode: Mapping[str, np.ndarray], sep: str = " | ") -> str:

@@ -22,10 +22,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from faultquad.envs import faults
-from faultquad.eval.agents import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from probe_common import load_context_policy, probe_parser, record_criteria, write_markdown  # noqa: E402
+from probe_common import (  # noqa: E402
+    episode_batch,
+    load_context_policy,
+    policy_episode,
+    probe_parser,
+    record_criteria,
+    write_markdown,
+)
 
 
 def parse_torques(text: str) -> list[float]:
@@ -54,23 +60,15 @@ def main(argv: list[str] | None = None) -> int:
     env = policy.env
     torso = int(env.mj_model.jnt_bodyid[0])  # the body of the free joint
 
-    def no_observe(carry, state, action, stepped, valid):
-        return carry, None
-
     def episode(fault, z, torque, key):
-        def act(carry, state, k):
-            return policy.act(state.obs, z)
-
         state0 = env.reset(key, fault)
         # xfrc_applied rows are (force, torque) at the body's CoM in the world frame; a state
         # field of mjx.Data, so the torque holds for the whole episode
         xfrc = state0.data.xfrc_applied.at[torso, 5].set(torque)
         state0 = state0.replace(data=state0.data.replace(xfrc_applied=xfrc))
-        rec, _ = run_episode(env, state0, env.episode_steps, act, no_observe, None, key)
-        return rec
+        return policy_episode(env, state0, lambda state: policy.act(state.obs, z), key)
 
-    run = jax.jit(jax.vmap(episode, in_axes=(None, None, None, 0)))
-    keys = jax.random.split(jax.random.PRNGKey(7), args.episodes)
+    run = episode_batch(episode, args.episodes)
     lines = [
         f"# Yaw torque probe: {args.export} (seed slot {args.seed_index}), z from "
         f"{args.latents} ({policy.method})",
@@ -85,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
         for torque in torques:
-            rec = jax.device_get(run(fault, policy.z("own", lock), jnp.float32(torque), keys))
+            rec = jax.device_get(run(fault, policy.z("own", lock), jnp.float32(torque)))
             signed = float(np.mean(rec["yaw"]))
             lines.append(f"| {lock} | {torque:g} | {record_criteria(rec)} | {signed:+.3f} |")
             print(lines[-1], flush=True)

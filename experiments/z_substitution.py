@@ -23,10 +23,16 @@ import numpy as np
 
 from faultquad.envs import faults
 from faultquad.eval import metrics
-from faultquad.eval.agents import run_episode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from probe_common import load_context_policy, probe_parser, record_criteria, write_markdown  # noqa: E402
+from probe_common import (  # noqa: E402
+    episode_batch,
+    load_context_policy,
+    policy_episode,
+    probe_parser,
+    record_criteria,
+    write_markdown,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,20 +48,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--prior-steps {args.prior_steps}: must be in 0..{env.episode_steps} "
                      "(the episode's control steps)")  # fmt: skip
 
-    def no_observe(carry, state, action, stepped, valid):
-        return carry, None
-
     def episode(fault, z, key):
-        def act(carry, state, k):
+        def act(state):
             prior = state.info["step"] < args.prior_steps
             return policy.act(state.obs, jnp.where(prior, jnp.zeros_like(z), z))
 
-        state0 = env.reset(key, fault)
-        rec, _ = run_episode(env, state0, env.episode_steps, act, no_observe, None, key)
-        return rec
+        return policy_episode(env, env.reset(key, fault), act, key)
 
-    run = jax.jit(jax.vmap(episode, in_axes=(None, None, 0)))
-    keys = jax.random.split(jax.random.PRNGKey(7), args.episodes)
+    run = episode_batch(episode, args.episodes)
     lines = [
         f"# z substitution: {args.export} (seed slot {args.seed_index}), z from "
         f"{args.latents} ({policy.method})",
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
         for name in ["own", *[k for k in policy.mean_z if k != lock], "zero"]:
-            rec = jax.device_get(run(fault, policy.z(name, lock), keys))
+            rec = jax.device_get(run(fault, policy.z(name, lock)))
             lines.append(f"| {lock} | {name} | {record_criteria(rec)} | {fall_steps(rec)} |")
             print(lines[-1], flush=True)
     write_markdown(args.out, lines)
