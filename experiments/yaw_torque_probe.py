@@ -58,14 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     policy = load_context_policy(parser, args)
     env = policy.env
-    torso = int(env.mj_model.jnt_bodyid[0])  # the body of the free joint
 
     def episode(fault, z, torque, key):
         state0 = env.reset(key, fault)
-        # xfrc_applied rows are (force, torque) at the body's CoM in the world frame; a state
-        # field of mjx.Data, so the torque holds for the whole episode
-        xfrc = state0.data.xfrc_applied.at[torso, 5].set(torque)
-        state0 = state0.replace(data=state0.data.replace(xfrc_applied=xfrc))
+        state0 = state0.replace(data=env.with_yaw_torque(state0.data, torque))
         return policy_episode(env, state0, lambda state: policy.act(state.obs, z), key)
 
     run = episode_batch(episode, args.episodes)

@@ -463,6 +463,14 @@ class FaultQuadEnv:
         eq_data = self.mjx_model.eq_data.at[:, 0].set(fault.lock_angle)
         return self.mjx_model.replace(eq_data=eq_data)
 
+    def with_yaw_torque(self, data: mjx.Data, torque: jax.Array) -> mjx.Data:
+        """``data`` with a torque (N·m) about the world z axis on the torso (positive turns the
+        nose left) as its only applied force. ``xfrc_applied`` rows are (force, torque) in the
+        world frame at the body's CoM; a state field of mjx.Data, so the torque holds for the
+        whole episode."""
+        xfrc = jnp.zeros_like(data.xfrc_applied)
+        return data.replace(xfrc_applied=xfrc.at[self._torso_body_id, 5].set(torque))
+
     def foot_force_z(self, data: mjx.Data) -> jax.Array:
         """Normal force (N) of each foot's floor contact (the floor is horizontal)."""
         return jnp.stack(
@@ -535,10 +543,7 @@ class FaultQuadEnv:
                 jax.random.fold_in(noise_rng, 2), (),
                 minval=-cfg.yaw_torque_max, maxval=cfg.yaw_torque_max,
             )  # fmt: skip
-            # xfrc_applied rows are (force, torque) in the world frame at the body's CoM; a state
-            # field of mjx.Data, so the torque holds for the whole episode.
-            xfrc = jnp.zeros_like(self._home_data.xfrc_applied)
-            data = data.replace(xfrc_applied=xfrc.at[self._torso_body_id, 5].set(torque))
+            data = self.with_yaw_torque(data, torque)
         if kinematics:
             data = mjx.kinematics(model, data)
         foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)
