@@ -7,9 +7,18 @@ numbers, and the walking bar checked per seed.
 Reads each folder's ``episodes.npz`` (``faultquad.evaluate``: keys ``method/lock/criterion``,
 arrays (seeds, episodes)). Runs trained one seed each (separate ``--seed`` runs, evaluated as
 methods A, B, C) become the trained seeds of one row with ``--pool ARM=A,B,C``: each method's
-evaluation streams and episodes are pooled into that seed's episodes. The bar (one trained
-seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤
-0.08 rad, no falls.
+evaluation streams and episodes are pooled into that seed's episodes. Vmapped multi-seed runs
+of one arm trained from different ``--seed`` roots join with ``--join ARM=A,B``: ARM's trained
+seeds are A's, then B's. ``--versus BASE,ARM`` adds, per lock and criterion, ARM − BASE with a
+Welch 95 % CI over the two arms' trained seeds, marked where it excludes zero. The bar (one
+trained seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean
+|yaw| ≤ 0.08 rad, no falls.
+
+    python experiments/seed_table.py DIR/jobs/ref_metarl_pose03/eval \
+        DIR/jobs/ref_metarl_pose03_seed1/eval DIR/jobs/ref_metarl_ytq4/eval \
+        DIR/jobs/ref_metarl_ytq4_seed1/eval \
+        --join pose03=ref_metarl_pose03,ref_metarl_pose03_seed1 \
+        --join ytq4=ref_metarl_ytq4,ref_metarl_ytq4_seed1 --versus pose03,ytq4 --out DIR/x.md
 """
 
 from __future__ import annotations
@@ -62,28 +71,93 @@ def add_pool_argument(p: argparse.ArgumentParser, help_text: str) -> None:
     p.add_argument("--pool", action="append", default=[], metavar="ARM=A,B,...", help=help_text)
 
 
-def parse_pool(spec: str) -> tuple[str, list[str]]:
-    """``"ARM=A,B,C"`` -> ``("ARM", ["A", "B", "C"])``; SystemExit on another shape."""
+def parse_pool(spec: str, option: str = "--pool") -> tuple[str, list[str]]:
+    """``"ARM=A,B,C"`` -> ``("ARM", ["A", "B", "C"])``; SystemExit naming ``option`` on
+    another shape."""
     arm, sep, names = spec.partition("=")
     if not sep or not arm or not names:
-        raise SystemExit(f"--pool {spec!r}: expected ARM=METHOD,METHOD,...")
+        raise SystemExit(f"{option} {spec!r}: expected ARM=METHOD,METHOD,...")
     return arm, names.split(",")
+
+
+def _take(data: dict[str, dict[str, dict[str, np.ndarray]]], option: str, arm: str,
+          methods: list[str]) -> list[dict[str, dict[str, np.ndarray]]]:  # fmt: skip
+    """Remove ``methods`` (two or more loaded ones, with the same locks and criteria) from
+    ``data`` for the new ``arm``; SystemExit naming ``option`` otherwise, ``data`` untouched."""
+    missing = [m for m in methods if m not in data]
+    if missing or len(methods) < 2 or arm in data:
+        raise SystemExit(
+            f"{option} {arm}={','.join(methods)}: needs two or more of the loaded methods "
+            f"({', '.join(data)}) and a new name; missing {missing or 'none'}"
+        )
+    shapes = {m: sorted((lock, sorted(c)) for lock, c in data[m].items()) for m in methods}
+    if any(shape != shapes[methods[0]] for shape in shapes.values()):
+        raise SystemExit(f"{option} {arm}={','.join(methods)}: the methods were evaluated on "
+                         f"different locks or criteria")  # fmt: skip
+    return [data.pop(m) for m in methods]
 
 
 def pool(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: list[str]) -> None:
     """Replace ``methods`` (one trained seed each) in ``data`` by ``arm``, whose seed k is
     ``methods[k]`` with its (streams, episodes) flattened to one row of episodes."""
-    missing = [m for m in methods if m not in data]
-    if missing or len(methods) < 2 or arm in data:
-        raise SystemExit(
-            f"--pool {arm}={','.join(methods)}: needs two or more of the loaded methods "
-            f"({', '.join(data)}) and a new name; missing {missing or 'none'}"
-        )
-    runs = [data.pop(m) for m in methods]
+    runs = _take(data, "--pool", arm, methods)
     data[arm] = {
         lock: {c: np.stack([r[lock][c].reshape(-1) for r in runs]) for c in crits}
         for lock, crits in runs[0].items()
     }
+
+
+def join(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: list[str]) -> None:
+    """Replace ``methods`` (each with its own trained seeds, the same episodes per seed) in
+    ``data`` by ``arm``, whose trained seeds are theirs in that order."""
+    episodes = {m: {a.shape[1] for by_crit in data[m].values() for a in by_crit.values()}
+                for m in methods if m in data}  # fmt: skip
+    if len(set().union(*episodes.values())) > 1:
+        raise SystemExit(f"--join {arm}={','.join(methods)}: the methods have different "
+                         f"episodes per seed ({episodes}); join runs of one protocol")  # fmt: skip
+    runs = _take(data, "--join", arm, methods)
+    data[arm] = {
+        lock: {c: np.concatenate([r[lock][c] for r in runs]) for c in crits}
+        for lock, crits in runs[0].items()
+    }
+
+
+def parse_versus(spec: str) -> tuple[str, str]:
+    """``"BASE,ARM"`` -> ``("BASE", "ARM")``; SystemExit on another shape."""
+    names = spec.split(",")
+    if len(names) != 2 or not all(names) or names[0] == names[1]:
+        raise SystemExit(f"--versus {spec!r}: expected BASE,ARM (two different methods or arms)")
+    return names[0], names[1]
+
+
+def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str, arm: str
+                    ) -> str:  # fmt: skip
+    """Per lock the difference ARM − BASE of each criterion's per-seed means, with its Welch
+    95 % CI over the two arms' trained seeds; **bold** where the interval excludes zero."""
+    missing = [n for n in (base, arm) if n not in data]
+    if missing:
+        raise SystemExit(f"--versus {base},{arm}: {missing} not among the loaded methods and "
+                         f"arms ({', '.join(data)})")  # fmt: skip
+    seeds = {n: next(iter(data[n].values()))["x_distance"].shape[0] for n in (base, arm)}
+    lines = [
+        "",
+        f"## {arm} − {base}",
+        "",
+        f"Per lock, {arm} minus {base} of each criterion's per-seed means, with the Welch 95 % "
+        f"CI over the trained seeds ({seeds[arm]} against {seeds[base]}); **bold** where the "
+        "interval excludes zero (beyond the seed spread).",
+        "",
+        "| lock | " + " | ".join(HEADS[c] for c in CRITERIA) + " |",
+        "| --- | " + " | ".join("---" for _ in CRITERIA) + " |",
+    ]
+    for lock in (lock for lock in data[base] if lock in data[arm]):
+        cells = []
+        for c in CRITERIA:
+            diff, half = metrics.difference_interval95(data[arm][lock][c], data[base][lock][c])
+            cell = f"{diff:+.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}"
+            cells.append(f"**{cell}**" if abs(diff) > half else cell)
+        lines.append(f"| {lock} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def select(data: dict[str, dict[str, dict[str, np.ndarray]]], names: list[str]) -> None:
@@ -142,15 +216,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     add_pool_argument(p, "treat the single-seed methods A, B, ... as trained seeds of ARM")
+    p.add_argument(
+        "--join",
+        action="append",
+        default=[],
+        metavar="ARM=A,B,...",
+        help="make the trained seeds of the methods A, B, ... those of one ARM",
+    )
+    p.add_argument(
+        "--versus",
+        action="append",
+        default=[],
+        metavar="BASE,ARM",
+        help="add ARM − BASE per lock with a Welch 95 %% CI (after --pool/--join)",
+    )
     p.add_argument("--only", metavar="NAME,...", help="report only these methods or arms, "
                    "in this order (after pooling); default: every one loaded")  # fmt: skip
     args = p.parse_args(argv)
     data = load(args.eval_dirs)
     for spec in args.pool:
         pool(data, *parse_pool(spec))
+    for spec in args.join:
+        join(data, *parse_pool(spec, "--join"))
+    comparisons = [versus_markdown(data, *parse_versus(spec)) for spec in args.versus]
     if args.only is not None:
         select(data, args.only.split(","))
-    write_report(args.out, markdown(data))
+    write_report(args.out, markdown(data) + "".join(comparisons))
     return 0
 
 

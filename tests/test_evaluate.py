@@ -568,6 +568,44 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
     assert not (tmp_path / "x.md").exists()
 
 
+def test_seed_table_joins_vmapped_runs_and_compares_arms(tmp_path: Path) -> None:
+    """experiments/seed_table.py --join ARM=a1,a2 concatenates the trained seeds of two vmapped
+    runs (2 + 1 seeds); --versus base,arm gives arm − base with Welch's 95 % CI: equal sizes and
+    variances give df = 4, t = 2.776, half-width 2.776 · sqrt(2 · 0.0004 / 3)."""
+    table = load_experiment("seed_table")
+    crit = dict(x_distance=2.5, cos_theta=0.999, fall_rate=0.0, distance_ratio=1.0)
+
+    def run(yaws: list[float], episodes: int = 4) -> dict[str, np.ndarray]:
+        per_seed = np.asarray(yaws)[:, None] * np.ones((1, episodes))
+        return {"yaw": per_seed, **{c: np.full(per_seed.shape, v) for c, v in crit.items()}}
+
+    runs = {"base": run([0.10, 0.12, 0.14]), "a1": run([0.02, 0.04]), "a2": run([0.06]),
+            "short": run([0.06], episodes=2)}  # fmt: skip
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz",
+             **{f"{m}/HL_hip/{c}": a for m, r in runs.items() for c, a in r.items()})  # fmt: skip
+    data = table.load([tmp_path / "eval"])
+    table.join(data, "arm", ["a1", "a2"])
+    assert data["arm"]["HL_hip"]["yaw"][:, 0].tolist() == [0.02, 0.04, 0.06]
+    text = table.versus_markdown(data, "base", "arm")
+    assert "## arm − base" in text and "(3 against 3)" in text
+    row = next(r for r in text.splitlines() if r.startswith("| HL_hip |"))
+    assert "| **-0.080 ± 0.045** |" in row  # beyond the spread: bold
+    assert row.startswith("| HL_hip | +0.00 ± 0.00 |")  # equal constants: zero, not bold
+    with pytest.raises(SystemExit, match="different episodes per seed"):
+        table.join(table.load([tmp_path / "eval"]), "arm", ["a1", "short"])
+    with pytest.raises(SystemExit, match="\\['nope'\\] not among"):
+        table.versus_markdown(data, "base", "nope")
+    with pytest.raises(SystemExit, match="expected BASE,ARM"):
+        table.parse_versus("base")
+    out = tmp_path / "joined.md"
+    argv = [str(tmp_path / "eval"), "--join", "arm=a1,a2", "--versus", "base,arm", "--only",
+            "base,arm", "--out", str(out)]  # fmt: skip
+    assert table.main(argv) == 0
+    text = out.read_text()
+    assert "| arm | HL_hip | 2 |" in text and "| short |" not in text and "## arm − base" in text
+
+
 def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
     """experiments/curve_ab.py: a vmapped 2-seed run against an arm of two single-seed runs
     (one gzipped); each seed's return averaged over the window before each time; a time outside

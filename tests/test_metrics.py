@@ -258,6 +258,9 @@ def test_difference_interval95_is_welchs_interval() -> None:
     c = np.array([1.0, 2.0, 3.0])
     _, half_equal = metrics.difference_interval95(c, c + 5.0)  # df = 4, s² = 1 each
     assert half_equal == pytest.approx(2.776 * math.sqrt(2.0 / 3.0))
+    d, e = np.array([0.02, 0.04, 0.06]), np.array([0.10, 0.12, 0.14])  # df 3.999... in floats
+    _, half_rounded = metrics.difference_interval95(d, e)
+    assert half_rounded == pytest.approx(2.776 * math.sqrt(2.0 * 0.0004 / 3.0))
     per_ep = np.stack([a, a], axis=1)
     assert metrics.difference_interval95(per_ep, b) == pytest.approx((diff, half))
     assert math.isnan(metrics.difference_interval95([1.0], b)[1])

@@ -182,8 +182,10 @@ def confidence_interval95(values: Array) -> tuple[float, float]:
 
 
 def _t975(df: float) -> float:
-    """Two-sided 95 % Student-t quantile; a fractional df is rounded down (a wider interval)."""
-    k = int(np.floor(df))
+    """Two-sided 95 % Student-t quantile; a fractional df is rounded down (a wider interval),
+    after a 1e-9 tolerance, so that a Welch df that is an integer in exact arithmetic (4 from
+    3 + 3 seeds of equal variance) is not lost to rounding (3.9999999999999996)."""
+    k = int(np.floor(df + 1e-9))
     if k < 1:
         raise ValueError(f"degrees of freedom must be at least 1, got {df}")
     return _T975[k - 1] if k <= len(_T975) else 1.960
