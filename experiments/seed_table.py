@@ -110,12 +110,12 @@ def pool(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: l
 def join(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: list[str]) -> None:
     """Replace ``methods`` (each with its own trained seeds, the same episodes per seed) in
     ``data`` by ``arm``, whose trained seeds are theirs in that order."""
-    episodes = {m: {a.shape[1] for by_crit in data[m].values() for a in by_crit.values()}
-                for m in methods if m in data}  # fmt: skip
+    runs = _take(data, "--join", arm, methods)
+    episodes = {m: {a.shape[1] for by_crit in r.values() for a in by_crit.values()}
+                for m, r in zip(methods, runs, strict=True)}  # fmt: skip
     if len(set().union(*episodes.values())) > 1:
         raise SystemExit(f"--join {arm}={','.join(methods)}: the methods have different "
                          f"episodes per seed ({episodes}); join runs of one protocol")  # fmt: skip
-    runs = _take(data, "--join", arm, methods)
     data[arm] = {
         lock: {c: np.concatenate([r[lock][c] for r in runs]) for c in crits}
         for lock, crits in runs[0].items()
