@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from faultquad.common.cli import comma_ints
 from faultquad.envs import env as fq_env
 from faultquad.envs import faults
 
@@ -110,7 +111,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--num-envs", default="256,1024", help="comma-separated batch sizes")
+    parser.add_argument(
+        "--num-envs", type=comma_ints, default="256,1024", help="comma-separated batch sizes"
+    )
     parser.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per measurement")
     parser.add_argument(
@@ -133,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
         faults.parse_fault_set(args.locks)
     except faults.FaultSpecError as e:
         parser.error(f"--locks: {e}")
-    sizes = [int(s) for s in args.num_envs.split(",")]
+    sizes = args.num_envs
     env = fq_env.FaultQuadEnv()
     device = jax.devices()[0]
     name = getattr(device, "device_kind", device.platform)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from faultquad.agents.mb import GrBALConfig, MPCConfig, ReBALConfig, init_model_state
 from faultquad.agents.mb.dynamics import Transitions
 from faultquad.agents.mb.train import ACT_DIM, OBS_DIM, MBParams, make_mb_controller
+from faultquad.common.cli import comma_ints
 from faultquad.envs import actions
 from faultquad.envs import env as fq_env
 
@@ -69,7 +70,9 @@ def bench_one(method: str, num_envs: int, mpc: MPCConfig, repeats: int) -> dict[
 
 def main(argv: list[str] | None = None) -> str:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--num-envs", default="1,16,64,256", help="comma-separated batch sizes")
+    p.add_argument(
+        "--num-envs", type=comma_ints, default="1,16,64,256", help="comma-separated batch sizes"
+    )
     p.add_argument("--methods", default="grbal,rebal")
     p.add_argument("--num-candidates", type=int, default=MPCConfig.num_candidates)
     p.add_argument("--horizon", type=int, default=MPCConfig.horizon)
@@ -92,7 +95,7 @@ def main(argv: list[str] | None = None) -> str:
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for method in args.methods.split(","):
-        for n in (int(x) for x in args.num_envs.split(",")):
+        for n in args.num_envs:
             r = bench_one(method, n, mpc, args.repeats)
             lines.append(
                 f"| {method} | {n} | {r['median_ms']:.2f} | {r['best_ms']:.2f} | "

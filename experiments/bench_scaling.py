@@ -29,6 +29,7 @@ import jax
 
 from faultquad.agents.pearl import train
 from faultquad.agents.pearl.losses import AgentConfig
+from faultquad.common.cli import comma_ints
 
 
 def _best(fn, state, repeats: int) -> float:
@@ -83,7 +84,10 @@ def measure(args: argparse.Namespace, num_devices: int) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--devices", default=f"1,{jax.device_count()}", help="device counts, e.g. 1,8")
+    p.add_argument(
+        "--devices", type=comma_ints, default=f"1,{jax.device_count()}",
+        help="device counts, e.g. 1,8",
+    )  # fmt: skip
     p.add_argument("--envs-per-device", type=int, default=128)
     p.add_argument("--batch-per-device", type=int, default=256)
     p.add_argument("--capacity-per-device", type=int, default=4096)
@@ -94,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=None, help="also write the Markdown table here")
     args = p.parse_args(argv)
-    counts = [int(c) for c in args.devices.split(",")]
+    counts = args.devices
     rows = [measure(args, d) for d in counts]
     base = next((r for r in rows if r["devices"] == 1), rows[0])
     lines = [

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from faultquad.common.cli import comma_floats
 from faultquad.eval import figures, metrics
 from faultquad.training import metrics_log
 
@@ -62,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("runs", nargs="+",
                    help="NAME=PATH[,PATH...]: a run's metrics.jsonl(.gz) or run folder; several "
                    "single-seed runs joined by commas are one arm's seeds")  # fmt: skip
-    p.add_argument("--at", default="60,120,180,240,290", help="wall-clock times (s)")
+    p.add_argument(
+        "--at", type=comma_floats, default="60,120,180,240,290", help="wall-clock times (s)"
+    )
     p.add_argument("--window-s", type=float, default=20.0, help="averaging window (s)")
     p.add_argument("--out", type=Path, required=True, help="output prefix")
     args = p.parse_args(argv)
@@ -72,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         if not sep:
             p.error(f"run {spec!r}: expected NAME=path/to/metrics.jsonl")
         runs[name] = [load(Path(one)) for one in path.split(",")]
-    times = [float(t) for t in args.at.split(",")]
+    times = args.at
     lines = [
         f"# Training return at equal wall-clock (mean over the {args.window_s:g} s before each "
         "time, per seed; mean ± 95 % CI over seeds)",

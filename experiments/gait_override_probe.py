@@ -19,6 +19,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from faultquad.common.cli import comma_floats
 from faultquad.envs import faults, gait
 from faultquad.eval.sources import load_source
 from faultquad.eval.sweep import evaluate_source
@@ -34,7 +35,9 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("sources", nargs="+", help="run or export directories of PEARL/SAC methods")
     p.add_argument("--field", required=True, help=f"GaitConfig field, one of {GAIT_FIELDS}")
-    p.add_argument("--values", required=True, help="comma-separated values of the field")
+    p.add_argument(
+        "--values", type=comma_floats, required=True, help="comma-separated values of the field"
+    )
     p.add_argument(
         "--with",
         dest="also",
@@ -50,10 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.field not in GAIT_FIELDS:
         p.error(f"--field {args.field}: not a float GaitConfig field; one of {GAIT_FIELDS}")
-    try:
-        values = [float(v) for v in args.values.split(",")]
-    except ValueError:
-        p.error(f"--values {args.values}: comma-separated numbers expected")
+    values = args.values
     also: dict[str, float] = {}
     for item in args.also:
         name, sep, text = item.partition("=")

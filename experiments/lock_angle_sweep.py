@@ -16,6 +16,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from faultquad.common.cli import comma_floats
 from faultquad.envs import faults, robot
 from faultquad.eval.sources import PolicySource, load_source
 from faultquad.eval.sweep import evaluate_source
@@ -42,12 +43,15 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("exports", nargs="+", help="exports, run directories or 'reference'")
     p.add_argument("--joints", default="HL_hip,HR_hip", help="motors to lock, one at a time")
-    p.add_argument("--angles", default="-1.5,-1.2,-0.9,-0.6", help="lock angles (rad)")
+    p.add_argument(
+        "--angles", type=comma_floats, default="-1.5,-1.2,-0.9,-0.6", help="lock angles (rad)"
+    )
     p.add_argument("--episodes", type=int, default=16, help="episodes per cell")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     args = p.parse_args(argv)
     joints = args.joints.split(",")
-    angles = [float(a) for a in args.angles.split(",")]
+    angles = args.angles
+    angle_list = ",".join(f"{a:g}" for a in angles)
     specs = [f"{j}@{a:g}" for j in joints for a in angles]
     fault_set = faults.parse_fault_set(specs)  # checks names and ranges before any rollout
     sources = [load_source(export) for export in args.exports]
@@ -56,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         "# Lock angle against the policy's posture",
         "",
         f"`python experiments/lock_angle_sweep.py {' '.join(args.exports)} --joints "
-        f"{args.joints} --angles={args.angles} --episodes {args.episodes}`; {args.episodes} "
+        f"{args.joints} --angles={angle_list} --episodes {args.episodes}`; {args.episodes} "
         "episodes per cell, the paper's protocol (an exploration for the context, then the "
         f"scored {lengths} s episode). Posture: the joint's mean measured angle while walking "
         "healthy; Σ(q − J_init)²: the whole posture's distance from the standing pose (rad², "

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from faultquad.common.cli import comma_floats
 from faultquad.envs import faults
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -34,28 +35,14 @@ from probe_common import (  # noqa: E402
 )
 
 
-def parse_torques(text: str) -> list[float]:
-    """The comma-separated torques (N·m) of ``--torques``; ValueError naming what is wrong."""
-    try:
-        torques = [float(t) for t in text.split(",")]
-    except ValueError:
-        raise ValueError(f"--torques {text!r}: comma-separated numbers (N·m) expected") from None
-    if not all(np.isfinite(torques)):
-        raise ValueError(f"--torques {text!r}: every torque must be finite")
-    return torques
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = probe_parser(__doc__, default_locks="none")
     parser.add_argument(
-        "--torques", default="-4,-2,0,2,4",
+        "--torques", type=comma_floats, default="-4,-2,0,2,4",
         help="torques about the world z axis on the torso, N·m, comma-separated",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    try:
-        torques = parse_torques(args.torques)
-    except ValueError as err:
-        parser.error(str(err))
+    torques = args.torques
     policy = load_context_policy(parser, args)
     env = policy.env
 

@@ -648,3 +648,36 @@ def test_yaw_torque_is_a_world_z_torque_on_the_torso_and_mjx_applies_it_as_mujoc
     for bad in (-1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="EnvConfig.yaw_torque_max must be a finite torque"):
             dataclasses.replace(CFG, yaw_torque_max=bad)
+
+
+def test_yaw_torque_scale_scales_the_drawn_torque_and_nothing_else():
+    """A trainer's ramp: ``reset(..., yaw_torque_scale=s)`` puts s times the torque that the
+    same key draws at full scale, the rest of the episode unchanged; ``VecEnv`` passes one
+    scale to the envs it resets (``step``) or starts (``reset``)."""
+    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0))
+    fault = _faults(["none", "HL_hip", "none"])
+    keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
+    ids = jnp.arange(N_ENVS, dtype=jnp.int32)
+    reset = jax.jit(jax.vmap(pushed.reset, in_axes=(0, 0, 0, None, None)), static_argnums=3)
+    torso = pushed.mj_model.body("torso").id
+    full = reset(keys, fault, ids, True, 1.0)
+    tau = np.asarray(full.data.xfrc_applied[:, torso, 5])
+    assert np.all(np.abs(tau) > 1e-3)
+    for scale in (0.0, 0.25):
+        part = reset(keys, fault, ids, True, jnp.float32(scale))
+        np.testing.assert_allclose(
+            np.asarray(part.data.xfrc_applied[:, torso, 5]), scale * tau, rtol=1e-6
+        )
+        np.testing.assert_array_equal(np.asarray(part.data.qpos), np.asarray(full.data.qpos))
+        np.testing.assert_array_equal(np.asarray(part.obs), np.asarray(full.obs))
+
+    vec = E.VecEnv(pushed, faults.parse_fault_set("train"), N_ENVS)
+    state = jax.jit(vec.reset)(jax.random.PRNGKey(1), jnp.float32(0.0))
+    assert not np.any(np.asarray(state.data.xfrc_applied))
+    ended = state.replace(info={**state.info, "step": jnp.full((N_ENVS,), 10_000, jnp.int32)})
+    step = jax.jit(vec.step)
+    action = jnp.zeros((N_ENVS, pushed.action_size))
+    half = np.asarray(step(ended, action, jnp.float32(0.5)).data.xfrc_applied[:, torso, 5])
+    whole = np.asarray(step(ended, action, jnp.float32(1.0)).data.xfrc_applied[:, torso, 5])
+    assert np.all(np.abs(whole) > 1e-3)  # every env's episode ended and was reset
+    np.testing.assert_allclose(half, 0.5 * whole, rtol=1e-6)

@@ -698,7 +698,9 @@ def test_context_probes_run_an_export(
     assert signed[0] < signed[1] < signed[2]
     with pytest.raises(SystemExit):
         ytp.main([*common, "--locks", "HR_knee", "--torques", "2,x", "--out", str(out_t)])
-    assert "--torques '2,x': comma-separated numbers (N·m) expected" in capsys.readouterr().err
+    assert "argument --torques: '2,x': expected comma-separated finite numbers" in (
+        capsys.readouterr().err
+    )
     for bad, message in (
         (["--locks", "FL_hip"], "--locks FL_hip: ['FL_hip'] not in"),
         (["--seed-index", "2"], "--seed-index 2: export in"),
@@ -740,6 +742,7 @@ def test_gait_override_probe_evaluates_each_value(
     bad = tmp_path / "b.md"
     for flags, message in (
         (["--field", "gait", "--values", "1"], "--field gait: not a float GaitConfig field"),
+        ([*argv[1:3], "--values", "0,x"], "argument --values: '0,x': expected comma-separated"),
         ([*argv[1:5], "--with", "yaw_stride_gain=1"], "--with yaw_stride_gain=1: FIELD=VALUE"),
         ([*argv[1:5], "--with", "yaw_stride_max"], "--with yaw_stride_max: FIELD=VALUE"),
         ([*argv[1:5], "--with", "yaw_stride_max=x"], "--with yaw_stride_max=x: 'x' is not a"),

@@ -203,6 +203,36 @@ def test_usage_errors_are_one_line_and_a_pointer_to_help(
     assert err[1].startswith("Run '") and err[1].endswith(" --help' for the options."), err
 
 
+@pytest.mark.parametrize(
+    ("kind", "text", "want"),
+    [
+        ("floats", "-4,0,2.5", [-4.0, 0.0, 2.5]),
+        ("floats", "3", [3.0]),
+        ("ints", "64,256", [64, 256]),
+        ("floats", "1,x", None),
+        ("floats", "1,nan", None),
+        ("floats", "1,,2", None),
+        ("floats", "", None),
+        ("ints", "1.5", None),
+    ],
+)
+def test_comma_lists_parse_or_name_the_option(kind, text, want, capsys) -> None:
+    """The experiments' comma-separated options: a list of the kind, or argparse's one-line
+    error naming the option and what it expected."""
+    from faultquad.common.cli import ArgumentParser, comma_floats, comma_ints
+
+    parser = ArgumentParser(prog="probe")
+    parser.add_argument("--values", type={"floats": comma_floats, "ints": comma_ints}[kind])
+    if want is not None:
+        assert parser.parse_args([f"--values={text}"]).values == want
+        return
+    with pytest.raises(SystemExit):
+        parser.parse_args([f"--values={text}"])
+    what = "finite numbers" if kind == "floats" else "integers"
+    err = capsys.readouterr().err
+    assert f"argument --values: {text!r}: expected comma-separated {what}" in err
+
+
 def test_warp_import_messages_are_dropped_and_nothing_else() -> None:
     code = (
         "import warnings, faultquad.envs.env, mujoco.mjx.warp as w\n"

@@ -200,6 +200,58 @@ def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
     assert (today.foot_forward, today.foot_direction) == (0.1, 0.0)
 
 
+def test_yaw_torque_ramp_schedule_and_its_checks(tmp_path):
+    """``yaw_torque_ramp`` START,END: the torque bound's fraction is 0 before START, linear to
+    1 at END, 1 after (a step at START when START == END); 0,0 is full scale without a traced
+    value (the program of a run without a ramp); bad ramps are refused by name."""
+    from faultquad.envs.env import EnvConfig
+
+    torque = EnvConfig(yaw_torque_max=4.0)
+    scale = train.Trainer(
+        config=tiny(tmp_path, env=torque, yaw_torque_ramp=(2, 6)), env=None, vec=None,
+        networks=None,
+    ).yaw_torque_scale  # fmt: skip
+    got = [float(scale(jnp.int32(i))) for i in (0, 1, 2, 3, 4, 6, 9)]
+    assert got == [0.0, 0.0, 0.0, 0.25, 0.5, 1.0, 1.0]
+    step = train.Trainer(
+        config=tiny(tmp_path, env=torque, yaw_torque_ramp=(3, 3)), env=None, vec=None,
+        networks=None,
+    ).yaw_torque_scale  # fmt: skip
+    assert [float(step(jnp.int32(i))) for i in (2, 3, 4)] == [0.0, 1.0, 1.0]
+    off = train.Trainer(config=tiny(tmp_path, env=torque), env=None, vec=None, networks=None)
+    assert off.yaw_torque_scale(jnp.int32(0)) == 1.0
+    with pytest.raises(ValueError, match=r"yaw_torque_ramp=\(5, 2\) must be START,END"):
+        tiny(tmp_path, env=torque, yaw_torque_ramp=(5, 2))
+    with pytest.raises(ValueError, match="ramps a yaw torque that is off"):
+        tiny(tmp_path, yaw_torque_ramp=(0, 10))
+
+
+@pytest.mark.slow
+def test_yaw_torque_ramp_reaches_the_training_episodes(tmp_path):
+    """A run with a ramp starts its envs without torque, logs the scale of every iteration and
+    puts the scaled torque on the episodes that start once it is on."""
+    from faultquad.envs.env import EnvConfig
+
+    cfg = tiny(
+        tmp_path, env=EnvConfig(yaw_torque_max=4.0, episode_length_s=0.1), explore_steps=2,
+        yaw_torque_ramp=(1, 3), iterations=5,
+    )  # fmt: skip
+    trainer = train.Trainer.build(cfg)
+    torso = trainer.env.mj_model.body("torso").id
+    state = trainer.init()
+    assert not np.any(np.asarray(state.env_state.data.xfrc_applied))
+    logged = []
+    for it in range(cfg.iterations):
+        state, metrics = trainer.iteration_fn(warmup=it < cfg.warmup_iterations)(state)
+        logged.append(float(metrics["env/yaw_torque_scale"][0]))
+        tau = np.abs(np.asarray(state.env_state.data.xfrc_applied[..., torso, 5]))
+        assert np.all(tau <= 4.0 * logged[-1] + 1e-6)
+        if it <= 1:
+            assert not np.any(tau)  # before START every episode starts without torque
+    assert np.all(tau > 0)  # 5-step episodes: every env has restarted since
+    assert logged == [0.0, 0.0, 0.5, 1.0, 1.0]
+
+
 def test_presets_set_the_method_defaults():
     cfg = config_from_dict(train.TrainConfig, train.PRESETS["noref_sac"])
     assert cfg.env.action.mode == "absolute" and cfg.agent.latent_size == 0

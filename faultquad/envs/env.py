@@ -10,6 +10,7 @@ reward's forms and weights: docs/training.md ("Reward").
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -503,8 +504,12 @@ class FaultQuadEnv:
         fault: Fault,
         task_id: jax.Array | int = -1,
         kinematics: bool = True,
+        yaw_torque_scale: jax.Array | float = 1.0,
     ) -> State:
         """A fresh episode in the standing pose (with small joint noise) under ``fault``.
+
+        ``yaw_torque_scale`` in [0, 1] scales the episode's yaw torque (drawn in
+        ``[-yaw_torque_max, yaw_torque_max]``; no effect when that is 0): a trainer's schedule.
 
         ``kinematics=False`` skips ``mjx.kinematics``: only the state fields of ``data``
         (:data:`DATA_STATE_FIELDS`) are then those of the new pose, the derived ones (``xpos``,
@@ -543,7 +548,7 @@ class FaultQuadEnv:
                 jax.random.fold_in(noise_rng, 2), (),
                 minval=-cfg.yaw_torque_max, maxval=cfg.yaw_torque_max,
             )  # fmt: skip
-            data = self.with_yaw_torque(data, torque)
+            data = self.with_yaw_torque(data, yaw_torque_scale * torque)
         if kinematics:
             data = mjx.kinematics(model, data)
         foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)
@@ -709,17 +714,26 @@ class VecEnv:
         self.num_envs = num_envs
         self.lock_angle_spread = float(lock_angle_spread)
 
-    def _reset_one(self, rng: jax.Array, kinematics: bool = True) -> State:
+    def _reset_one(
+        self, rng: jax.Array, kinematics: bool = True, yaw_torque_scale: jax.Array | float = 1.0
+    ) -> State:
         fault_rng, reset_rng = jax.random.split(rng)
         task_id, fault = self.fault_set.sample(fault_rng, lock_angle_spread=self.lock_angle_spread)
-        return self.env.reset(reset_rng, fault, task_id, kinematics=kinematics)
+        return self.env.reset(
+            reset_rng, fault, task_id, kinematics=kinematics, yaw_torque_scale=yaw_torque_scale
+        )
 
-    def reset(self, rng: jax.Array) -> State:
-        """Reset all ``num_envs`` environments, each with a fault drawn uniformly."""
-        return jax.vmap(self._reset_one)(jax.random.split(rng, self.num_envs))
+    def reset(self, rng: jax.Array, yaw_torque_scale: jax.Array | float = 1.0) -> State:
+        """Reset all ``num_envs`` environments, each with a fault drawn uniformly
+        (``yaw_torque_scale``: see :meth:`FaultQuadEnv.reset`)."""
+        one = functools.partial(self._reset_one, yaw_torque_scale=yaw_torque_scale)
+        return jax.vmap(one)(jax.random.split(rng, self.num_envs))
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """Step every environment; those that are done are reset with a newly drawn fault.
+    def step(
+        self, state: State, action: jax.Array, yaw_torque_scale: jax.Array | float = 1.0
+    ) -> State:
+        """Step every environment; those that are done are reset with a newly drawn fault
+        (their new episodes' yaw torque scaled by ``yaw_torque_scale``, one for the batch).
 
         The reset costs no kinematics and no select over the derived fields of ``data``: a done
         environment gets the new episode's :data:`DATA_STATE_FIELDS`, observation and ``info``,
@@ -733,7 +747,7 @@ class VecEnv:
         def one(s: State, a: jax.Array) -> tuple[State, State, jax.Array]:
             stepped, exploded = self.env.step_unchecked(s, a)
             rng, reset_rng = jax.random.split(stepped.info["rng"])
-            fresh = self._reset_one(reset_rng, kinematics=False)  # serves done and exploded
+            fresh = self._reset_one(reset_rng, False, yaw_torque_scale)  # done and exploded
             zero = jnp.float32(0.0)
             # The transition's own record; an exploded one is flagged, zeroed and not learnt.
             record = {

@@ -88,6 +88,14 @@ class TrainConfig:
             "around the fault's (clipped to the joint range); 0: the fault's angles"
         },
     )
+    yaw_torque_ramp: tuple[int, int] = field(
+        default=(0, 0),
+        metadata={
+            "help": "training only: START,END iterations over which the bound of the episodes' "
+            "yaw torque (env.yaw_torque_max) grows linearly from 0 to full (0 before START); "
+            "0,0: full from the first iteration"
+        },
+    )
     iterations: int = field(default=80, metadata={"help": "training iterations"})
     env_steps_per_iteration: int = field(
         default=25, metadata={"help": "control steps per env collected per iteration"}
@@ -185,6 +193,17 @@ class TrainConfig:
         if not self.lock_angle_spread >= 0.0:
             raise ValueError(
                 f"TrainConfig.lock_angle_spread must be >= 0 rad, got {self.lock_angle_spread}"
+            )
+        start, end = self.yaw_torque_ramp
+        if not 0 <= start <= end:
+            raise ValueError(
+                f"TrainConfig.yaw_torque_ramp=({start}, {end}) must be START,END iterations with "
+                "0 <= START <= END"
+            )
+        if end > 0 and self.env.yaw_torque_max == 0:
+            raise ValueError(
+                f"TrainConfig.yaw_torque_ramp=({start}, {end}) ramps a yaw torque that is off: "
+                "set env.yaw_torque_max > 0 (N·m) or leave the ramp at 0,0"
             )
         if self.collection not in COLLECTIONS:
             raise ValueError(
@@ -402,6 +421,16 @@ class Trainer:
         explore = self.config.collection == "explore" and self.networks.latent_size > 0
         return self.config.explore_steps if explore else 0
 
+    def yaw_torque_scale(self, iteration: jax.Array) -> jax.Array | float:
+        """The fraction of ``env.yaw_torque_max`` that episodes starting in ``iteration`` (from
+        0) draw their yaw torque from: ``config.yaw_torque_ramp``, linear from START to END."""
+        start, end = self.config.yaw_torque_ramp
+        if end == 0:
+            return 1.0
+        if end == start:
+            return (iteration >= start).astype(jnp.float32)
+        return jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+
     def init_one(self, rng: jax.Array) -> TrainState:
         """A fresh state of one seed. The envs' first episodes are staggered (each starts at a
         random step count, so the episodes end at different iterations); an env whose count
@@ -409,7 +438,7 @@ class Trainer:
         k_env, k_agent, k_run, k_z, k_offset = jax.random.split(rng, 5)
         cfg = self.config
         obs_size, act_size = self.env.observation_size, self.env.action_size
-        env_state = self.vec.reset(k_env)
+        env_state = self.vec.reset(k_env, self.yaw_torque_scale(jnp.int32(0)))
         offset = jax.random.randint(k_offset, (cfg.num_envs,), 0, self.env.episode_steps)
         offset = jnp.where(offset < self.window_steps, 0, offset).astype(jnp.int32)
         env_state = env_state.replace(info={**env_state.info, "step": offset})
@@ -518,6 +547,7 @@ class Trainer:
         params = ts.agent.params
         w = self.window_steps
         rows = jnp.arange(num_envs)
+        torque_scale = self.yaw_torque_scale(ts.iteration)
 
         def next_latents(
             lat: EnvLatents,
@@ -583,7 +613,7 @@ class Trainer:
                 )
             else:
                 action, _ = nets.policy_sample(self.networks, params.actor, obs, z, k_act)
-            nxt = self.vec.step(env_state, action)
+            nxt = self.vec.step(env_state, action, torque_scale)
             valid = nxt.info["nan_reset"] == 0
             transition = Transition(
                 obs=obs,
@@ -626,6 +656,8 @@ class Trainer:
             "step_reward": mean(jnp.mean(stats["reward"])),
             **{k: mean(jnp.mean(stats[k])) for k in stats if k.startswith("reward/")},
         }
+        if cfg.yaw_torque_ramp[1] > 0:  # logged only where a ramp runs
+            metrics["env/yaw_torque_scale"] = jnp.asarray(torque_scale, jnp.float32)
         new = ts.replace(
             env_state=env_state,
             replay=replay,
