@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
             recs = run_variant(common, flags, args.iterations, Path(tmp), name)
             times = np.array([r["iteration_s"] for r in recs if r["iteration"] > args.skip])
             ref = ref or float(times.mean())
-            lines.append(f"| {name} | `{' '.join(flags)}` | {times.mean():.3f} | "
-                         f"{times.min():.3f} | {times.mean() / ref:.2f} |")  # fmt: skip
+            lines.append(f"| {name} | `{' '.join(flags)}` | {times.mean():.4f} | "
+                         f"{times.min():.4f} | {times.mean() / ref:.2f} |")  # fmt: skip
             print(lines[-1], flush=True)
             if args.out:  # after every variant: a job cut short keeps what it measured
                 args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")

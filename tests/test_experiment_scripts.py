@@ -276,9 +276,9 @@ def test_bench_iteration_times_each_variant(tmp_path: Path, capsys) -> None:
         assert 0.0 < float(least) <= float(mean) < 30.0  # s; tiny: ~0.01-0.1 s
     assert rows["ref"][3] == "1.00"
     # The ratio of the unrounded means, printed to 0.01, must lie within what the printed
-    # means (rounded to 1 ms; tiny iterations take ~10 ms, so ±5 % each) allow.
+    # means (rounded to 0.1 ms; tiny iterations take ~10 ms, so ±0.5 % each) allow.
     tl, ref = float(rows["tl"][1]), float(rows["ref"][1])
-    low, high = (tl - 5e-4) / (ref + 5e-4), (tl + 5e-4) / max(ref - 5e-4, 1e-9)
+    low, high = (tl - 5e-5) / (ref + 5e-5), (tl + 5e-5) / max(ref - 5e-5, 1e-9)
     assert low - 0.005 <= float(rows["tl"][3]) <= high + 0.005
     capsys.readouterr()
     for bad, message in (
