@@ -12,7 +12,8 @@ of one arm trained from different ``--seed`` roots join with ``--join ARM=A,B``:
 seeds are A's, then B's. ``--versus BASE,ARM`` adds, per lock and criterion, ARM − BASE with a
 Welch 95 % CI over the two arms' trained seeds, marked where it excludes zero. The bar (one
 trained seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean
-|yaw| ≤ 0.08 rad, no falls.
+|yaw| ≤ 0.08 rad, no falls; "Cells at the bar" counts, per method or arm, the seed × lock
+cells that meet it (in all, per seed, on the hind-leg locks and on the hind hips).
 
     python experiments/seed_table.py DIR/jobs/ref_metarl_pose03/eval \
         DIR/jobs/ref_metarl_pose03_seed1/eval DIR/jobs/ref_metarl_ytq4/eval \
@@ -185,7 +186,20 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
                       "| method | lock | seed | " + " | ".join(HEADS[c] for c in CRITERIA)
                       + " | bar |", "| --- | --- | --- | " + " | ".join("---" for _ in CRITERIA)
                       + " | --- |"]  # fmt: skip
+    summary = ["", "## Cells at the bar", "",
+               "Seed × lock cells whose means meet the bar, per method or arm; the hind-leg "
+               "locks are the paper's unseen test locks.", "",
+               "| method | cells at the bar | per seed | hind-leg locks | hind hips |",
+               "| --- | --- | --- | --- | --- |"]  # fmt: skip
     for method, by_lock in data.items():
+        met = {lock: [meets_bar(m) for m in seed_means(c)] for lock, c in by_lock.items()}
+        per_seed = np.sum([ok for ok in met.values()], axis=0)
+        hind = [ok for lock, ok in met.items() if lock.startswith(("HL_", "HR_"))]
+        hips = [ok for lock, ok in met.items() if lock in ("HL_hip", "HR_hip")]
+        summary.append(
+            f"| {method} | {_count(list(met.values()))} | {' '.join(map(str, per_seed))} | "
+            f"{_count(hind)} | {_count(hips)} |"
+        )
         for lock, crits in by_lock.items():
             cells = []
             for c in CRITERIA:
@@ -200,7 +214,13 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
                 per_seed_lines.append(
                     f"| {method} | {lock} | {s} | {vals} | {'met' if ok[s] else 'no'} |"
                 )
-    return "\n".join(lines + per_seed_lines) + "\n"
+    return "\n".join(lines + summary + per_seed_lines) + "\n"
+
+
+def _count(cells: list[list[bool]]) -> str:
+    """``met/total`` of a list of per-lock, per-seed bar results; ``—`` when there are none."""
+    total = sum(len(ok) for ok in cells)
+    return f"{sum(sum(ok) for ok in cells)}/{total}" if total else "—"
 
 
 def write_report(path: Path, text: str) -> None:

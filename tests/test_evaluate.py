@@ -556,6 +556,7 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
     assert "| arm | none | 0 | 2.50 | 0.9990 | 0.020 |" in text  # seed 0 = run a, at the bar
     assert "| arm | none | 1 | 2.50 | 0.9990 | 0.120 |" in text  # seed 1 = run b, yaw misses
     assert "| 0.070 ± 0.635 |" in text and "| 1/2 |" in text  # t(1) = 12.706 * 0.05
+    assert "| arm | 1/2 | 1 0 | — | — |" in text  # cells at the bar: no hind-leg lock here
     with pytest.raises(SystemExit, match="missing \\['c'\\]"):
         table.pool(table.load([tmp_path / "eval"]), "arm", ["a", "c"])
     out = tmp_path / "only.md"  # --only keeps the named rows, in the order given
@@ -604,6 +605,9 @@ def test_seed_table_joins_vmapped_runs_and_compares_arms(tmp_path: Path) -> None
     assert table.main(argv) == 0
     text = out.read_text()
     assert "| arm | HL_hip | 2 |" in text and "| short |" not in text and "## arm − base" in text
+    # yaw 0.10-0.14 misses the bar, 0.02-0.06 meets it: one HL_hip cell per seed
+    assert "| base | 0/3 | 0 0 0 | 0/3 | 0/3 |" in text
+    assert "| arm | 3/3 | 1 1 1 | 3/3 | 3/3 |" in text
 
 
 def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
