@@ -192,28 +192,28 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
                "| method | cells at the bar | per seed | hind-leg locks | hind hips |",
                "| --- | --- | --- | --- | --- |"]  # fmt: skip
     for method, by_lock in data.items():
-        met = {lock: [meets_bar(m) for m in seed_means(c)] for lock, c in by_lock.items()}
-        per_seed = np.sum([ok for ok in met.values()], axis=0)
-        hind = [ok for lock, ok in met.items() if lock.startswith(("HL_", "HR_"))]
-        hips = [ok for lock, ok in met.items() if lock in ("HL_hip", "HR_hip")]
-        summary.append(
-            f"| {method} | {_count(list(met.values()))} | {' '.join(map(str, per_seed))} | "
-            f"{_count(hind)} | {_count(hips)} |"
-        )
+        met: dict[str, list[bool]] = {}  # lock -> the bar per seed
         for lock, crits in by_lock.items():
             cells = []
             for c in CRITERIA:
                 mean, half = metrics.confidence_interval95(crits[c])
                 cells.append(f"{mean:.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}")
             means = seed_means(crits)
-            seeds = len(means)
-            ok = [meets_bar(m) for m in means]
-            lines.append(f"| {method} | {lock} | " + " | ".join(cells) + f" | {sum(ok)}/{seeds} |")
+            ok = met[lock] = [meets_bar(m) for m in means]
+            cells.append(f"{sum(ok)}/{len(ok)}")
+            lines.append(f"| {method} | {lock} | " + " | ".join(cells) + " |")
             for s, m in enumerate(means):
                 vals = " | ".join(f"{m[c]:.{DECIMALS[c]}f}" for c in CRITERIA)
                 per_seed_lines.append(
                     f"| {method} | {lock} | {s} | {vals} | {'met' if ok[s] else 'no'} |"
                 )
+        per_seed = np.sum(list(met.values()), axis=0)
+        hind = [ok for lock, ok in met.items() if lock.startswith(("HL_", "HR_"))]
+        hips = [ok for lock, ok in met.items() if lock in ("HL_hip", "HR_hip")]
+        summary.append(
+            f"| {method} | {_count(list(met.values()))} | {' '.join(map(str, per_seed))} | "
+            f"{_count(hind)} | {_count(hips)} |"
+        )
     return "\n".join(lines + summary + per_seed_lines) + "\n"
 
 

@@ -657,7 +657,7 @@ class Trainer:
             **{k: mean(jnp.mean(stats[k])) for k in stats if k.startswith("reward/")},
         }
         if cfg.yaw_torque_ramp[1] > 0:  # logged only where a ramp runs
-            metrics["env/yaw_torque_scale"] = jnp.asarray(torque_scale, jnp.float32)
+            metrics["env/yaw_torque_scale"] = torque_scale
         new = ts.replace(
             env_state=env_state,
             replay=replay,
