@@ -42,7 +42,9 @@
 #                                               e.g. TRAIN_FLAGS="--env.reward.heading 0
 #                                               --env.reward.pose 0" ... ab six_terms (the
 #                                               paper's six terms alone; pose 0 = the arms
-#                                               before pose became 0.3); TRAIN_FLAGS="--seed 1"
+#                                               before pose became 0.3; --env.yaw-torque-max 0
+#                                               --yaw-torque-ramp 0,0 = the arms before the
+#                                               ramped yaw torque); TRAIN_FLAGS="--seed 1"
 #                                               gives 5 more independent seeds (join them
 #                                               with seed_table.py --join)
 #   ttb [NAME]                                  time to the bar: the ab arm's training with a

@@ -865,8 +865,8 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     )
     assert "| ref_metarl > ref_sac | x_distance | +0.00 ± 0.00 | within the spread | — |" in text
     row = "| ref_sac | pearl | all8 | 3 | 301 | 3e+03 | — | — | heading 1, velocity_tracking 1 |"
-    assert row in text
-    assert "| grbal | mb | train | 2 | 301 | 3e+03 | — | — | velocity_tracking 1 |" in text
+    assert row + " — |" in text
+    assert "| grbal | mb | train | 2 | 301 | 3e+03 | — | — | velocity_tracking 1 | — |" in text
     assert "**2 different reward weightings**" in text
     assert "| ref_sac > noref_sac | yaw | +0.340 ± " in text
     assert "| not comparable: noref_sac does not walk | — |" in text
@@ -879,7 +879,8 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     """ordering.py --pool ARM=a,b --runs: two single-seed runs become ARM's two trained seeds,
     in the group table and in the training table (seeds summed, wall-clock the mean, gradient
     steps and transitions per step from the config); runs trained on different locks, and a
-    pool with only some of its run folders, are refused by name."""
+    pool with only some of its run folders, are refused by name, as are runs trained with
+    different yaw torques."""
     order = load_experiment("ordering")
     crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
     locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
@@ -888,10 +889,17 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
              **{f"{r}/{lock}/{c}": np.full((2, 3), v) for r in ("a", "b") for lock in locks
                 for c, v in crit.items()})  # fmt: skip
     runs = []
-    for r, wall, locks_spec in (("a", 100.0, "train"), ("b", 200.0, "train"), ("b", 1.0, "all8")):
+    for r, wall, locks_spec, torque in (
+        ("a", 100.0, "train", 4.0),
+        ("b", 200.0, "train", 4.0),
+        ("b", 1.0, "all8", 4.0),
+        ("b", 1.0, "train_", 0.0),
+    ):
         run = tmp_path / f"runs_{locks_spec}" / r
         run.mkdir(parents=True)
-        cfg = {"train_locks": locks_spec, "env": {"reward": {"pose": 0.3}},
+        cfg = {"train_locks": locks_spec.strip("_"),
+               "env": {"reward": {"pose": 0.3}, "yaw_torque_max": torque},
+               "yaw_torque_ramp": [150, 400] if torque else [0, 0],
                "grad_steps_per_iteration": 25, "warmup_iterations": 2, "meta_batch": 0,
                "agent": {"batch_size": 256}}  # fmt: skip
         (run / "config.json").write_text(json.dumps(cfg))
@@ -903,10 +911,14 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     assert order.main(argv) == 0
     text = out.read_text()
     # (10 - 2 warm-up iterations) x 25 gradient steps; 256 transitions x the 4 training tasks
-    assert "| arm | runs_train | train | 2 | 150 | 500 | 200 | 1024 | pose 0.3 |" in text
+    row = "| arm | runs_train | train | 2 | 150 | 500 | 200 | 1024 | pose 0.3 | "
+    assert row + "±4 N·m, ramped over iterations 150-400 |" in text
     assert "| arm | 2 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.020 ± 0.000 | 0.00 ± 0.00 | 8/8 |" in text
     with pytest.raises(SystemExit, match="differ in train_locks"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[2], "--pool", "arm=a,b",
+                    "--out", str(out)])  # fmt: skip
+    with pytest.raises(SystemExit, match="differ in yaw_torque"):
+        order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[3], "--pool", "arm=a,b",
                     "--out", str(out)])  # fmt: skip
     with pytest.raises(SystemExit, match=r"no run folder for \['b'\]"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], "--pool", "arm=a,b",

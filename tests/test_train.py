@@ -279,13 +279,16 @@ def test_nan_transitions_never_reach_the_replay(trainer):
 
 def test_cpu_defaults_and_the_gpu_config_that_sets_pearls_values_back():
     """The CPU-sized defaults pull the residual towards the generator (critic burn-in, small
-    initial noise, strong mean regulariser); the GPU config runs PEARL's values, and a stored
-    agent section without ``initial_log_std`` loads with 0 (its init then)."""
+    initial noise, strong mean regulariser) and train without the yaw torque; the GPU config
+    runs PEARL's values and the ±4 N·m yaw torque ramped in over iterations 150-400 (explicit
+    flags turn it off: the arms before it), and a stored agent section without
+    ``initial_log_std`` loads with 0 (its init then)."""
     from pathlib import Path
 
     cpu = train.TrainConfig()
     assert (cpu.iterations, cpu.critic_warmup_iterations) == (80, 40)
     assert (cpu.agent.initial_log_std, cpu.agent.policy_mean_reg) == (-1.5, 10.0)
+    assert (cpu.env.yaw_torque_max, cpu.yaw_torque_ramp) == (0.0, (0, 0))
     toml = Path(__file__).resolve().parents[1] / "experiments/configs/gpu_ref_metarl.toml"
     gpu, _ = parse_args_and_config(
         train.TrainConfig, ["--config", str(toml), "--preset", "ref_metarl"], train.PRESETS
@@ -293,6 +296,13 @@ def test_cpu_defaults_and_the_gpu_config_that_sets_pearls_values_back():
     assert gpu.critic_warmup_iterations == 0
     assert (gpu.agent.initial_log_std, gpu.agent.policy_mean_reg) == (0.0, 1e-3)
     assert (gpu.agent.reward_scale, gpu.agent.alpha, gpu.agent.learn_alpha) == (20.0, 0.1, True)
+    assert (gpu.env.yaw_torque_max, gpu.yaw_torque_ramp) == (4.0, (150, 400))
+    assert gpu.env.for_evaluation().yaw_torque_max == 0.0
+    off, _ = parse_args_and_config(
+        train.TrainConfig,
+        ["--config", str(toml), "--env.yaw-torque-max", "0", "--yaw-torque-ramp", "0,0"],
+    )
+    assert (off.env.yaw_torque_max, off.yaw_torque_ramp) == (0.0, (0, 0))
     old = config_to_dict(cpu)
     del old["agent"]["initial_log_std"]
     assert config_from_dict(train.TrainConfig, old, stored=True).agent.initial_log_std == 0.0
