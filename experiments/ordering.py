@@ -117,7 +117,7 @@ def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float 
 
 def run_budget(run: Path, job: str) -> dict[str, Any]:
     """``{job, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
-    batch_per_grad_step, reward, yaw_torque}`` of one run folder (its ``config.json`` and the
+    batch_per_grad_step, reward, pushes}`` of one run folder (its ``config.json`` and the
     last ``metrics.jsonl`` record)."""
     cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
     last = _last_record(run)
@@ -133,19 +133,23 @@ def run_budget(run: Path, job: str) -> dict[str, Any]:
         "grad_steps_per_seed": grad_steps,
         "batch_per_grad_step": batch,
         "reward": cfg.get("env", {}).get("reward", {}),
-        "yaw_torque": yaw_torque_label(cfg),
+        "pushes": push_label(cfg),
     }
 
 
-def yaw_torque_label(cfg: Mapping[str, Any]) -> str:
-    """The training-only yaw torque of a stored config: ``—`` (none), ``±4 N·m`` (from the first
-    iteration) or ``±4 N·m, ramped over iterations 150-400``."""
-    bound = float(cfg.get("env", {}).get("yaw_torque_max") or 0.0)
-    if bound == 0:
+def push_label(cfg: Mapping[str, Any]) -> str:
+    """The training-only pushes of a stored config: ``—`` (none), e.g. ``yaw ±4 N·m`` (from the
+    first iteration) or ``yaw ±4 N·m, lateral ±15 N, ramped over iterations 150-400``."""
+    env = cfg.get("env", {})
+    torque = float(env.get("yaw_torque_max") or 0.0)
+    force = float(env.get("lateral_force_max") or 0.0)
+    parts = [f"yaw ±{torque:g} N·m"] if torque else []
+    parts += [f"lateral ±{force:g} N"] if force else []
+    if not parts:
         return "—"
     start, end = cfg.get("yaw_torque_ramp") or (0, 0)
-    ramp = f", ramped over iterations {start}-{end}" if end > 0 else ""
-    return f"±{bound:g} N·m{ramp}"
+    ramp = [f"ramped over iterations {start}-{end}"] if end > 0 else []
+    return ", ".join(parts + ramp)
 
 
 def training_budgets(job_dirs: list[Path]) -> dict[str, dict[str, Any]]:
@@ -172,7 +176,7 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str]) 
             "or none"
         )
     members = [budgets.pop(r) for r in runs]
-    for key in ("train_locks", "reward", "batch_per_grad_step", "yaw_torque"):
+    for key in ("train_locks", "reward", "batch_per_grad_step", "pushes"):
         if any(m[key] != members[0][key] for m in members):
             raise SystemExit(f"--pool {arm}: the runs {runs} differ in {key}")
 
@@ -190,7 +194,7 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
     lines = ["", "## Training: locks, budget and reward per method", "",
              "| method | job | train locks | trained seeds | training wall-clock (s) | "
              "env steps per seed | gradient steps per seed | transitions per gradient step | "
-             "reward weights (non-zero) | training yaw torque |",
+             "reward weights (non-zero) | training pushes |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
     def cell(value: float | None, fmt: str, missing: str = "?") -> str:
@@ -202,7 +206,7 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
                      f"{cell(b['wall_s'], '.0f')} | {cell(b['env_steps_per_seed'], '.3g')} | "
                      f"{cell(b.get('grad_steps_per_seed'), '.4g', '—')} | "
                      f"{cell(b.get('batch_per_grad_step'), 'd', '—')} | {weights} | "
-                     f"{b.get('yaw_torque', '—')} |")  # fmt: skip
+                     f"{b.get('pushes', '—')} |")  # fmt: skip
     rewards = {json.dumps({k: v for k, v in sorted(b["reward"].items()) if v})
                for b in budgets.values()}  # fmt: skip
     same = (
@@ -216,8 +220,9 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
         "",
         f"The methods were trained with {same}. Gradient steps and transitions per "
         "gradient step (batch size × tasks per step) are given for the PEARL/SAC runs (—: "
-        "a model-based baseline or a run without those fields). The training yaw torque is a "
-        "random torque on the torso drawn per training episode (no evaluation has it).",
+        "a model-based baseline or a run without those fields). The training pushes are a random "
+        "yaw torque and sideways force on the torso drawn per training episode (no evaluation "
+        "has them).",
     ]
     return lines
 

@@ -1,19 +1,26 @@
-"""Does a trained actor hold its heading against a steady yaw moment? Run one exported seed with
-a constant torque about the world z axis on the torso (N·m, positive turns the nose left), the
-lock's own mean posterior z from a sweep's ``latents.npz``; deterministic policy. A hind-hip
-lock acts on the body much like such a moment: an actor that holds its heading here has the
-reflex the hind-hip locks need; one that turns with the torque lacks it.
+"""Does a trained actor hold its heading against a steady yaw moment, and its path against a
+steady sideways push? Run one exported seed with a constant torque about the world z axis on
+the torso (N·m, positive turns the nose left) and a constant force along the world y axis at
+its CoM (N, positive pushes it to the left), the lock's own mean posterior z from a sweep's
+``latents.npz``; deterministic policy. A hind-hip lock acts on the body much like such a
+moment: an actor that holds its heading here has the reflex the hind-hip locks need; one that
+turns with the torque lacks it. A lock that makes the robot walk sideways is read the same way
+against the force.
 
     python experiments/yaw_torque_probe.py EXPORT EVAL_DIR/latents.npz --seed-index 0 \
         --locks none --torques=-4,-2,0,2,4 --episodes 16 --out OUT.md
+    python experiments/yaw_torque_probe.py EXPORT EVAL_DIR/latents.npz --seed-index 0 \
+        --locks HR_knee --torques 0 --lateral-forces=-20,0,20 --episodes 16 --out OUT.md
 
-Per lock and torque: falls, x-distance (m), mean |yaw| (rad) and the mean signed yaw (rad) over
-all control steps of all episodes. Torque 0 runs the episodes of ``z_substitution.py``'s
-"own" row (same keys).
+Per lock, torque and force: falls, x-distance (m), mean |yaw| (rad), the mean signed yaw (rad)
+over all control steps of all episodes, cos θ of the start-to-end path and its mean signed
+angle (deg, positive: to the left). Torque and force 0 run the episodes of
+``z_substitution.py``'s "own" row (same keys).
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 from pathlib import Path
 
@@ -23,6 +30,7 @@ import numpy as np
 
 from faultquad.common.cli import comma_floats
 from faultquad.envs import faults
+from faultquad.eval import metrics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from probe_common import (  # noqa: E402
@@ -41,34 +49,47 @@ def main(argv: list[str] | None = None) -> int:
         "--torques", type=comma_floats, default="-4,-2,0,2,4",
         help="torques about the world z axis on the torso, N·m, comma-separated",
     )  # fmt: skip
+    parser.add_argument(
+        "--lateral-forces", type=comma_floats, default="0",
+        help="forces along the world y axis at the torso's CoM, N (positive: to the left), "
+        "comma-separated; each runs with every torque",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    torques = args.torques
     policy = load_context_policy(parser, args)
     env = policy.env
 
-    def episode(fault, z, torque, key):
+    def episode(fault, z, torque, force, key):
         state0 = env.reset(key, fault)
-        state0 = state0.replace(data=env.with_yaw_torque(state0.data, torque))
+        state0 = state0.replace(data=env.with_torso_push(state0.data, torque, force))
         return policy_episode(env, state0, lambda state: policy.act(state.obs, z), key)
 
     run = episode_batch(episode, args.episodes)
     lines = [
-        f"# Yaw torque probe: {args.export} (seed slot {args.seed_index}), z from "
-        f"{args.latents} ({policy.method})",
+        f"# Yaw torque and lateral force probe: {args.export} (seed slot {args.seed_index}), "
+        f"z from {args.latents} ({policy.method})",
         "",
         f"{args.episodes} episodes of {env.episode_steps * env.config.ctrl_dt:g} s per row; a "
-        "constant torque about the world z axis on the torso (positive turns the nose left); "
-        "z = the lock's mean posterior z; signed yaw averaged over every control step.",
+        "constant torque about the world z axis on the torso (positive turns the nose left) "
+        "and a constant force along the world y axis at its CoM (positive pushes it left); "
+        "z = the lock's mean posterior z; signed yaw averaged over every control step; path: "
+        "cos θ and the signed angle of the start-to-end vector, mean over episodes.",
         "",
-        "| lock | torque (N·m) | falls | x (m) | yaw (rad) | signed yaw (rad) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| lock | torque (N·m) | lateral force (N) | falls | x (m) | yaw (rad) | signed yaw "
+        "(rad) | cos θ | path angle (deg) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
-        for torque in torques:
-            rec = jax.device_get(run(fault, policy.z("own", lock), jnp.float32(torque)))
+        for torque, force in itertools.product(args.torques, args.lateral_forces):
+            rec = jax.device_get(
+                run(fault, policy.z("own", lock), jnp.float32(torque), jnp.float32(force))
+            )
             signed = float(np.mean(rec["yaw"]))
-            lines.append(f"| {lock} | {torque:g} | {record_criteria(rec)} | {signed:+.3f} |")
+            path = rec["xy"][:, -1] - rec["xy"][:, 0]
+            cos = float(np.mean(metrics.heading_cosine(rec["xy"])))
+            angle = float(np.mean(np.degrees(np.arctan2(path[:, 1], path[:, 0]))))
+            lines.append(f"| {lock} | {torque:g} | {force:g} | {record_criteria(rec)} | "
+                         f"{signed:+.3f} | {cos:.4f} | {angle:+.1f} |")  # fmt: skip
             print(lines[-1], flush=True)
     write_markdown(args.out, lines)
     return 0

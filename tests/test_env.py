@@ -590,22 +590,29 @@ def test_init_yaw_noise_turns_the_start_about_z_and_sweeps_start_straight(env, v
 
 
 @pytest.mark.slow
-def test_yaw_torque_is_a_world_z_torque_on_the_torso_and_mjx_applies_it_as_mujoco(env):
-    """With yaw_torque_max each reset puts a torque drawn in [-max, max] on the torso's world z
-    axis (xfrc_applied, held for the episode): in plain MuJoCo it is the generalised force
-    (0, 0, 0, 0, 0, tau) on the upright free joint, and MJX's rollout under it matches MuJoCo
-    C's. Evaluation configs drop it; bad values are refused."""
-    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0))
+@pytest.mark.parametrize(
+    ("field", "column", "bound", "unit"),
+    [("yaw_torque_max", 5, 3.0, "torque >= 0 N·m"), ("lateral_force_max", 1, 15.0, "force >= 0 N")],
+)
+def test_training_pushes_are_world_frame_wrenches_on_the_torso_as_mujoco_applies_them(
+    env, field, column, bound, unit
+):
+    """With yaw_torque_max (lateral_force_max) each reset puts a torque about the world z axis
+    (a force along the world y axis at the CoM) drawn in [-max, max] on the torso
+    (xfrc_applied, held for the episode): in plain MuJoCo it is the generalised force that
+    mj_applyFT computes for that wrench at the torso's CoM, and MJX's rollout under it matches
+    MuJoCo C's. Evaluation configs drop it; bad values are refused."""
+    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, **{field: bound}))
     keys = jax.random.split(jax.random.PRNGKey(5), N_ENVS)
     fault = _faults(["none", "HL_hip", "none"])
     state = jax.jit(jax.vmap(pushed.reset))(keys, fault, jnp.arange(N_ENVS, dtype=jnp.int32))
     xfrc = np.asarray(state.data.xfrc_applied)
     torso = pushed.mj_model.body("torso").id
-    tau = xfrc[:, torso, 5]
-    assert np.all(np.abs(tau) <= 3.0) and np.all(np.abs(tau) > 1e-3)
-    assert len(set(np.round(tau, 4))) == N_ENVS
+    push = xfrc[:, torso, column]
+    assert np.all(np.abs(push) <= bound) and np.all(np.abs(push) > 1e-3)
+    assert len(set(np.round(push, 4))) == N_ENVS
     others = xfrc.copy()
-    others[:, torso, 5] = 0.0
+    others[:, torso, column] = 0.0
     assert not np.any(others)
     # the joints and pose are those of the reset without it (same key)
     plain = jax.jit(jax.vmap(env.reset))(keys, fault, jnp.arange(N_ENVS, dtype=jnp.int32))
@@ -616,11 +623,13 @@ def test_yaw_torque_is_a_world_z_torque_on_the_torso_and_mjx_applies_it_as_mujoc
     d.qpos[:] = np.asarray(state.data.qpos[0], np.float64)
     mujoco.mj_forward(m, d)
     free = d.qfrc_smooth.copy()
+    want = np.zeros(m.nv)
+    wrench = np.asarray(xfrc[0, torso], np.float64)
+    mujoco.mj_applyFT(m, d, wrench[:3], wrench[3:], d.xipos[torso].copy(), torso, want)
     d.xfrc_applied[:] = xfrc[0]
     mujoco.mj_forward(m, d)
-    want = np.zeros(m.nv)
-    want[5] = tau[0]
     np.testing.assert_allclose(d.qfrc_smooth - free, want, atol=1e-9)
+    assert abs(want[column]) > 1e-3  # the free joint's world-frame dof of the push
 
     targets = np.tile(robot.J_INIT, (10, 1))
     step = jax.jit(jax.vmap(pushed.step))
@@ -643,30 +652,35 @@ def test_yaw_torque_is_a_world_z_torque_on_the_torso_and_mjx_applies_it_as_mujoc
     from faultquad.eval.sources import reference_source
 
     cfg = reference_source(pushed.config).env_config
-    assert cfg.yaw_torque_max == 0.0 and cfg.init_yaw_noise == 0.0
+    assert getattr(cfg, field) == 0.0 and cfg.init_yaw_noise == 0.0
     assert cfg.reward == pushed.config.reward
     for bad in (-1.0, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="EnvConfig.yaw_torque_max must be a finite torque"):
-            dataclasses.replace(CFG, yaw_torque_max=bad)
+        with pytest.raises(ValueError, match=f"EnvConfig.{field} must be a finite {unit}"):
+            dataclasses.replace(CFG, **{field: bad})
 
 
-def test_yaw_torque_scale_scales_the_drawn_torque_and_nothing_else():
-    """A trainer's ramp: ``reset(..., yaw_torque_scale=s)`` puts s times the torque that the
-    same key draws at full scale, the rest of the episode unchanged; ``VecEnv`` passes one
-    scale to the envs it resets (``step``) or starts (``reset``)."""
-    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0))
+def test_push_scale_scales_the_drawn_pushes_and_nothing_else():
+    """A trainer's ramp: ``reset(..., push_scale=s)`` puts s times the torque and the lateral
+    force that the same key draws at full scale, the rest of the episode unchanged (the torque
+    drawn is the one a config without the force draws); ``VecEnv`` passes one scale to the envs
+    it resets (``step``) or starts (``reset``)."""
+    pushed = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0, lateral_force_max=15.0))
     fault = _faults(["none", "HL_hip", "none"])
     keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
     ids = jnp.arange(N_ENVS, dtype=jnp.int32)
     reset = jax.jit(jax.vmap(pushed.reset, in_axes=(0, 0, 0, None, None)), static_argnums=3)
     torso = pushed.mj_model.body("torso").id
     full = reset(keys, fault, ids, True, 1.0)
-    tau = np.asarray(full.data.xfrc_applied[:, torso, 5])
-    assert np.all(np.abs(tau) > 1e-3)
+    wrench = np.asarray(full.data.xfrc_applied[:, torso])
+    assert np.all(np.abs(wrench[:, [1, 5]]) > 1e-3)
+    assert np.all(np.abs(wrench[:, 1]) <= 15.0) and not np.any(wrench[:, [0, 2, 3, 4]])
+    torque_only = E.FaultQuadEnv(dataclasses.replace(CFG, yaw_torque_max=3.0))
+    alone = jax.jit(jax.vmap(torque_only.reset))(keys, fault, ids)
+    np.testing.assert_array_equal(np.asarray(alone.data.xfrc_applied[:, torso, 5]), wrench[:, 5])
     for scale in (0.0, 0.25):
         part = reset(keys, fault, ids, True, jnp.float32(scale))
         np.testing.assert_allclose(
-            np.asarray(part.data.xfrc_applied[:, torso, 5]), scale * tau, rtol=1e-6
+            np.asarray(part.data.xfrc_applied[:, torso]), scale * wrench, rtol=1e-6
         )
         np.testing.assert_array_equal(np.asarray(part.data.qpos), np.asarray(full.data.qpos))
         np.testing.assert_array_equal(np.asarray(part.obs), np.asarray(full.obs))

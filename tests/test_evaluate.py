@@ -690,16 +690,21 @@ def test_context_probes_run_an_export(
             if r.startswith("| HR_knee |")]  # fmt: skip
     assert rows == [["measured", "own"], ["measured", "zero"],
                     ["reference", "own"], ["reference", "zero"]]  # fmt: skip
-    # the yaw torque probe: torque 0 runs z_substitution's "own" episodes; a torque turns the
-    # nose its way (positive: left, positive yaw)
+    # the yaw torque probe: torque and force 0 run z_substitution's "own" episodes; a torque
+    # turns the nose its way (positive: left, positive yaw), a force pushes the path its way
     ytp = load_experiment("yaw_torque_probe")
     out_t = tmp_path / "t.md"
-    assert ytp.main([*common, "--locks", "HR_knee", "--torques=-4,0,4", "--out", str(out_t)]) == 0
+    argv = ["--locks", "HR_knee", "--torques=-4,0,4", "--lateral-forces=-60,0,60"]
+    assert ytp.main([*common, *argv, "--out", str(out_t)]) == 0
     rows_t = [r.split(" | ") for r in out_t.read_text().splitlines() if r.startswith("| HR_knee |")]
-    assert [r[1] for r in rows_t] == ["-4", "0", "4"]
-    assert rows_t[1][2:5] == zsub_own[2:5]  # falls, x, yaw of the same episodes
-    signed = [float(r[5].strip(" |")) for r in rows_t]
+    assert [(r[1], r[2]) for r in rows_t] == [(t, f) for t in ("-4", "0", "4")
+                                               for f in ("-60", "0", "60")]  # fmt: skip
+    assert rows_t[4][3:6] == zsub_own[2:5]  # falls, x, yaw of the same episodes
+    signed = [float(rows_t[i][6]) for i in (1, 4, 7)]  # force 0
     assert signed[0] < signed[1] < signed[2]
+    angle = [float(rows_t[i][8].strip(" |")) for i in (3, 4, 5)]  # torque 0
+    assert angle[0] < angle[1] < angle[2]
+    assert all(-1.0 <= float(r[7]) <= 1.0 for r in rows_t)  # cos θ
     with pytest.raises(SystemExit):
         ytp.main([*common, "--locks", "HR_knee", "--torques", "2,x", "--out", str(out_t)])
     assert "argument --torques: '2,x': expected comma-separated finite numbers" in (
@@ -912,12 +917,12 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     text = out.read_text()
     # (10 - 2 warm-up iterations) x 25 gradient steps; 256 transitions x the 4 training tasks
     row = "| arm | runs_train | train | 2 | 150 | 500 | 200 | 1024 | pose 0.3 | "
-    assert row + "±4 N·m, ramped over iterations 150-400 |" in text
+    assert row + "yaw ±4 N·m, ramped over iterations 150-400 |" in text
     assert "| arm | 2 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.020 ± 0.000 | 0.00 ± 0.00 | 8/8 |" in text
     with pytest.raises(SystemExit, match="differ in train_locks"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[2], "--pool", "arm=a,b",
                     "--out", str(out)])  # fmt: skip
-    with pytest.raises(SystemExit, match="differ in yaw_torque"):
+    with pytest.raises(SystemExit, match="differ in pushes"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], runs[3], "--pool", "arm=a,b",
                     "--out", str(out)])  # fmt: skip
     with pytest.raises(SystemExit, match=r"no run folder for \['b'\]"):

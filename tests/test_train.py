@@ -222,8 +222,10 @@ def test_yaw_torque_ramp_schedule_and_its_checks(tmp_path):
     assert off.yaw_torque_scale(jnp.int32(0)) == 1.0
     with pytest.raises(ValueError, match=r"yaw_torque_ramp=\(5, 2\) must be START,END"):
         tiny(tmp_path, env=torque, yaw_torque_ramp=(5, 2))
-    with pytest.raises(ValueError, match="ramps a yaw torque that is off"):
+    with pytest.raises(ValueError, match="ramps pushes that are off"):
         tiny(tmp_path, yaw_torque_ramp=(0, 10))
+    force_only = tiny(tmp_path, env=EnvConfig(lateral_force_max=10.0), yaw_torque_ramp=(0, 10))
+    assert force_only.yaw_torque_ramp == (0, 10)
 
 
 @pytest.mark.slow

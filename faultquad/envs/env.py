@@ -154,6 +154,14 @@ class EnvConfig:
             "on any leg set; evaluation sweeps run without it (ours)"
         },
     )
+    lateral_force_max: float = field(
+        default=0.0,
+        metadata={
+            "help": "a constant force (N, along the world y axis) at the torso's CoM, drawn per "
+            "episode uniformly in [-max, max], for training: a persistent sideways push on any "
+            "leg set; evaluation sweeps run without it (ours)"
+        },
+    )
     contact_force_threshold: float = field(
         default=5.0, metadata={"help": "vertical foot force (N) above which a foot is in contact"}
     )
@@ -196,11 +204,19 @@ class EnvConfig:
                 f"EnvConfig.yaw_torque_max must be a finite torque >= 0 N·m, got "
                 f"{self.yaw_torque_max}"
             )
+        if not 0 <= self.lateral_force_max < math.inf:
+            raise ValueError(
+                f"EnvConfig.lateral_force_max must be a finite force >= 0 N, got "
+                f"{self.lateral_force_max}"
+            )
 
     def for_evaluation(self) -> EnvConfig:
         """This config without its training-only perturbations (``init_yaw_noise``,
-        ``yaw_torque_max``): what every evaluation runs, as Table III's episodes do."""
-        return dataclasses.replace(self, init_yaw_noise=0.0, yaw_torque_max=0.0)
+        ``yaw_torque_max``, ``lateral_force_max``): what every evaluation runs, as Table III's
+        episodes do."""
+        return dataclasses.replace(
+            self, init_yaw_noise=0.0, yaw_torque_max=0.0, lateral_force_max=0.0
+        )
 
 
 @struct.dataclass
@@ -464,13 +480,20 @@ class FaultQuadEnv:
         eq_data = self.mjx_model.eq_data.at[:, 0].set(fault.lock_angle)
         return self.mjx_model.replace(eq_data=eq_data)
 
-    def with_yaw_torque(self, data: mjx.Data, torque: jax.Array) -> mjx.Data:
+    def with_torso_push(
+        self,
+        data: mjx.Data,
+        yaw_torque: jax.Array | float = 0.0,
+        lateral_force: jax.Array | float = 0.0,
+    ) -> mjx.Data:
         """``data`` with a torque (N·m) about the world z axis on the torso (positive turns the
-        nose left) as its only applied force. ``xfrc_applied`` rows are (force, torque) in the
-        world frame at the body's CoM; a state field of mjx.Data, so the torque holds for the
+        nose left) and a force (N) along the world y axis at its CoM (positive pushes it to the
+        left) as its only applied forces. ``xfrc_applied`` rows are (force, torque) in the
+        world frame at the body's CoM; a state field of mjx.Data, so the push holds for the
         whole episode."""
         xfrc = jnp.zeros_like(data.xfrc_applied)
-        return data.replace(xfrc_applied=xfrc.at[self._torso_body_id, 5].set(torque))
+        xfrc = xfrc.at[self._torso_body_id, 1].set(lateral_force)
+        return data.replace(xfrc_applied=xfrc.at[self._torso_body_id, 5].set(yaw_torque))
 
     def foot_force_z(self, data: mjx.Data) -> jax.Array:
         """Normal force (N) of each foot's floor contact (the floor is horizontal)."""
@@ -504,12 +527,14 @@ class FaultQuadEnv:
         fault: Fault,
         task_id: jax.Array | int = -1,
         kinematics: bool = True,
-        yaw_torque_scale: jax.Array | float = 1.0,
+        push_scale: jax.Array | float = 1.0,
     ) -> State:
         """A fresh episode in the standing pose (with small joint noise) under ``fault``.
 
-        ``yaw_torque_scale`` in [0, 1] scales the episode's yaw torque (drawn in
-        ``[-yaw_torque_max, yaw_torque_max]``; no effect when that is 0): a trainer's schedule.
+        ``push_scale`` in [0, 1] scales the episode's training pushes, its yaw torque (drawn in
+        ``[-yaw_torque_max, yaw_torque_max]``) and its lateral force (in
+        ``[-lateral_force_max, lateral_force_max]``; no effect where those are 0): a trainer's
+        schedule.
 
         ``kinematics=False`` skips ``mjx.kinematics``: only the state fields of ``data``
         (:data:`DATA_STATE_FIELDS`) are then those of the new pose, the derived ones (``xpos``,
@@ -543,12 +568,18 @@ class FaultQuadEnv:
             eq_active=locked0,
             time=jnp.zeros_like(self._home_data.time),
         )
-        if cfg.yaw_torque_max > 0:  # a static branch, as the heading noise's
+        if cfg.yaw_torque_max > 0 or cfg.lateral_force_max > 0:  # static, as the heading noise
             torque = jax.random.uniform(
                 jax.random.fold_in(noise_rng, 2), (),
                 minval=-cfg.yaw_torque_max, maxval=cfg.yaw_torque_max,
             )  # fmt: skip
-            data = self.with_yaw_torque(data, yaw_torque_scale * torque)
+            force = 0.0
+            if cfg.lateral_force_max > 0:  # its own key: the torques drawn stay the same
+                force = jax.random.uniform(
+                    jax.random.fold_in(noise_rng, 3), (),
+                    minval=-cfg.lateral_force_max, maxval=cfg.lateral_force_max,
+                )  # fmt: skip
+            data = self.with_torso_push(data, push_scale * torque, push_scale * force)
         if kinematics:
             data = mjx.kinematics(model, data)
         foot_force = jnp.full((robot.NUM_LEGS,), robot.TOTAL_MASS * 9.81 / 4, jnp.float32)
@@ -715,25 +746,23 @@ class VecEnv:
         self.lock_angle_spread = float(lock_angle_spread)
 
     def _reset_one(
-        self, rng: jax.Array, kinematics: bool = True, yaw_torque_scale: jax.Array | float = 1.0
+        self, rng: jax.Array, kinematics: bool = True, push_scale: jax.Array | float = 1.0
     ) -> State:
         fault_rng, reset_rng = jax.random.split(rng)
         task_id, fault = self.fault_set.sample(fault_rng, lock_angle_spread=self.lock_angle_spread)
         return self.env.reset(
-            reset_rng, fault, task_id, kinematics=kinematics, yaw_torque_scale=yaw_torque_scale
+            reset_rng, fault, task_id, kinematics=kinematics, push_scale=push_scale
         )
 
-    def reset(self, rng: jax.Array, yaw_torque_scale: jax.Array | float = 1.0) -> State:
+    def reset(self, rng: jax.Array, push_scale: jax.Array | float = 1.0) -> State:
         """Reset all ``num_envs`` environments, each with a fault drawn uniformly
-        (``yaw_torque_scale``: see :meth:`FaultQuadEnv.reset`)."""
-        one = functools.partial(self._reset_one, yaw_torque_scale=yaw_torque_scale)
+        (``push_scale``: see :meth:`FaultQuadEnv.reset`)."""
+        one = functools.partial(self._reset_one, push_scale=push_scale)
         return jax.vmap(one)(jax.random.split(rng, self.num_envs))
 
-    def step(
-        self, state: State, action: jax.Array, yaw_torque_scale: jax.Array | float = 1.0
-    ) -> State:
+    def step(self, state: State, action: jax.Array, push_scale: jax.Array | float = 1.0) -> State:
         """Step every environment; those that are done are reset with a newly drawn fault
-        (their new episodes' yaw torque scaled by ``yaw_torque_scale``, one for the batch).
+        (their new episodes' training pushes scaled by ``push_scale``, one for the batch).
 
         The reset costs no kinematics and no select over the derived fields of ``data``: a done
         environment gets the new episode's :data:`DATA_STATE_FIELDS`, observation and ``info``,
@@ -747,7 +776,7 @@ class VecEnv:
         def one(s: State, a: jax.Array) -> tuple[State, State, jax.Array]:
             stepped, exploded = self.env.step_unchecked(s, a)
             rng, reset_rng = jax.random.split(stepped.info["rng"])
-            fresh = self._reset_one(reset_rng, False, yaw_torque_scale)  # done and exploded
+            fresh = self._reset_one(reset_rng, False, push_scale)  # done and exploded
             zero = jnp.float32(0.0)
             # The transition's own record; an exploded one is flagged, zeroed and not learnt.
             record = {

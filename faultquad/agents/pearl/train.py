@@ -91,9 +91,9 @@ class TrainConfig:
     yaw_torque_ramp: tuple[int, int] = field(
         default=(0, 0),
         metadata={
-            "help": "training only: START,END iterations over which the bound of the episodes' "
-            "yaw torque (env.yaw_torque_max) grows linearly from 0 to full (0 before START); "
-            "0,0: full from the first iteration"
+            "help": "training only: START,END iterations over which the bounds of the "
+            "episodes' pushes (env.yaw_torque_max, env.lateral_force_max) grow linearly from 0 "
+            "to full (0 before START); 0,0: full from the first iteration"
         },
     )
     iterations: int = field(default=80, metadata={"help": "training iterations"})
@@ -200,10 +200,11 @@ class TrainConfig:
                 f"TrainConfig.yaw_torque_ramp=({start}, {end}) must be START,END iterations with "
                 "0 <= START <= END"
             )
-        if end > 0 and self.env.yaw_torque_max == 0:
+        if end > 0 and self.env.yaw_torque_max == 0 and self.env.lateral_force_max == 0:
             raise ValueError(
-                f"TrainConfig.yaw_torque_ramp=({start}, {end}) ramps a yaw torque that is off: "
-                "set env.yaw_torque_max > 0 (N·m) or leave the ramp at 0,0"
+                f"TrainConfig.yaw_torque_ramp=({start}, {end}) ramps pushes that are off: set "
+                "env.yaw_torque_max > 0 (N·m) or env.lateral_force_max > 0 (N), or leave the "
+                "ramp at 0,0"
             )
         if self.collection not in COLLECTIONS:
             raise ValueError(
@@ -422,8 +423,9 @@ class Trainer:
         return self.config.explore_steps if explore else 0
 
     def yaw_torque_scale(self, iteration: jax.Array) -> jax.Array | float:
-        """The fraction of ``env.yaw_torque_max`` that episodes starting in ``iteration`` (from
-        0) draw their yaw torque from: ``config.yaw_torque_ramp``, linear from START to END."""
+        """The fraction of ``env.yaw_torque_max`` (and of ``env.lateral_force_max``) that
+        episodes starting in ``iteration`` (from 0) draw their pushes from:
+        ``config.yaw_torque_ramp``, linear from START to END."""
         start, end = self.config.yaw_torque_ramp
         if end == 0:
             return 1.0
