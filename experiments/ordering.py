@@ -206,7 +206,7 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
                      f"{cell(b['wall_s'], '.0f')} | {cell(b['env_steps_per_seed'], '.3g')} | "
                      f"{cell(b.get('grad_steps_per_seed'), '.4g', '—')} | "
                      f"{cell(b.get('batch_per_grad_step'), 'd', '—')} | {weights} | "
-                     f"{b.get('pushes', '—')} |")  # fmt: skip
+                     f"{b['pushes']} |")  # fmt: skip
     rewards = {json.dumps({k: v for k, v in sorted(b["reward"].items()) if v})
                for b in budgets.values()}  # fmt: skip
     same = (

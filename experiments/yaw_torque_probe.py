@@ -34,11 +34,11 @@ from faultquad.eval import metrics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from probe_common import (  # noqa: E402
+    criteria,
     episode_batch,
     load_context_policy,
     policy_episode,
     probe_parser,
-    record_criteria,
     write_markdown,
 )
 
@@ -84,11 +84,12 @@ def main(argv: list[str] | None = None) -> int:
             rec = jax.device_get(
                 run(fault, policy.z("own", lock), jnp.float32(torque), jnp.float32(force))
             )
+            per_episode = metrics.episode_metrics(rec["xy"], rec["yaw"], rec["fallen"])
             signed = float(np.mean(rec["yaw"]))
+            cos = float(np.mean(per_episode["cos_theta"]))
             path = rec["xy"][:, -1] - rec["xy"][:, 0]
-            cos = float(np.mean(metrics.heading_cosine(rec["xy"])))
             angle = float(np.mean(np.degrees(np.arctan2(path[:, 1], path[:, 0]))))
-            lines.append(f"| {lock} | {torque:g} | {force:g} | {record_criteria(rec)} | "
+            lines.append(f"| {lock} | {torque:g} | {force:g} | {criteria(per_episode)} | "
                          f"{signed:+.3f} | {cos:.4f} | {angle:+.1f} |")  # fmt: skip
             print(lines[-1], flush=True)
     write_markdown(args.out, lines)

@@ -549,7 +549,7 @@ class Trainer:
         params = ts.agent.params
         w = self.window_steps
         rows = jnp.arange(num_envs)
-        torque_scale = self.yaw_torque_scale(ts.iteration)
+        push_scale = self.yaw_torque_scale(ts.iteration)
 
         def next_latents(
             lat: EnvLatents,
@@ -615,7 +615,7 @@ class Trainer:
                 )
             else:
                 action, _ = nets.policy_sample(self.networks, params.actor, obs, z, k_act)
-            nxt = self.vec.step(env_state, action, torque_scale)
+            nxt = self.vec.step(env_state, action, push_scale)
             valid = nxt.info["nan_reset"] == 0
             transition = Transition(
                 obs=obs,
@@ -659,7 +659,7 @@ class Trainer:
             **{k: mean(jnp.mean(stats[k])) for k in stats if k.startswith("reward/")},
         }
         if cfg.yaw_torque_ramp[1] > 0:  # logged only where a ramp runs
-            metrics["env/yaw_torque_scale"] = torque_scale
+            metrics["env/yaw_torque_scale"] = push_scale
         new = ts.replace(
             env_state=env_state,
             replay=replay,
