@@ -18,8 +18,9 @@
 #                                               of training (default 300, compilation included;
 #                                               ref_sac and noref_sac with --meta-batch 4),
 #                                               export of every seed, eval (extra TRAIN_FLAGS
-#                                               pass through, e.g. --env.reward.heading 0: the
-#                                               paper's six reward terms only)
+#                                               pass through, e.g. --env.reward.heading 0
+#                                               --env.reward.pose 0 --env.reward.heading-abs 0:
+#                                               the paper's six reward terms only)
 #   ref_sac_train                               Ref+SAC trained on the front-leg locks only (the
 #                                               training set of ref_metarl): what the context adds
 #   mb                                          GrBAL and ReBAL (experiments/configs/gpu_*.toml,
@@ -40,9 +41,11 @@
 #                                               (EXPORT_SEEDS: how many; for the CPU
 #                                               diagnoses), eval of the run;
 #                                               e.g. TRAIN_FLAGS="--env.reward.heading 0
-#                                               --env.reward.pose 0" ... ab six_terms (the
-#                                               paper's six terms alone; pose 0 = the arms
-#                                               before pose became 0.3; --env.yaw-torque-max 0
+#                                               --env.reward.pose 0 --env.reward.heading-abs 0"
+#                                               ... ab six_terms (the paper's six terms alone;
+#                                               pose 0 = the arms before pose became 0.3,
+#                                               heading-abs 0 the arms before it became 0.5;
+#                                               --env.yaw-torque-max 0
 #                                               --yaw-torque-ramp 0,0 = the arms before the
 #                                               ramped yaw torque); TRAIN_FLAGS="--seed 1"
 #                                               gives 5 more independent seeds (join them

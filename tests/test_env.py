@@ -517,6 +517,28 @@ def test_heading_term_closed_form_and_weight():
     assert float(diff) == pytest.approx(-1.0 * 0.09, abs=1e-6)
 
 
+def test_heading_abs_term_closed_form_and_weight():
+    """Our heading_abs term is -|wrapped yaw| (rad), weight 0.5 by default (tuned); its slope
+    keeps its size near yaw 0, where the quadratic term's fades; reward_from_obs (the MPC
+    baselines' reward) includes it with the env's weight."""
+    yaw = jnp.asarray([0.0, 0.3, -0.3, 2 * np.pi + 0.1, -np.pi + 0.05])
+    expected = -np.array([0.0, 0.3, 0.3, 0.1, np.pi - 0.05])
+    got = np.asarray(jax.vmap(E.reward_heading_abs)(yaw))
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    slope = jax.grad(E.reward_heading_abs)
+    assert float(slope(0.01)) == pytest.approx(-1.0) and float(slope(-0.01)) == pytest.approx(1.0)
+    assert E.EnvConfig().reward.heading_abs == 0.5
+    assert "heading_abs" in E.OBS_REWARD_TERMS
+    obs = np.zeros(E.OBS_SIZE, np.float32)
+    obs[E.OBS_SLICES["rpy"]] = [0.0, 0.0, -0.2]
+    on = E.EnvConfig()
+    off = dataclasses.replace(on, reward=dataclasses.replace(on.reward, heading_abs=0.0))
+    diff = E.reward_from_obs(obs, jnp.asarray(obs), on) - E.reward_from_obs(
+        obs, jnp.asarray(obs), off
+    )
+    assert float(diff) == pytest.approx(-0.5 * 0.2, abs=1e-6)
+
+
 def test_pose_term_closed_form_and_in_the_obs_reward():
     """Our pose term is -sum_j (q_j - J_init_j)^2 (rad^2), weight 0.3 by default; it reads the
     observed joint angles, so reward_from_obs (the MPC baselines' reward) has it too."""

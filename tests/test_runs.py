@@ -33,6 +33,7 @@ from faultquad.training.checkpoints import (
     CheckpointMismatchError,
     CheckpointStore,
     CheckpointWarning,
+    is_reward_metric,
     latest_valid_checkpoint,
     restore_checkpoint,
 )
@@ -538,6 +539,31 @@ def test_checkpoint_target_mismatch_is_clear(tmp_path: Path) -> None:
     del fewer["lr_scale"]
     with pytest.raises(CheckpointMismatchError, match="not in target: \\['lr_scale'\\]"):
         store.restore(1, fewer)
+
+
+def test_a_leaf_the_checkpoint_lacks_restores_as_zeros_only_where_allowed(tmp_path: Path) -> None:
+    """A run stored before a reward term existed lacks that term's episode-sum leaf: with
+    ``fill_missing`` naming such leaves it restores (the new leaf zero, every other leaf bit for
+    bit); any other missing leaf, or no ``fill_missing``, stays a mismatch."""
+    store = CheckpointStore(tmp_path, max_to_keep=None)
+    store.save(1, _state(1), {})
+    newer = {**_state(), "env": {"metrics": {"reward/new_term": jnp.ones(3, jnp.float32)}}}
+    assert is_reward_metric("['env']['metrics']['reward/new_term']")
+    assert is_reward_metric(".env_state.metrics['reward/heading_abs']")  # the trainers' form
+    assert not is_reward_metric("['env']['metrics']['episode_length']")
+    tree, _ = store.restore(1, newer, is_reward_metric)
+    np.testing.assert_array_equal(tree["env"]["metrics"]["reward/new_term"], np.zeros(3))
+    assert tree["env"]["metrics"]["reward/new_term"].dtype == jnp.float32
+    _assert_bit_equal({k: v for k, v in tree.items() if k != "env"}, _state(1))
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), newer["env"])
+    step, tree2, _ = store.restore_latest({**_state(), "env": abstract}, is_reward_metric)
+    assert step == 1
+    np.testing.assert_array_equal(tree2["env"]["metrics"]["reward/new_term"], np.zeros(3))
+    with pytest.raises(CheckpointMismatchError, match=r"missing in checkpoint: \['env'\]"):
+        store.restore(1, newer)
+    other = {**_state(), "env": {"metrics": {"episode_length": jnp.ones(3)}}}
+    with pytest.raises(CheckpointMismatchError, match="missing in checkpoint"):
+        store.restore(1, other, is_reward_metric)
 
 
 def _data_files(step_dir: Path) -> list[Path]:

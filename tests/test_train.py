@@ -170,14 +170,14 @@ def test_cli_bad_values_name_the_field(argv, message, capsys, tmp_path):
 
 
 def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
-    """The heading and pose weights' defaults are 1.0 and 0.3 (tuned); a run directory or
-    export written before a term existed (no ``env.reward.<term>``) must still load with 0, or
-    its rewards (which the encoder reads) would change under it."""
+    """The heading, pose and heading_abs weights' defaults are 1.0, 0.3 and 0.5 (tuned); a run
+    directory or export written before a term existed (no ``env.reward.<term>``) must still
+    load with 0, or its rewards (which the encoder reads) would change under it."""
     from faultquad.agents.mb import train as train_mb
     from faultquad.envs import env as fq_env
 
     TrainConfig = train.TrainConfig
-    for term, default in (("heading", 1.0), ("pose", 0.3)):
+    for term, default in (("heading", 1.0), ("pose", 0.3), ("heading_abs", 0.5)):
         assert getattr(TrainConfig().env.reward, term) == default
         assert getattr(train_mb.MBTrainConfig().env.reward, term) == default
         for cls in (TrainConfig, train_mb.MBTrainConfig):
@@ -188,12 +188,12 @@ def test_configs_stored_before_the_heading_and_pose_terms_keep_them_off():
             assert getattr(user, term) == default
     # an env section stored by the first design: capped terms (1) and (3), no later terms
     env_section = config_to_dict(TrainConfig().env)
-    for late in ("heading", "velocity_tracking", "foot_forward", "pose"):
+    for late in ("heading", "velocity_tracking", "foot_forward", "pose", "heading_abs"):
         del env_section["reward"][late]
     env_section["reward"].update(forward_velocity=1.0, foot_direction=0.1)
     loaded = config_from_dict(fq_env.EnvConfig, env_section, stored=True).reward
     assert (loaded.heading, loaded.velocity_tracking, loaded.foot_forward) == (0.0, 0.0, 0.0)
-    assert loaded.pose == 0.0
+    assert loaded.pose == loaded.heading_abs == 0.0
     assert (loaded.forward_velocity, loaded.foot_direction) == (1.0, 0.1)
     today = fq_env.EnvConfig().reward  # the tracking forms replace the capped ones
     assert (today.velocity_tracking, today.forward_velocity) == (1.0, 0.0)

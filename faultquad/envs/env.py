@@ -41,6 +41,7 @@ REWARD_TERMS: tuple[str, ...] = (
     "heading",
     "overspeed",
     "pose",
+    "heading_abs",
 )
 #: The terms a function of the observation alone (:func:`reward_from_obs`).
 OBS_REWARD_TERMS: tuple[str, ...] = tuple(
@@ -53,9 +54,9 @@ OBS_REWARD_TERMS: tuple[str, ...] = tuple(
 class RewardConfig:
     """Weights of the reward terms (docs/training.md, "Reward"): the paper's six (§III-A),
     terms (1) and (3) each in two forms (the default forms do not pay for running faster than
-    v_d), and ``heading``, ``overspeed`` and ``pose`` (ours); each term's unit is in its
-    docstring. A field added after runs were stored carries the weight those runs had in its
-    ``stored_default`` metadata."""
+    v_d), and ``heading``, ``overspeed``, ``pose`` and ``heading_abs`` (ours); each term's unit
+    is in its docstring. A field added after runs were stored carries the weight those runs had
+    in its ``stored_default`` metadata."""
 
     velocity_tracking: float = field(
         default=1.0,
@@ -109,6 +110,14 @@ class RewardConfig:
         metadata={
             "help": "weight of -sum_j (q_j - J_init_j)^2 (rad^2): the walking posture's "
             "distance from the standing pose, where the locks sit (ours)",
+            fields.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
+        },
+    )
+    heading_abs: float = field(
+        default=0.5,  # tuned: removes the steady nose offsets of a few degrees (docs/training.md)
+        metadata={
+            "help": "weight of -|yaw| (rad), yaw from the commanded heading +x (ours): unlike "
+            "the quadratic heading term its pull does not fade near yaw 0",
             fields.STORED_DEFAULT: 0.0,  # runs and exports written before the term existed
         },
     )
@@ -317,10 +326,21 @@ def reward_foot_contact(foot_contact: jax.Array) -> jax.Array:
     return jnp.mean(foot_contact)
 
 
+def _wrap_angle(angle: jax.Array) -> jax.Array:
+    """An angle (rad) wrapped to (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
 def reward_heading(yaw: jax.Array) -> jax.Array:
     """Ours (not in the paper): -(yaw wrapped to (-pi, pi])^2, rad^2; commanded heading +x."""
-    wrapped = jnp.arctan2(jnp.sin(yaw), jnp.cos(yaw))
-    return -(wrapped**2)
+    return -(_wrap_angle(yaw) ** 2)
+
+
+def reward_heading_abs(yaw: jax.Array) -> jax.Array:
+    """Ours (not in the paper): -|yaw wrapped to (-pi, pi]|, rad. Its
+    gradient keeps its size near yaw 0, where the quadratic :func:`reward_heading` pays
+    almost nothing for a steady offset of a few degrees."""
+    return -jnp.abs(_wrap_angle(yaw))
 
 
 def reward_pose(joint_pos: jax.Array) -> jax.Array:
@@ -390,6 +410,7 @@ def reward_terms(cfg: EnvConfig, q: StepQuantities) -> dict[str, jax.Array]:
         "heading": reward_heading(q.rpy[2]),
         "overspeed": reward_overspeed(q.base_vel_world, v_d),
         "pose": reward_pose(q.joint_pos),
+        "heading_abs": reward_heading_abs(q.rpy[2]),
     }
     return {k: getattr(w, k) * unweighted[k] for k in REWARD_TERMS}
 

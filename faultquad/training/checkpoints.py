@@ -1,7 +1,9 @@
 """Orbax checkpoints of whole training states, with integrity manifests.
 
 `CheckpointStore` saves, verifies and restores steps (`latest_valid_checkpoint` and
-`restore_checkpoint` for a directory); its errors derive from `CheckpointError`. Also here: the
+`restore_checkpoint` for a directory); its errors derive from `CheckpointError`;
+`is_reward_metric` names the leaves a checkpoint written before a reward term existed may lack
+(restored as zeros where a caller passes it as ``fill_missing``). Also here: the
 routing of Orbax/absl/asyncio log records to DEBUG that `training_session` writes to train.log.
 """
 
@@ -22,7 +24,7 @@ import time
 import traceback
 import uuid
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -39,6 +41,7 @@ __all__ = [
     "CheckpointSaveError",
     "CheckpointStore",
     "CheckpointWarning",
+    "is_reward_metric",
     "latest_valid_checkpoint",
     "restore_checkpoint",
 ]
@@ -206,6 +209,20 @@ def _canonical(obj: Any) -> bytes:
 
 def _leaf_name(i: int) -> str:
     return f"{i:06d}"
+
+
+#: Which target leaves (``jax.tree_util.keystr`` paths) a checkpoint may lack: restored as zeros.
+FillMissing = Callable[[str], bool]
+
+_REWARD_METRIC = re.compile(r"(?:\.metrics|\['metrics'\])\['reward/[^']+'\]$")
+
+
+def is_reward_metric(path: str) -> bool:
+    """Whether ``path`` is an env state's per-episode sum of one reward term
+    (``...metrics['reward/<term>']``). A run stored before a term was added lacks its leaf; as
+    a ``fill_missing`` it restores as zero (only the logged episode sums in flight at the
+    checkpoint miss that term; nothing the policy or the learning reads)."""
+    return _REWARD_METRIC.search(path) is not None
 
 
 class CheckpointStore:
@@ -427,10 +444,14 @@ class CheckpointStore:
             )
         return manifest
 
-    def _check_target(self, step: int, manifest: dict[str, Any], target: Any) -> None:
+    def _check_target(
+        self, step: int, manifest: dict[str, Any], target: Any, fill_missing: FillMissing | None
+    ) -> None:
         flat, _ = jax.tree_util.tree_flatten_with_path(target)
         want = {jax.tree_util.keystr(p): _leaf_spec(x) for p, x in flat}
         have = {e["path"]: (tuple(e["shape"]), e["dtype"]) for e in manifest["leaves"]}
+        if fill_missing is not None:
+            want = {p: v for p, v in want.items() if p in have or not fill_missing(p)}
         problems = [f"missing in checkpoint: {p}" for p in want if p not in have]
         problems += [f"in checkpoint but not in target: {p}" for p in have if p not in want]
         problems += [
@@ -448,11 +469,13 @@ class CheckpointStore:
                 + more
             )
 
-    def _load(self, step: int, target: Any = None) -> tuple[list[np.ndarray], dict, dict]:
+    def _load(
+        self, step: int, target: Any = None, fill_missing: FillMissing | None = None
+    ) -> tuple[list[np.ndarray], dict, dict]:
         """Read and fully verify a step; returns (leaf arrays, extra, manifest)."""
         manifest = self._read_manifest(step)
         if target is not None:
-            self._check_target(step, manifest, target)
+            self._check_target(step, manifest, target, fill_missing)
         ocp = self._ocp
         names = [_STEP_LEAF] + [
             _leaf_name(i) for i, e in enumerate(manifest["leaves"]) if math.prod(e["data_shape"])
@@ -508,9 +531,18 @@ class CheckpointStore:
 
     @staticmethod
     def _rebuild(target: Any, manifest: dict[str, Any], arrays: list[np.ndarray]) -> Any:
-        leaves, treedef = jax.tree_util.tree_flatten(target)
+        """``target``'s structure filled from the stored leaves; a target leaf the checkpoint
+        lacks (only those ``fill_missing`` allowed, see :meth:`_check_target`) becomes zeros."""
+        flat, treedef = jax.tree_util.tree_flatten_with_path(target)
+        stored = {e["path"]: (e, a) for e, a in zip(manifest["leaves"], arrays, strict=True)}
         out = []
-        for t, e, a in zip(leaves, manifest["leaves"], arrays, strict=True):
+        for path, t in flat:
+            key = jax.tree_util.keystr(path)
+            if key in stored:
+                e, a = stored[key]
+            else:
+                shape, dtype = _leaf_spec(t)
+                e, a = {"key_impl": None}, np.zeros(shape, dtype)
             sharding = getattr(t, "sharding", None)
             if e["key_impl"] is not None:
                 v = jax.random.wrap_key_data(jnp.asarray(a), impl=e["key_impl"])
@@ -528,13 +560,16 @@ class CheckpointStore:
             out.append(v)
         return jax.tree_util.tree_unflatten(treedef, out)
 
-    def restore(self, step: int, target: T) -> tuple[T, dict[str, Any]]:
+    def restore(
+        self, step: int, target: T, fill_missing: FillMissing | None = None
+    ) -> tuple[T, dict[str, Any]]:
         """Restore step `step` into the structure of `target` (arrays or ShapeDtypeStructs).
 
         Raises `CheckpointCorruptError` if the step does not verify and
-        `CheckpointMismatchError` if it does not fit `target`.
+        `CheckpointMismatchError` if it does not fit `target`; a target leaf the step lacks is
+        a mismatch unless ``fill_missing(path)`` is true for it (then it restores as zeros).
         """
-        arrays, extra, manifest = self._load(step, target)
+        arrays, extra, manifest = self._load(step, target, fill_missing)
         return self._rebuild(target, manifest, arrays), extra
 
     def latest_valid_step(self) -> int | None:
@@ -561,12 +596,15 @@ class CheckpointStore:
                 stacklevel=3,
             )
 
-    def restore_latest(self, target: T) -> tuple[int, T, dict[str, Any]] | None:
+    def restore_latest(
+        self, target: T, fill_missing: FillMissing | None = None
+    ) -> tuple[int, T, dict[str, Any]] | None:
         """Restore the newest checkpoint that verifies: `(step, tree, extra)`.
 
         Returns None if there are no checkpoints at all; raises `CheckpointCorruptError` if there
         are some but none verifies (never silently starts fresh), and `CheckpointMismatchError`
-        at once if a verifying checkpoint does not fit `target` (not a reason to fall back).
+        at once if a verifying checkpoint does not fit `target` (not a reason to fall back;
+        ``fill_missing`` as in :meth:`restore`).
         """
         steps = self.steps()
         if not steps:
@@ -574,7 +612,7 @@ class CheckpointStore:
         skipped: list[str] = []
         for s in reversed(steps):
             try:
-                arrays, extra, manifest = self._load(s, target)
+                arrays, extra, manifest = self._load(s, target, fill_missing)
             except CheckpointCorruptError as e:
                 skipped.append(str(e))
                 continue
@@ -609,14 +647,16 @@ def checkpoint_steps(directory: str | os.PathLike) -> list[int]:
 def restore_run_checkpoint(
     directory: str | os.PathLike, target: T, step: int | None = None
 ) -> tuple[int, T]:
-    """`(step, tree)` of a run's checkpoint `step`, or of its newest verified one (None).
+    """`(step, tree)` of a run's checkpoint `step`, or of its newest verified one (None); the
+    reward-term sums a run stored before the term existed lacks restore as zeros
+    (:func:`is_reward_metric`).
 
     Raises FileNotFoundError when `directory` holds no checkpoint or not `step` (naming the
     steps it holds), and CheckpointError when the checkpoint does not verify or fit `target`.
     """
     store = CheckpointStore(directory, max_to_keep=None, create=False)
     if step is None:
-        restored = store.restore_latest(target)
+        restored = store.restore_latest(target, is_reward_metric)
         if restored is None:
             raise FileNotFoundError(f"no checkpoint in {directory}")
         return restored[0], restored[1]
@@ -624,4 +664,4 @@ def restore_run_checkpoint(
     if step not in steps:
         held = ", ".join(map(str, steps)) or "none"
         raise FileNotFoundError(f"no checkpoint {step} in {directory} (it holds: {held})")
-    return step, store.restore(step, target)[0]
+    return step, store.restore(step, target, is_reward_metric)[0]

@@ -20,7 +20,7 @@ from jax.experimental import multihost_utils
 from faultquad import __version__
 from faultquad.training import distributed
 from faultquad.training.atomic_files import atomic_write_json
-from faultquad.training.checkpoints import CheckpointStore
+from faultquad.training.checkpoints import CheckpointStore, is_reward_metric
 from faultquad.training.config import config_to_dict
 from faultquad.training.metrics_log import MetricsLogger, ProgressTracker
 from faultquad.training.rundir import (
@@ -178,9 +178,10 @@ def _restore(
     spec: TrainerSpec, trainer: Any, store: CheckpointStore | None
 ) -> tuple[int, Any, dict[str, Any]]:
     """(start iteration, state on the run's devices, the checkpoint's extra JSON) of the newest
-    checkpoint in ``store``; (0, None, {}) without one."""
+    checkpoint in ``store``; (0, None, {}) without one. A run stored before a reward term
+    existed resumes with that term's episode sums at zero."""
     if store is not None:
-        restored = store.restore_latest(spec.abstract_state(trainer))
+        restored = store.restore_latest(spec.abstract_state(trainer), is_reward_metric)
         if restored is not None:
             start, state, extra = restored
             return start, spec.place(trainer, state), extra
