@@ -337,9 +337,9 @@ def reward_heading(yaw: jax.Array) -> jax.Array:
 
 
 def reward_heading_abs(yaw: jax.Array) -> jax.Array:
-    """Ours (not in the paper): -|yaw wrapped to (-pi, pi]|, rad. Its
-    gradient keeps its size near yaw 0, where the quadratic :func:`reward_heading` pays
-    almost nothing for a steady offset of a few degrees."""
+    """Ours (not in the paper): -|yaw wrapped to (-pi, pi]|, rad; commanded heading +x. Its
+    gradient keeps its size near yaw 0, where the quadratic :func:`reward_heading` pays almost
+    nothing for a steady offset of a few degrees."""
     return -jnp.abs(_wrap_angle(yaw))
 
 
