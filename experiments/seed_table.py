@@ -5,15 +5,17 @@ numbers, and the walking bar checked per seed.
         --out DIR/seeds.md
 
 Reads each folder's ``episodes.npz`` (``faultquad.evaluate``: keys ``method/lock/criterion``,
-arrays (seeds, episodes)). Runs trained one seed each (separate ``--seed`` runs, evaluated as
-methods A, B, C) become the trained seeds of one row with ``--pool ARM=A,B,C``: each method's
-evaluation streams and episodes are pooled into that seed's episodes. Vmapped multi-seed runs
-of one arm trained from different ``--seed`` roots join with ``--join ARM=A,B``: ARM's trained
-seeds are A's, then B's. ``--versus BASE,ARM`` adds, per lock and criterion, ARM − BASE with a
-Welch 95 % CI over the two arms' trained seeds, marked where it excludes zero. The bar (one
-trained seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995, mean
-|yaw| ≤ 0.08 rad, no falls; "Cells at the bar" counts, per method or arm, the seed × lock
-cells that meet it (in all, per seed, on the hind-leg locks and on the hind hips).
+arrays (seeds, episodes)); ``NAME=DIR`` loads a folder's one method as NAME, so that two jobs
+of one method stand side by side. Runs trained one seed each (separate ``--seed`` runs,
+evaluated as methods A, B, C) become the trained seeds of one row with ``--pool ARM=A,B,C``:
+each method's evaluation streams and episodes are pooled into that seed's episodes. Vmapped
+multi-seed runs of one arm trained from different ``--seed`` roots join with ``--join
+ARM=A,B``: ARM's trained seeds are A's, then B's. ``--versus BASE,ARM`` adds, per lock and
+criterion, ARM − BASE with a Welch 95 % CI over the two arms' trained seeds, marked where it
+excludes zero. The bar (one trained seed, one lock, means over its episodes): x-distance
+2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls; "Cells at the bar" counts, per
+method or arm, the seed × lock cells that meet it (in all, per seed, on the hind-leg locks and
+on the hind hips).
 
     python experiments/seed_table.py DIR/jobs/ref_metarl_pose03/eval \
         DIR/jobs/ref_metarl_pose03_seed1/eval DIR/jobs/ref_metarl_ytq4/eval \
@@ -54,15 +56,33 @@ def seed_means(crits: dict[str, np.ndarray]) -> list[dict[str, float]]:
     return [{c: float(np.mean(crits[c][s])) for c in CRITERIA} for s in range(seeds)]
 
 
-def load(eval_dirs: list[Path]) -> dict[str, dict[str, dict[str, np.ndarray]]]:
-    """``{method: {lock: {criterion: (seeds, episodes)}}}`` from the folders' episodes.npz."""
+def parse_eval_dir(spec: str) -> tuple[Path, str | None]:
+    """``"DIR"`` -> ``(DIR, None)``; ``"NAME=DIR"`` -> ``(DIR, NAME)``: the folder's one method
+    loads as NAME (two jobs of one method, e.g. ``ref_sac_train``, side by side)."""
+    name, sep, path = spec.partition("=")
+    if sep and name and path and "/" not in name:
+        return Path(path), name
+    return Path(spec), None
+
+
+def load(
+    eval_dirs: list[Path], labels: list[str | None] | None = None
+) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """``{method: {lock: {criterion: (seeds, episodes)}}}`` from the folders' episodes.npz;
+    ``labels[i]``, where given, renames folder i's method (SystemExit unless it holds one)."""
     out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
-    for d in eval_dirs:
+    for d, label in zip(eval_dirs, labels or [None] * len(eval_dirs), strict=True):
         with np.load(d / "episodes.npz") as ep:
+            methods = sorted({key.rsplit("/", 2)[0] for key in ep.files})
+            if label is not None and len(methods) != 1:
+                raise SystemExit(f"{label}={d}: NAME=DIR renames a folder of one method; "
+                                 f"{d} holds {len(methods)} ({', '.join(methods)})")  # fmt: skip
             for key in ep.files:
                 method, lock, crit = key.rsplit("/", 2)
+                method = label or method
                 if method in out and lock in out[method] and crit in out[method][lock]:
-                    raise SystemExit(f"{key} appears in two folders")
+                    raise SystemExit(f"{method}/{lock}/{crit} appears in two folders; load "
+                                     f"one as NAME=DIR")  # fmt: skip
                 out.setdefault(method, {}).setdefault(lock, {})[crit] = np.asarray(ep[key])
     return out
 
@@ -233,7 +253,9 @@ def write_report(path: Path, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
+    p.add_argument("eval_dirs", nargs="+", type=parse_eval_dir, metavar="[NAME=]DIR",
+                   help="faultquad.evaluate output folders; NAME= renames a folder's one "
+                   "method")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     add_pool_argument(p, "treat the single-seed methods A, B, ... as trained seeds of ARM")
     p.add_argument(
@@ -253,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", metavar="NAME,...", help="report only these methods or arms, "
                    "in this order (after pooling); default: every one loaded")  # fmt: skip
     args = p.parse_args(argv)
-    data = load(args.eval_dirs)
+    data = load([d for d, _ in args.eval_dirs], [name for _, name in args.eval_dirs])
     for spec in args.pool:
         pool(data, *parse_pool(spec))
     for spec in args.join:

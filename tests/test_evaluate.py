@@ -569,6 +569,33 @@ def test_seed_table_pools_single_seed_runs_into_one_arm(tmp_path: Path) -> None:
     assert not (tmp_path / "x.md").exists()
 
 
+def test_seed_table_loads_two_jobs_of_one_method_under_their_names(tmp_path: Path) -> None:
+    """experiments/seed_table.py NAME=DIR: two folders that each hold a method ``m`` load side by
+    side as ``old`` and ``new``; bare, they collide (an error naming NAME=DIR), and NAME= on a
+    folder of two methods is refused."""
+    table = load_experiment("seed_table")
+    crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    for job, methods in (("j1", ["m"]), ("j2", ["m"]), ("both", ["m", "n"])):
+        (tmp_path / job).mkdir()
+        np.savez(tmp_path / job / "episodes.npz",
+                 **{f"{m}/none/{c}": np.full((1, 2), v + (job == "j2"))
+                    for m in methods for c, v in crit.items()})  # fmt: skip
+    assert table.parse_eval_dir("old=a/b") == (Path("a/b"), "old")
+    assert table.parse_eval_dir("runs/x=1/eval") == (Path("runs/x=1/eval"), None)
+    data = table.load([tmp_path / "j1", tmp_path / "j2"], ["old", "new"])
+    assert sorted(data) == ["new", "old"]
+    assert data["new"]["none"]["x_distance"][0, 0] == 3.5  # j2's episodes under its name
+    assert data["old"]["none"]["x_distance"][0, 0] == 2.5
+    with pytest.raises(SystemExit, match="m/none/.* appears in two folders; load one as NAME"):
+        table.load([tmp_path / "j1", tmp_path / "j2"])
+    with pytest.raises(SystemExit, match="holds 2 \\(m, n\\)"):
+        table.load([tmp_path / "both"], ["x"])
+    out = tmp_path / "two.md"
+    assert table.main([f"old={tmp_path / 'j1'}", f"new={tmp_path / 'j2'}", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| old | none | 0 | 2.50 |" in text and "| new | none | 0 | 3.50 |" in text
+
+
 def test_seed_table_joins_vmapped_runs_and_compares_arms(tmp_path: Path) -> None:
     """experiments/seed_table.py --join ARM=a1,a2 concatenates the trained seeds of two vmapped
     runs (2 + 1 seeds); --versus base,arm gives arm − base with Welch's 95 % CI: equal sizes and
