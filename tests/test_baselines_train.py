@@ -346,6 +346,53 @@ def test_cli_rebal_end_to_end(rebal_run):
     _check_eval_hook(rebal_run, "rebal")
 
 
+def _equations(jaxpr):
+    """Every equation of ``jaxpr`` and of the jaxprs nested in its equations (scan, jit, ...)."""
+    from jax.extend.core import ClosedJaxpr, Jaxpr
+
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, (tuple, list)) else (param,):
+                if isinstance(sub, ClosedJaxpr):
+                    yield from _equations(sub.jaxpr)
+                elif isinstance(sub, Jaxpr):
+                    yield from _equations(sub)
+
+
+@pytest.mark.slow
+def test_rebal_seeds_initialise_one_after_another(rebal_run):
+    """--num-seeds 2 ReBAL: no QR of the LSTM's orthogonal init is batched over the seeds
+    (several batched QRs at once deadlocked XLA's 2-thread CPU pool), and each seed's initial
+    state is the one-seed trainer's from that seed's split key (its model bitwise)."""
+    config = dataclasses.replace(runs_config(rebal_run), num_seeds=2)
+    two = tmb.MBTrainer.build(config)
+    keys = two.seed_keys(jax.random.key(config.seed))
+    qrs = [
+        e for e in _equations(jax.make_jaxpr(two._init_jit)(keys).jaxpr)
+        if e.primitive.name in ("qr", "geqrf")
+    ]  # fmt: skip
+    assert len(qrs) >= 4  # the cell's four recurrent kernels at least
+    assert {e.invars[0].aval.ndim for e in qrs} == {2}, "a QR batched over seeds"
+    state = two.init(config.seed)
+    lone = tmb.MBTrainer.build(dataclasses.replace(config, num_seeds=1))
+    for k in range(2):
+        one = lone._init_jit(keys[k])
+        pa = jax.tree_util.tree_leaves_with_path(one)
+        pb = jax.tree_util.tree_leaves_with_path(jax.tree.map(lambda x, k=k: x[k], state))
+        for (path, x), (_, y) in zip(pa, pb, strict=True):
+            if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
+                x, y = jax.random.key_data(x), jax.random.key_data(y)
+            # the env's reset positions differ in the last digit between the two programs
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7,
+                                       err_msg=f"seed {k} {path}")  # fmt: skip
+        lone_params, two_params = one.model.params, state.model.params
+        for x, y in zip(jax.tree.leaves(lone_params), jax.tree.leaves(two_params), strict=True):
+            np.testing.assert_array_equal(np.asarray(y[k]), np.asarray(x))
+    kernel = state.model.params["params"]["cell"]["hi"]["kernel"]
+    assert not np.allclose(kernel[0], kernel[1])  # independent seeds
+
+
 @pytest.mark.slow
 def test_resume_matches_uninterrupted_run(grbal_run, tmp_path):
     root = grbal_run.parent

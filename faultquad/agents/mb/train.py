@@ -316,7 +316,8 @@ class MBTrainer:
 
     # -- seeds ---------------------------------------------------------------------------
     # One seed: the state and the metrics have no seed axis. ``num_seeds`` > 1: every leaf of
-    # the state has a leading seed axis and the functions below are vmapped over it.
+    # the state has a leading seed axis, the initial state is computed seed by seed and the
+    # functions after it are vmapped over the seeds.
     @property
     def num_seeds(self) -> int:
         return self.config.num_seeds
@@ -337,12 +338,21 @@ class MBTrainer:
     def init(self, seed: int) -> MBState:
         return self._init_jit(self.seed_keys(seed_everything(seed)))
 
+    def _init_over_seeds(self, keys: Array) -> MBState:
+        """The initial state of one seed, or of ``num_seeds`` seeds one after another.
+
+        ``lax.map``, not ``vmap``: ReBAL's LSTM initialises its recurrent kernels orthogonally
+        (a QR each), and XLA's CPU runtime can deadlock on several batched QRs run at once
+        (docs/training.md, "A 2-seed ReBAL run hung on the CPU"). Each seed's state is the
+        one-seed trainer's from that seed's key either way."""
+        return self.init_state(keys) if self.num_seeds == 1 else jax.lax.map(self.init_state, keys)
+
     @functools.cached_property
     def _init_jit(self):
-        return jax.jit(self._over_seeds(self.init_state))
+        return jax.jit(self._init_over_seeds)
 
     def abstract_state(self) -> MBState:
-        return jax.eval_shape(self._over_seeds(self.init_state), self.seed_keys(jax.random.key(0)))
+        return jax.eval_shape(self._init_over_seeds, self.seed_keys(jax.random.key(0)))
 
     # -- collect ---------------------------------------------------------------------------
     def collect_fn(self, st: MBState, random_actions: Array) -> tuple[MBState, dict]:
