@@ -3,8 +3,9 @@
 Eight orthogonal 64 x 64 draws (one QR each, like the recurrent kernels of an LSTM's init) in
 one jitted function of a batch of keys, called 50 times; each arm runs in a fresh process with
 a time limit, and one that runs out of time counts as hung. On the 2-core development CPU the
-`vmap` arm hung every time, the others never (docs/training.md, "A 2-seed ReBAL run hung on
-the CPU"). Usage: ``python experiments/qr_deadlock.py [--tries 3] [--timeout-s 60]``.
+`vmap` arm hung every time, the others never, nor eight vmapped Cholesky factorizations (the
+kernel of MJX's solver) (docs/training.md, "A 2-seed ReBAL run hung on the CPU").
+Usage: ``python experiments/qr_deadlock.py [--tries 3] [--timeout-s 60]``.
 """
 
 from __future__ import annotations
@@ -13,13 +14,15 @@ import argparse
 import subprocess
 import sys
 
-# arm: (how the draws meet the keys, number of draws, number of keys)
+# arm: (how the draws meet the keys, number of draws, number of keys); "cholesky" draws a
+# Cholesky factor of a random positive-definite 64 x 64 matrix instead of an orthogonal one
 ARMS = {
     "vmap, 8 draws, 2 keys": ("vmap", 8, 2),
     "python loop over the keys": ("loop", 8, 2),
     "lax.map over the keys": ("map", 8, 2),
     "vmap, 1 draw, 2 keys": ("vmap", 1, 2),
     "vmap, 8 draws, 1 key": ("vmap", 8, 1),
+    "vmap, 8 Cholesky factors, 2 keys": ("cholesky", 8, 2),
 }
 CALLS = 50
 
@@ -31,10 +34,16 @@ def run_arm(mode: str, num_draws: int, num_keys: int) -> None:
 
     orthogonal = jax.nn.initializers.orthogonal()
 
-    def draws(key: jax.Array) -> list[jax.Array]:
-        return [orthogonal(k, (64, 64)) for k in jax.random.split(key, num_draws)]
+    def draw(key: jax.Array) -> jax.Array:
+        if mode != "cholesky":
+            return orthogonal(key, (64, 64))
+        a = jax.random.normal(key, (64, 64))
+        return jnp.linalg.cholesky(a @ a.T + 64.0 * jnp.eye(64))
 
-    if mode == "vmap":
+    def draws(key: jax.Array) -> list[jax.Array]:
+        return [draw(k) for k in jax.random.split(key, num_draws)]
+
+    if mode in ("vmap", "cholesky"):
         fn = jax.vmap(draws)
     elif mode == "map":
         fn = lambda keys: jax.lax.map(draws, keys)  # noqa: E731

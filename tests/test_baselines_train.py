@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_equations import qr_operand_ranks
 
 from faultquad import evaluate, play
 from faultquad import train as train_cli
@@ -346,20 +347,6 @@ def test_cli_rebal_end_to_end(rebal_run):
     _check_eval_hook(rebal_run, "rebal")
 
 
-def _equations(jaxpr):
-    """Every equation of ``jaxpr`` and of the jaxprs nested in its equations (scan, jit, ...)."""
-    from jax.extend.core import ClosedJaxpr, Jaxpr
-
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for param in eqn.params.values():
-            for sub in param if isinstance(param, (tuple, list)) else (param,):
-                if isinstance(sub, ClosedJaxpr):
-                    yield from _equations(sub.jaxpr)
-                elif isinstance(sub, Jaxpr):
-                    yield from _equations(sub)
-
-
 @pytest.mark.slow
 def test_rebal_seeds_initialise_one_after_another(rebal_run):
     """--num-seeds 2 ReBAL: no QR of the LSTM's orthogonal init is batched over the seeds
@@ -368,12 +355,9 @@ def test_rebal_seeds_initialise_one_after_another(rebal_run):
     config = dataclasses.replace(runs_config(rebal_run), num_seeds=2)
     two = tmb.MBTrainer.build(config)
     keys = two.seed_keys(jax.random.key(config.seed))
-    qrs = [
-        e for e in _equations(jax.make_jaxpr(two._init_jit)(keys).jaxpr)
-        if e.primitive.name in ("qr", "geqrf")
-    ]  # fmt: skip
-    assert len(qrs) >= 4  # the cell's four recurrent kernels at least
-    assert {e.invars[0].aval.ndim for e in qrs} == {2}, "a QR batched over seeds"
+    ranks = qr_operand_ranks(jax.make_jaxpr(two._init_jit)(keys).jaxpr)
+    assert len(ranks) >= 4  # the cell's four recurrent kernels at least
+    assert set(ranks) == {2}, "a QR batched over seeds"
     state = two.init(config.seed)
     lone = tmb.MBTrainer.build(dataclasses.replace(config, num_seeds=1))
     for k in range(2):

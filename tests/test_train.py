@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxpr_equations import qr_operand_ranks
 from tiny_configs import tiny_train_config
 
 from faultquad import train as train_cli
@@ -47,6 +48,24 @@ def _run(trainer, iterations: int):
         fn = trainer.iteration_fn(warmup=it < trainer.config.warmup_iterations)
         state, _ = fn(state)
     return state
+
+
+@pytest.mark.slow
+def test_no_program_holds_a_qr(trainer):
+    """The 2-seed programs (init, warm-up and learning iterations) hold no QR: vmapped over
+    seeds and envs one would be a batched QR, which can deadlock XLA's CPU thread pool
+    (docs/training.md, "A 2-seed ReBAL run hung on the CPU")."""
+    two = train.Trainer.build(dataclasses.replace(trainer.config, num_seeds=2))
+    assert two.config.grad_steps_per_iteration > 0  # the learning iteration holds the update
+    keys = two._seed_keys()
+    state = jax.eval_shape(two._init_fn(), keys)
+    programs = {"init": jax.make_jaxpr(two._init_fn())(keys)}
+    for warmup in (True, False):
+        fn = two.iteration_fn_on(None, warmup)
+        programs[f"iteration, warmup={warmup}"] = jax.make_jaxpr(fn)(state)
+    assert {name: qr_operand_ranks(p.jaxpr) for name, p in programs.items()} == dict.fromkeys(
+        programs, []
+    )
 
 
 @pytest.mark.slow
