@@ -73,6 +73,27 @@ def runs_config(run_dir) -> tmb.MBTrainConfig:
     return RunDir(run_dir.parent, run_dir.name, resume=True).load_config(tmb.MBTrainConfig)
 
 
+def _assert_states_match(expected, actual, label: str = "", **tolerance: float) -> None:
+    """Leaf by leaf, keys as their data: equal, or within ``assert_allclose``'s ``tolerance``."""
+    for (path, x), (_, y) in zip(
+        jax.tree_util.tree_leaves_with_path(expected),
+        jax.tree_util.tree_leaves_with_path(actual),
+        strict=True,
+    ):
+        if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        if tolerance:
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), err_msg=f"{label}{path}",
+                                       **tolerance)  # fmt: skip
+        else:
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=f"{label}{path}")
+
+
+def _seed(tree, k: int):
+    """Seed ``k``'s slice of a tree with a leading seed axis."""
+    return jax.tree.map(lambda x: x[k], tree)
+
+
 # ------------------------------------------------------------------------------- fast tests
 def test_env_reward_wrapper_equals_reward_from_obs():
     cfg = fq_env.EnvConfig()
@@ -300,14 +321,8 @@ def test_vmapped_seeds_are_lone_runs_from_their_keys(grbal_run, tmp_path, capsys
         for it in range(2):
             st, _ = lone.collect(st, jnp.asarray(it < config.random_iterations))
             st, _ = lone.fit(st)
-        pa = jax.tree_util.tree_leaves_with_path(st)
-        pb = jax.tree_util.tree_leaves_with_path(jax.tree.map(lambda x, k=k: x[k], two))
-        for (path, x), (_, y) in zip(pa, pb, strict=True):
-            if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
-                x, y = jax.random.key_data(x), jax.random.key_data(y)
-            # vmapped and lone programs differ in the contact solver's last digits
-            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-3, atol=1e-4,
-                                       err_msg=f"seed {k} {path}")  # fmt: skip
+        # vmapped and lone programs differ in the contact solver's last digits
+        _assert_states_match(st, _seed(two, k), f"seed {k} ", rtol=1e-3, atol=1e-4)
     w = [np.asarray(two.model.params["params"]["hidden_0"]["kernel"][k]) for k in range(2)]
     assert not np.allclose(w[0], w[1])  # independent seeds
     rec = _records(run)[-1]
@@ -326,14 +341,7 @@ def test_vmapped_seeds_are_lone_runs_from_their_keys(grbal_run, tmp_path, capsys
     assert "seed_index 2 outside [0, 2)" in capsys.readouterr().err
     part = _run(tmp_path, "grbal", "grbal-s2-part", 1, "--num-seeds", "2")  # killed, resumed
     assert train_cli.main(["--resume", str(part), "--iterations", "2", "--quiet"]) == 0
-    for (path, x), (_, y) in zip(
-        jax.tree_util.tree_leaves_with_path(two),
-        jax.tree_util.tree_leaves_with_path(_restore(part, 2)),
-        strict=True,
-    ):
-        if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_array_equal(np.asarray(y), np.asarray(x), err_msg=str(path))
+    _assert_states_match(two, _restore(part, 2))
 
 
 @pytest.fixture(scope="module")
@@ -361,18 +369,10 @@ def test_rebal_seeds_initialise_one_after_another(rebal_run):
     state = two.init(config.seed)
     lone = tmb.MBTrainer.build(dataclasses.replace(config, num_seeds=1))
     for k in range(2):
-        one = lone._init_jit(keys[k])
-        pa = jax.tree_util.tree_leaves_with_path(one)
-        pb = jax.tree_util.tree_leaves_with_path(jax.tree.map(lambda x, k=k: x[k], state))
-        for (path, x), (_, y) in zip(pa, pb, strict=True):
-            if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
-                x, y = jax.random.key_data(x), jax.random.key_data(y)
-            # the env's reset positions differ in the last digit between the two programs
-            np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7,
-                                       err_msg=f"seed {k} {path}")  # fmt: skip
-        lone_params, two_params = one.model.params, state.model.params
-        for x, y in zip(jax.tree.leaves(lone_params), jax.tree.leaves(two_params), strict=True):
-            np.testing.assert_array_equal(np.asarray(y[k]), np.asarray(x))
+        one, seed_k = lone._init_jit(keys[k]), _seed(state, k)
+        # the env's reset positions differ in the last digit between the two programs
+        _assert_states_match(one, seed_k, f"seed {k} ", rtol=1e-6, atol=1e-7)
+        _assert_states_match(one.model.params, seed_k.model.params, f"seed {k} model ")
     kernel = state.model.params["params"]["cell"]["hi"]["kernel"]
     assert not np.allclose(kernel[0], kernel[1])  # independent seeds
 
@@ -382,13 +382,7 @@ def test_resume_matches_uninterrupted_run(grbal_run, tmp_path):
     root = grbal_run.parent
     part = _run(root, "grbal", "grbal-b", 1)
     assert train_cli.main(["--resume", str(part), "--iterations", "2", "--quiet"]) == 0
-    a, b = _restore(grbal_run, 2), _restore(part, 2)
-    la, lb = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
-    assert len(la) == len(lb)
-    for (path, x), (_, y) in zip(la, lb, strict=True):
-        if jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=str(path))
+    _assert_states_match(_restore(grbal_run, 2), _restore(part, 2))
     ra, rb = _records(grbal_run), _records(part)
     assert [r["step"] for r in rb] == [1, 2]
     for key in ("model/meta_loss", "model/pre_adapt_loss", "step_reward", "dataset_valid"):

@@ -58,8 +58,8 @@ def test_no_program_holds_a_qr(trainer):
     two = train.Trainer.build(dataclasses.replace(trainer.config, num_seeds=2))
     assert two.config.grad_steps_per_iteration > 0  # the learning iteration holds the update
     keys = two._seed_keys()
-    state = jax.eval_shape(two._init_fn(), keys)
-    programs = {"init": jax.make_jaxpr(two._init_fn())(keys)}
+    init, state = jax.make_jaxpr(two._init_fn(), return_shape=True)(keys)
+    programs = {"init": init}
     for warmup in (True, False):
         fn = two.iteration_fn_on(None, warmup)
         programs[f"iteration, warmup={warmup}"] = jax.make_jaxpr(fn)(state)
