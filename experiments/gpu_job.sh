@@ -81,12 +81,17 @@ for step in "$@"; do
       fi
       cp /tmp/runs/$name/{metrics.csv,metrics.jsonl,config.json,manifest.json} "$OUT/run_$name/" ;;
     export:*)  # every trained seed: export_METHOD (seed 0), export_METHOD_seed1, ...
+      # one CPU process per seed, side by side: each spends its seconds on start-up and on
+      # reading the checkpoint, which needs no GPU (5 seeds one after another on the GPU: 83 s)
       method=${step#export:}
-      python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_$method"
-      for ((k = 1; k < ${EXPORT_SEEDS:-${GPU_SEEDS:-1}}; k++)); do
-        python3 -m faultquad.export "/tmp/runs/$method" "$OUT/export_${method}_seed$k" \
-          --seed-index "$k"
-      done ;;
+      pids=()
+      for ((k = 0; k < ${EXPORT_SEEDS:-${GPU_SEEDS:-1}}; k++)); do
+        dest=$OUT/export_$method; ((k == 0)) || dest=${dest}_seed$k
+        JAX_PLATFORMS=cpu python3 -m faultquad.export "/tmp/runs/$method" "$dest" \
+          --seed-index "$k" &
+        pids+=($!)
+      done
+      for pid in "${pids[@]}"; do wait "$pid"; done ;;
     eval|eval:*)  # eval: every run in /tmp/runs + reference; eval:A,B: those (names or reference)
       sources=(reference /tmp/runs/*)
       if [[ $step == eval:* ]]; then

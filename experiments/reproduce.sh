@@ -13,10 +13,12 @@
 #     --paper docs/paper_table3.csv
 #
 # Jobs:
-#   ref_metarl ref_sac noref_sac noref_metarl   SEEDS vmapped seeds (default 5 for ref_metarl
-#                                               and ref_sac, else 3) x 2048 envs, TRAIN_S seconds
-#                                               of training (default 300, compilation included;
-#                                               ref_sac and noref_sac with --meta-batch 4),
+#   ref_metarl ref_sac noref_sac noref_metarl   SEEDS vmapped seeds (default 5 for all four:
+#                                               an iteration's cost grows with the count,
+#                                               docs/training.md "Equal budgets") x 2048
+#                                               envs, TRAIN_S seconds of training (default
+#                                               300, compilation included; ref_sac and
+#                                               noref_sac with --meta-batch 4),
 #                                               export of every seed, eval (extra TRAIN_FLAGS
 #                                               pass through, e.g. --env.reward.heading 0
 #                                               --env.reward.pose 0 --env.reward.heading-abs 0:
@@ -64,12 +66,11 @@ cd "$(dirname "$0")/.."
 job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb grbal rebal reference ab NAME ttb [NAME])}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
-    default_seeds=3; [[ $job == ref_metarl || $job == ref_sac ]] && default_seeds=5
     # the all-8 methods draw 4 of their 8 tasks per gradient step: the front-lock methods'
     # 4 x 256 transitions per step, so equal seconds give equal gradient steps
     # (docs/training.md, "Equal budgets")
     tasks=""; [[ $job == ref_sac || $job == noref_sac ]] && tasks="--meta-batch 4"
-    GPU_SEEDS=${SEEDS:-$default_seeds} \
+    GPU_SEEDS=${SEEDS:-5} \
       TRAIN_FLAGS="--num-envs 2048 --replay-capacity 100000 $tasks ${TRAIN_FLAGS:-}" \
       bash experiments/gpu_job.sh \
       "train:$job:${TRAIN_S:-300}" "export:$job" "eval:$job" ;;
