@@ -17,9 +17,11 @@ CI, and how each run was trained: locks, seeds, wall-clock, env steps, reward we
 ``results.csv`` / ``results.json`` (``_meta``: every job's protocol and sources),
 ``fig2_trajectories.png`` (from the jobs' ``trajectories.npz``) and the training curves of
 every run (its ``metrics.jsonl``, mean and min-max band over its seeds) over env steps per seed,
-``fig3_rewards.png``, and over wall-clock, ``fig3_rewards_wall.png``. Every job must have used
-the same locks and episode length; a method found in two jobs is refused (name the jobs to
-merge instead).
+``fig3_rewards.png``, and over wall-clock, ``fig3_rewards_wall.png``; with ``--snapshots
+EXPORT`` also ``fig4_snapshots.png`` (one episode of that policy under ``--snapshot-lock``,
+rendered with MuJoCo's off-screen renderer, the jobs' protocol and episode length). Every job
+must have used the same locks and episode length; a method found in two jobs is refused (name
+the jobs to merge instead).
 """
 
 from __future__ import annotations
@@ -111,6 +113,22 @@ def curves(
     return out
 
 
+def snapshots(source: str, lock: str, job_meta: dict[str, Any], path: Path) -> Path:
+    """fig4: one episode of ``source`` (a policy export or run directory; evaluation rng
+    stream 0, its first trained seed) under ``lock``, with the jobs' adaptation protocol and
+    episode length, rendered as a strip of frames (``report.render_snapshot_strip``)."""
+    from faultquad import evaluate
+    from faultquad.eval.agents import Protocol
+
+    name = Path(source).name.removeprefix("export_")
+    results = evaluate.evaluate(
+        [source], locks=lock, seeds=1, episodes=1, names=[name], snapshots=True,
+        protocol=Protocol(**job_meta.get("protocol", {})),
+        episode_length=job_meta.get("episode_length_s"),
+    )  # fmt: skip
+    return report.render_snapshot_strip(results, lock, path)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -118,11 +136,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("jobs", help="folder holding one sub-folder per GPU job")
     p.add_argument("--out", required=True, help="results directory to write")
     p.add_argument("--paper", default=None, help="the paper's Table III CSV (comparison.md)")
+    p.add_argument("--snapshots", metavar="EXPORT", default=None,
+                   help="write fig4_snapshots.png: one episode of this policy export (or run "
+                   "directory) under --snapshot-lock")  # fmt: skip
+    p.add_argument(
+        "--snapshot-lock",
+        default="HL_hip",
+        help="the lock of fig4 (default HL_hip, an unseen hind-leg lock)",
+    )
     args = p.parse_args(argv)
     job_dirs = sorted(d for d in Path(args.jobs).iterdir() if d.is_dir())
     results, meta, trajs = collect(job_dirs)
     out = Path(args.out)
     locks = list(next(iter(meta.values())).get("locks") or [])
+    if args.snapshots is not None:  # the cheap checks before anything is written
+        if locks and args.snapshot_lock not in locks:
+            raise SystemExit(f"--snapshot-lock {args.snapshot_lock!r}: not among the jobs' "
+                             f"locks {locks}")  # fmt: skip
+        if not Path(args.snapshots).is_dir():
+            raise SystemExit(f"--snapshots {args.snapshots}: no such export or run directory")
+        try:
+            figures.gl_backend()
+        except RuntimeError as e:
+            raise SystemExit(f"--snapshots needs off-screen rendering: {e}") from e
     paths = metrics.write_results(results, out, locks=locks or None)
     tree = json.loads(paths["json"].read_text(encoding="utf-8"))
     tree["_meta"] = meta
@@ -163,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
         c = curves(job_dirs, x)
         if c:
             figures.plot_reward_curves(c, out / name, xlabel=label)
+    if args.snapshots is not None:
+        snapshots(args.snapshots, args.snapshot_lock, next(iter(meta.values())),
+                  out / "fig4_snapshots.png")  # fmt: skip
     print(f"merged {list(results)} from {[j.name for j in job_dirs]} -> {out}")
     return 0
 

@@ -10,7 +10,8 @@
 #   bash experiments/reproduce.sh ref_metarl        # on the GPU machine, one job per call
 #   python experiments/land_job.py job.tar.gz results/jobs_matrix/ref_metarl --keep-trajectories
 #   python experiments/merge_results.py results/jobs_matrix --out results/matrix \
-#     --paper docs/paper_table3.csv
+#     --paper docs/paper_table3.csv \
+#     --snapshots results/jobs_matrix/ref_metarl/export_ref_metarl   # + fig4 (HL_hip)
 #
 # Jobs:
 #   ref_metarl ref_sac noref_sac noref_metarl   SEEDS vmapped seeds (default 5 for all four:

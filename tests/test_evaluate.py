@@ -790,9 +790,10 @@ def test_gait_override_probe_evaluates_each_value(
 
 
 @pytest.mark.slow
-def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
+def test_trajectories_saved_and_jobs_merge(sweep: Path, export_dir: Path, tmp_path: Path) -> None:
     """trajectories.npz holds the paths the criteria came from; experiments/merge_results.py
-    merges job folders into one results directory with the paper side by side."""
+    merges job folders into one results directory with the paper side by side (and fig4 from
+    an export, where off-screen rendering exists)."""
     import shutil
 
     with np.load(sweep / "trajectories.npz") as tr, np.load(sweep / "episodes.npz") as ep:
@@ -833,6 +834,19 @@ def test_trajectories_saved_and_jobs_merge(sweep: Path, tmp_path: Path) -> None:
     assert "no claimed pair has both methods" in ordered
     for fig in ("fig2_trajectories.png", "fig3_rewards.png", "fig3_rewards_wall.png"):
         assert (out / fig).read_bytes()[:8] == PNG, fig
+    assert not (out / "fig4_snapshots.png").exists()
+    for flags, message in (  # refused before anything is written
+        (["--snapshot-lock", "FL_hip"], "--snapshot-lock 'FL_hip': not among the jobs' locks"),
+        (["--snapshots", str(tmp_path / "nothing")], "no such export or run directory"),
+    ):
+        snap = ["--snapshots", str(export_dir), "--snapshot-lock", "HR_knee"]
+        with pytest.raises(SystemExit, match=message):
+            merge.main([str(jobs), "--out", str(tmp_path / "refused"), *snap, *flags])
+        assert not (tmp_path / "refused").exists()
+    if _has_gl():
+        argv = [str(jobs), "--out", str(out), "--snapshots", str(export_dir)]
+        assert merge.main([*argv, "--snapshot-lock", "HR_knee"]) == 0
+        assert (out / "fig4_snapshots.png").read_bytes()[:8] == PNG
     shutil.copytree(sweep, jobs / "b" / "eval")  # the same methods twice: refused
     with pytest.raises(SystemExit, match="already came from job a"):
         merge.main([str(jobs), "--out", str(out)])
