@@ -40,7 +40,8 @@
 # The device returns at most 8 files from $OUT, so the steps write into a staging folder that is
 # packed into $OUT/job.tar.gz after every step (a job cut short keeps what its finished steps
 # made); land it with experiments/land_job.py. FQ_NO_INSTALL=1 skips the wheel install (a dry run
-# on a workstation that has faultquad installed).
+# on a workstation that has faultquad installed). DETERMINISTIC=1 adds XLA's
+# --xla_gpu_deterministic_ops=true to XLA_FLAGS (docs/training.md, "Reproducibility").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PACK=${OUT:-$PWD/out}
@@ -53,7 +54,11 @@ if [[ -z ${FQ_NO_INSTALL:-} ]]; then
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+if [[ -n ${DETERMINISTIC:-} ]]; then
+  export XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_deterministic_ops=true"
+fi
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || echo "no GPU"
+  [[ -z ${XLA_FLAGS:-} ]] || echo "XLA_FLAGS=$XLA_FLAGS"
 } | tee "$OUT/gpu.txt"
 python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 pack() { tar czf "$PACK/job.tar.gz.tmp" -C "$OUT" . && mv "$PACK/job.tar.gz.tmp" "$PACK/job.tar.gz"; }

@@ -188,9 +188,9 @@ def main(argv: list[str] | None = None) -> int:
         title, rest = seed_table.markdown(per_seed).split("\n", 1)
         text = f"{title}\n\nThe seeds of each method: {axes}.\n{rest}"
         (out / "seeds.md").write_text(text, encoding="utf-8")
+        budgets = ordering.training_budgets([j / "eval" for j in job_dirs])
         (out / "ordering.md").write_text(
-            ordering.markdown(per_seed, paper, ordering.training_budgets(job_dirs)),
-            encoding="utf-8",
+            ordering.markdown(per_seed, paper, budgets), encoding="utf-8"
         )
     for x, name, label in (
         ("env_steps", "fig3_rewards.png", "environment steps per seed"),

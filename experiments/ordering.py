@@ -15,7 +15,9 @@ over the same locks is given beside ours. The training table gives each run's lo
 wall-clock, env and gradient steps, transitions per gradient step and reward weights
 (``--runs``: run folders, default the ``run_*`` folders beside each eval folder) and flags
 rewards that differ; ``--pool ARM=A,B,C`` makes single-seed runs the trained seeds of one arm,
-as in ``seed_table.py``.
+``NAME=DIR`` loads a folder's one method (and its job's one run) as NAME and ``--join ARM=A,B``
+makes two vmapped runs' seeds those of one arm, as in ``seed_table.py`` (two jobs of one method
+trained from different ``--seed`` roots).
 """
 
 from __future__ import annotations
@@ -61,9 +63,11 @@ CLAIMS = (
     ("ref_metarl", "grbal"),
     ("ref_metarl", "rebal"),
 )
-# The paper's method names for ours (its Table III and the comparison table pair them).
+# The paper's method names for ours (its Table III and the comparison table pair them); Ref+SAC
+# trained on the front-leg locks only is our row, which the paper does not have.
 PAPER_NAMES = {"ref_metarl": "Ref+MetaRL", "ref_sac": "Ref+SAC", "noref_sac": "NoRef+SAC",
-               "noref_metarl": "NoRef+MetaRL", "grbal": "GrBAL", "rebal": "ReBAL"}  # fmt: skip
+               "noref_metarl": "NoRef+MetaRL", "grbal": "GrBAL", "rebal": "ReBAL",
+               "ref_sac_train": "Ref+SAC (front-leg locks)"}  # fmt: skip
 
 PerSeed = Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]
 
@@ -152,33 +156,50 @@ def push_label(cfg: Mapping[str, Any]) -> str:
     return ", ".join(parts + ramp)
 
 
-def training_budgets(job_dirs: list[Path]) -> dict[str, dict[str, Any]]:
-    """``{run name: run_budget}`` of every ``<job>/run_<name>`` folder with a config.json."""
-    return {
-        run.name.removeprefix("run_"): run_budget(run, job.name)
-        for job in job_dirs
-        for run in sorted(job.glob("run_*"))
-        if (run / "config.json").is_file()
-    }
+def training_budgets(eval_dirs: list[Path], labels: list[str | None] | None = None
+                     ) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """``{run name: run_budget}`` of every ``<job>/run_<name>`` folder with a config.json beside
+    the eval folders; ``labels[i]``, where given, names the one run of eval folder i's job (as
+    ``NAME=DIR`` names its method). SystemExit where two jobs hold runs of one name."""
+    budgets: dict[str, dict[str, Any]] = {}
+    seen: set[tuple[Path, str | None]] = set()
+    for d, label in zip(eval_dirs, labels or [None] * len(eval_dirs), strict=True):
+        job = d.resolve().parent
+        if (job, label) in seen:
+            continue
+        seen.add((job, label))
+        runs = [r for r in sorted(job.glob("run_*")) if (r / "config.json").is_file()]
+        if label is not None and len(runs) > 1:
+            raise SystemExit(f"{label}={d}: NAME=DIR names the one run of a job; {job} holds "
+                             f"{len(runs)}")  # fmt: skip
+        for run in runs:
+            name = label or run.name.removeprefix("run_")
+            if name in budgets:
+                raise SystemExit(f"two jobs hold a run {name!r} ({budgets[name]['job']} and "
+                                 f"{job.name}); load one as NAME=DIR")  # fmt: skip
+            budgets[name] = run_budget(run, job.name)
+    return budgets
 
 
-def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str]) -> None:
-    """Replace the single-seed ``runs`` in ``budgets`` by ``arm`` (seeds summed, wall-clock and
-    env/gradient steps the runs' mean); refused where their locks, rewards or transitions per
-    gradient step differ, or where only some of the runs are there (an arm with none of its
-    run folders keeps no training row)."""
+def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str],
+                 option: str = "--pool") -> None:  # fmt: skip
+    """Replace the ``runs`` (single-seed ones for ``--pool``, vmapped ones for ``--join``) in
+    ``budgets`` by ``arm`` (seeds summed, wall-clock and env/gradient steps per seed the runs'
+    mean); refused, naming ``option``, where their locks, rewards or transitions per gradient
+    step differ, or where only some of the runs are there (an arm with none of its run folders
+    keeps no training row)."""
     missing = [r for r in runs if r not in budgets]
     if len(missing) == len(runs):
         return
     if missing:
         raise SystemExit(
-            f"--pool {arm}: no run folder for {missing} of {runs}; pass every run of the arm "
+            f"{option} {arm}: no run folder for {missing} of {runs}; pass every run of the arm "
             "or none"
         )
     members = [budgets.pop(r) for r in runs]
     for key in ("train_locks", "reward", "batch_per_grad_step", "pushes"):
         if any(m[key] != members[0][key] for m in members):
-            raise SystemExit(f"--pool {arm}: the runs {runs} differ in {key}")
+            raise SystemExit(f"{option} {arm}: the runs {runs} differ in {key}")
 
     def mean(key: str) -> float | None:
         vals = [m[key] for m in members]
@@ -312,7 +333,9 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("eval_dirs", nargs="+", type=Path, help="faultquad.evaluate output folders")
+    p.add_argument("eval_dirs", nargs="+", type=seed_table.parse_eval_dir, metavar="[NAME=]DIR",
+                   help="faultquad.evaluate output folders; NAME= renames a folder's one method "
+                   "and its job's one run")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
     p.add_argument("--paper", type=Path, default=None, help="the paper's Table III CSV")
     p.add_argument(
@@ -326,20 +349,28 @@ def main(argv: list[str] | None = None) -> int:
     seed_table.add_pool_argument(
         p, "treat the single-seed methods A, B, ... (and their runs) as trained seeds of ARM"
     )
+    p.add_argument("--join", action="append", default=[], metavar="ARM=A,B,...",
+                   help="make the trained seeds of the vmapped methods A, B, ... (and their "
+                   "runs) those of one ARM, as in seed_table.py")  # fmt: skip
     args = p.parse_args(argv)
+    eval_dirs = [d for d, _ in args.eval_dirs]
     paper = metrics.load_paper_table3(args.paper) if args.paper else None
     if args.runs is None:
-        budgets = training_budgets(sorted({d.resolve().parent for d in args.eval_dirs}))
+        budgets = training_budgets(eval_dirs, [name for _, name in args.eval_dirs])
     else:
         missing = [str(r) for r in args.runs if not (r / "config.json").is_file()]
         if missing:
             raise SystemExit(f"--runs: no config.json in {missing}")
         budgets = {r.name.removeprefix("run_"): run_budget(r, r.parent.name) for r in args.runs}
-    data = seed_table.load(args.eval_dirs)
+    data = seed_table.load(eval_dirs, [name for _, name in args.eval_dirs])
     for spec in args.pool:
         arm, names = seed_table.parse_pool(spec)
         seed_table.pool(data, arm, names)
         pool_budgets(budgets, arm, names)
+    for spec in args.join:
+        arm, names = seed_table.parse_pool(spec, "--join")
+        seed_table.join(data, arm, names)
+        pool_budgets(budgets, arm, names, "--join")
     seed_table.write_report(args.out, markdown(data, paper, budgets))
     return 0
 

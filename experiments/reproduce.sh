@@ -62,9 +62,14 @@
 #                                               (time_to_bar.md), and the export of
 #                                               seed 0 (EXPORT_SEEDS: how many) for the CPU
 #                                               diagnoses (lock_angle_sweep.py, ...)
+#   det                                         one ref_metarl run (1 seed, the GPU config,
+#                                               ITERATIONS (30) iterations) twice from one
+#                                               snapshot on one card: det_a and det_b, to
+#                                               compare with experiments/run_divergence.py
+#                                               (DETERMINISTIC=1: with XLA's deterministic ops)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb grbal rebal reference ab NAME ttb [NAME])}
+job=${1:?usage: reproduce.sh JOB (ref_metarl ref_sac ref_sac_train noref_sac noref_metarl mb grbal rebal reference ab NAME ttb [NAME] det)}
 case $job in
   ref_metarl|ref_sac|noref_sac|noref_metarl)
     # the all-8 methods draw 4 of their 8 tasks per gradient step: the front-lock methods'
@@ -101,5 +106,8 @@ case $job in
 --iterations ${ITERATIONS:-730} --checkpoint-every ${CHECKPOINT_EVERY:-73} --keep-checkpoints 11 \
 ${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-1} bash experiments/gpu_job.sh \
       "train:ref_metarl:400:$name" "export:$name" "eval:$name" "ttb:$name" ;;
+  det)
+    GPU_SEEDS=1 TRAIN_FLAGS="--iterations ${ITERATIONS:-30} ${TRAIN_FLAGS:-}" \
+      bash experiments/gpu_job.sh train:ref_metarl:0:det_a train:ref_metarl:0:det_b ;;
   *) echo "unknown job $job"; exit 2 ;;
 esac

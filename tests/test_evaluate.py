@@ -969,3 +969,40 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
     with pytest.raises(SystemExit, match=r"no run folder for \['b'\]"):
         order.main([str(tmp_path / "eval"), "--runs", runs[0], "--pool", "arm=a,b",
                     "--out", str(out)])  # fmt: skip
+
+
+def test_ordering_joins_two_jobs_of_one_method_with_their_budgets(tmp_path: Path) -> None:
+    """ordering.py NAME=DIR --join ARM=A,B: two vmapped 2-seed jobs of one method (each a run
+    ``run_ref_metarl``) load under their names and join into ARM's 4 trained seeds, in the
+    group table, the claims and the training table (seeds summed, wall-clock the mean); the
+    same two jobs without names are refused, as their runs' names clash."""
+    order = load_experiment("ordering")
+    crit = dict(x_distance=2.5, cos_theta=0.999, fall_rate=0.0, distance_ratio=1.0)
+    locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
+    for job, method, yaws, wall in (("m0", "ref_metarl", [0.02, 0.03], 300.0),
+                                    ("m1", "ref_metarl", [0.04, 0.05], 302.0),
+                                    ("s0", "ref_sac_train", [0.20, 0.30], 301.0)):  # fmt: skip
+        (tmp_path / job / "eval").mkdir(parents=True)
+        per_seed = {**{c: np.full((2, 3), v) for c, v in crit.items()},
+                    "yaw": np.repeat(np.array(yaws)[:, None], 3, axis=1)}  # fmt: skip
+        np.savez(
+            tmp_path / job / "eval" / "episodes.npz",
+            **{f"{method}/{lock}/{c}": a for lock in locks for c, a in per_seed.items()},
+        )
+        run = tmp_path / job / f"run_{method}"
+        run.mkdir()
+        cfg = {"train_locks": "train", "num_seeds": 2, "env": {"reward": {"pose": 0.3}}}
+        (run / "config.json").write_text(json.dumps(cfg))
+        (run / "metrics.jsonl").write_text(json.dumps({"env_steps": 1000, "wall_s": wall}) + "\n")
+    out = tmp_path / "o.md"
+    evals = [f"a={tmp_path / 'm0' / 'eval'}", f"b={tmp_path / 'm1' / 'eval'}",
+             str(tmp_path / "s0" / "eval")]  # fmt: skip
+    assert order.main([*evals, "--join", "ref_metarl=a,b", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| ref_metarl | m0, m1 | train | 4 | 301 | 500 | — | — | pose 0.3 | — |" in text
+    assert "| ref_metarl | 4 | 2.50 ± 0.00 | 0.9990 ± 0.0000 | 0.035 ± 0.021 |" in text
+    diff, half = order.metrics.difference_interval95([0.02, 0.03, 0.04, 0.05], [0.2, 0.3])
+    assert f"| test | ref_metarl > ref_sac_train | yaw | {diff:+.3f} ± {half:.3f} |" in text
+    with pytest.raises(SystemExit, match="two jobs hold a run 'ref_metarl'"):
+        order.main([str(tmp_path / "m0" / "eval"), str(tmp_path / "m1" / "eval"),
+                    "--out", str(out)])  # fmt: skip

@@ -13,6 +13,7 @@ compilation cache).
 from __future__ import annotations
 
 import copy
+import json
 import math
 from pathlib import Path
 
@@ -551,3 +552,29 @@ def test_reward_by_lock_table_per_source_and_lock(tiny_export: Path, tmp_path: P
         falls, steps, per_step, ret = float(row[1]), float(row[2]), float(row[3]), float(row[4])
         assert 0.0 <= falls <= 1.0 and 0 < steps <= 55
         assert math.isfinite(per_step) and math.isfinite(ret)
+
+
+def test_run_divergence_finds_the_first_differing_iteration(tmp_path: Path) -> None:
+    """experiments/run_divergence.py: two logs equal up to iteration 2 but for their timings,
+    one metric off by 1 % at iteration 3; configs that differ beyond the name are refused."""
+    div = load_experiment("run_divergence")
+    for name, last in (("a", 1.00), ("b", 1.01)):
+        run = tmp_path / name
+        run.mkdir()
+        rows = [{"step": i, "wall_s": 0.1 * i + len(name), "iteration_s": 0.3 + i,
+                 "env_steps_per_s": 1e5 * i, "episode_return": -1.0 * i, "kl": 2.0,
+                 "loss/critic": last if i == 3 else 5.0} for i in (1, 2, 3)]  # fmt: skip
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        (run / "config.json").write_text(json.dumps({"name": name, "agent": {"lr": 3e-4}}))
+    out = tmp_path / "div.md"
+    assert div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "first differ at iteration 3" in text
+    assert _rows(text, "1")[0][1] == "0/4" and _rows(text, "2")[0][1] == "0/4"
+    row3 = _rows(text, "3")[0]
+    assert row3[1:4] == ["1/4", "9.9e-03", "loss/critic"]  # 0.01 / 1.01
+    assert div.main([str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]) == 0
+    assert "identical in every logged metric" in out.read_text()
+    (tmp_path / "b" / "config.json").write_text(json.dumps({"name": "b", "agent": {"lr": 1e-3}}))
+    with pytest.raises(SystemExit, match=r"configs differ in \['agent.lr'\]"):
+        div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)])

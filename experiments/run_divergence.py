@@ -1,0 +1,122 @@
+"""Where two training runs of one config part: per iteration, how many logged metrics differ and
+by how much (timings left out), so that a run repeated from one snapshot, seed and card shows
+whether the program is deterministic there.
+
+    python experiments/run_divergence.py DIR/run_det_a DIR/run_det_b --out DIR/divergence.md
+
+Each argument is a run directory (its ``metrics.jsonl`` or the stored ``metrics.jsonl.gz``) or a
+metrics file. Where both runs have ``config.json``, they must agree in everything but ``name``:
+two configs are not a repeat of one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from faultquad.training import metrics_log
+
+# Logged keys that measure the clock, not the computation.
+TIMING_KEYS = frozenset({"time", "wall_s", "iteration_s"})
+
+
+def is_timing(key: str) -> bool:
+    return key in TIMING_KEYS or key.endswith("_per_s")
+
+
+def config_differences(a: Path, b: Path) -> list[str]:
+    """The top-level and nested keys (dotted) whose values differ between two runs'
+    ``config.json``, ``name`` left out; ``[]`` when either run has none."""
+    files = [p / "config.json" for p in (a, b)]
+    if not all(f.is_file() for f in files):
+        return []
+    ca, cb = (json.loads(f.read_text()) for f in files)
+
+    def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {prefix + k: v})
+        return out
+
+    fa, fb = flat(ca), flat(cb)
+    return sorted(k for k in set(fa) | set(fb) if k != "name" and fa.get(k) != fb.get(k))
+
+
+def relative_difference(x: float, y: float) -> float:
+    """|x − y| / max(|x|, |y|); 0 where both are 0, inf where exactly one is NaN."""
+    if math.isnan(x) or math.isnan(y):
+        return 0.0 if math.isnan(x) and math.isnan(y) else math.inf
+    scale = max(abs(x), abs(y))
+    return abs(x - y) / scale if scale > 0 else 0.0
+
+
+def divergence(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str, Any]]
+               ) -> list[dict[str, Any]]:  # fmt: skip
+    """Per iteration (the records both runs logged, in order): ``step``, ``differing`` (how many
+    numeric, non-timing metrics differ), ``compared``, the largest relative difference
+    ``max_rel`` and its ``key``, and each run's ``episode_return``."""
+    out = []
+    for ra, rb in zip(rows_a, rows_b, strict=False):
+        numeric = (int, float)
+        keys = [k for k in ra if k in rb and not is_timing(k)
+                and isinstance(ra[k], numeric) and isinstance(rb[k], numeric)]  # fmt: skip
+        rel = {k: relative_difference(float(ra[k]), float(rb[k])) for k in keys}
+        worst = max(rel, key=rel.__getitem__) if rel else "—"
+        out.append({
+            "step": ra.get("step"), "compared": len(keys),
+            "differing": sum(v > 0 for v in rel.values()),
+            "max_rel": rel.get(worst, 0.0), "key": worst,
+            "return_a": ra.get("episode_return"), "return_b": rb.get("episode_return"),
+        })  # fmt: skip
+    return out
+
+
+def markdown(rows: Sequence[Mapping[str, Any]], a: str, b: str) -> str:
+    first = next((r["step"] for r in rows if r["differing"]), None)
+    verdict = ("identical in every logged metric (timings left out)" if first is None
+               else f"first differ at iteration {first}")  # fmt: skip
+    lines = [
+        "# Two runs of one config, side by side",
+        "",
+        f"A: `{a}`; B: `{b}`. {len(rows)} iterations compared; the runs {verdict}. "
+        "Relative difference |A − B| / max(|A|, |B|).",
+        "",
+        "| iteration | metrics differing | largest relative difference | in | return A | "
+        "return B |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        ret = [f"{v:.7g}" if isinstance(v, (int, float)) else "—"
+               for v in (r["return_a"], r["return_b"])]  # fmt: skip
+        lines.append(f"| {r['step']} | {r['differing']}/{r['compared']} | {r['max_rel']:.1e} | "
+                     f"{r['key']} | {ret[0]} | {ret[1]} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("run_a", type=Path, help="run directory or metrics file")
+    p.add_argument("run_b", type=Path, help="run directory or metrics file")
+    p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    args = p.parse_args(argv)
+    differ = config_differences(args.run_a, args.run_b)
+    if differ:
+        raise SystemExit(f"{args.run_a} and {args.run_b}: configs differ in {differ}; a repeat "
+                         "of one run differs in its name only")  # fmt: skip
+    rows_a, rows_b = (metrics_log.read_metrics(r) for r in (args.run_a, args.run_b))
+    if not rows_a or not rows_b:
+        raise SystemExit(f"{args.run_a if not rows_a else args.run_b}: no metric records")
+    text = markdown(divergence(rows_a, rows_b), str(args.run_a), str(args.run_b))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
