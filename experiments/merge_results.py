@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         figures.plot_trajectories(
             trajs, out / "fig2_trajectories.png", locks=locks or None,
             v_d=float(first.get("v_d", 0.5)), duration=float(first.get("episode_length_s", 5.0)),
+            layout="grid",
         )  # fmt: skip
     episodes = [j / "eval" for j in job_dirs if (j / "eval" / "episodes.npz").is_file()]
     if episodes:

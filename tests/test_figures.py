@@ -98,6 +98,10 @@ def test_trajectories(tmp_path: Path) -> None:
     }
     img = _assert_png(figures.plot_trajectories(trajs, tmp_path / "traj.png"))
     assert img.shape[1] > img.shape[0]  # panels side by side
+    grid = _assert_png(figures.plot_trajectories(trajs, tmp_path / "grid.png", layout="grid"))
+    assert grid.shape[0] > img.shape[0]  # two rows (one per method) against one
+    with pytest.raises(ValueError, match="layout must be"):
+        figures.plot_trajectories(trajs, tmp_path / "bad.png", layout="rows")
     with pytest.raises(ValueError, match=r"\(N, T, 2\)"):
         figures.plot_trajectories({"M": {"FL_hip": np.zeros((2, 5, 3))}}, tmp_path / "bad.png")
 

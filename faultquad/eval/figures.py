@@ -116,6 +116,16 @@ def plot_reward_curves(
     return _savefig(fig, path)
 
 
+def _relative_paths(method: str, lock: str, xy: Any) -> np.ndarray:
+    """``(N, T, 2)`` base paths (a ``(T, 2)`` one as N = 1), each relative to its own start."""
+    xy = np.asarray(xy, float)
+    if xy.ndim == 2:
+        xy = xy[None]
+    if xy.ndim != 3 or xy.shape[-1] != 2:
+        raise ValueError(f"{method}/{lock}: expected (N, T, 2) xy, got {xy.shape}")
+    return xy - xy[:, :1, :]
+
+
 def plot_trajectories(
     trajs: Mapping[str, Mapping[str, Any]],
     path: str | os.PathLike[str],
@@ -123,64 +133,88 @@ def plot_trajectories(
     v_d: float = 0.5,
     duration: float = 5.0,
     ncols: int = 4,
+    layout: str = "locks",
 ) -> Path:
-    """Fig. 2: top-view base trajectories, one panel per lock, one line per method.
+    """Fig. 2: top-view base trajectories.
 
     ``trajs``: ``{method: {lock: (N, T, 2) xy}}`` m. Each episode is drawn relative to its own
     start (faint), the method's mean over episodes as a solid line; the ideal straight walk
-    from (0, 0) to (v_d * duration, 0) is dashed.
+    from (0, 0) to (v_d * duration, 0) is dashed. ``layout="locks"``: one panel per lock
+    (``ncols`` a row), one colour per method; ``"grid"``: one row per method and one column per
+    lock, so that many methods stay apart. Every panel has the same limits, at 1:1 scale.
     """
+    if layout not in ("locks", "grid"):
+        raise ValueError(f"layout must be 'locks' or 'grid', got {layout!r}")
     if locks is None:
         seen: dict[str, None] = {}
         for by_lock in trajs.values():
             for lock in by_lock:
                 seen[lock] = None
         locks = list(seen)
-    n = max(len(locks), 1)
-    ncols = max(1, min(ncols, n))
-    nrows = -(-n // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.0 * nrows), squeeze=False)
+    rel = {
+        (m, lock): _relative_paths(m, lock, xy)
+        for m, by_lock in trajs.items()
+        for lock, xy in by_lock.items()
+        if lock in locks
+    }
+    methods = list(trajs)
+    if layout == "grid":
+        nrows, ncols = max(len(methods), 1), max(len(locks), 1)
+        fig, axes = plt.subplots(
+            nrows,
+            ncols,
+            figsize=(2.3 * ncols, 1.25 * nrows + 0.4),
+            squeeze=False,
+            sharex=True,
+            sharey=True,
+        )
+        panels = [
+            (axes[i, k], [m], lock) for i, m in enumerate(methods) for k, lock in enumerate(locks)
+        ]
+    else:
+        n = max(len(locks), 1)
+        ncols = max(1, min(ncols, n))
+        nrows = -(-n // ncols)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.0 * nrows), squeeze=False)
+        panels = [(ax, methods, lock) for ax, lock in zip(axes.flat, locks, strict=False)]
+        for ax in list(axes.flat)[len(locks) :]:
+            ax.set_visible(False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     ideal = v_d * duration
-    x_lo, x_hi, y_half = -0.1, ideal + 0.1, 0.5  # same limits on every panel, 1:1 scale
-    for k, ax in enumerate(axes.flat):
-        if k >= len(locks):
-            ax.set_visible(False)
-            continue
-        lock = locks[k]
+    x_lo, x_hi, y_half = -0.1, ideal + 0.1, 0.5
+    for paths in rel.values():
+        x_lo = min(x_lo, float(paths[..., 0].min()) - 0.1)
+        x_hi = max(x_hi, float(paths[..., 0].max()) + 0.1)
+        y_half = max(y_half, float(np.abs(paths[..., 1]).max()) + 0.1)
+    for k, (ax, shown, lock) in enumerate(panels):
         ax.plot([0.0, ideal], [0.0, 0.0], "k--", lw=1.0, label="ideal" if k == 0 else None)
-        for m, (method, by_lock) in enumerate(trajs.items()):
-            if lock not in by_lock:
+        for method in shown:
+            if (method, lock) not in rel:
                 continue
-            xy = np.asarray(by_lock[lock], float)
-            if xy.ndim == 2:
-                xy = xy[None]
-            if xy.ndim != 3 or xy.shape[-1] != 2:
-                raise ValueError(f"{method}/{lock}: expected (N, T, 2) xy, got {xy.shape}")
-            rel = xy - xy[:, :1, :]
-            x_lo = min(x_lo, float(rel[..., 0].min()) - 0.1)
-            x_hi = max(x_hi, float(rel[..., 0].max()) + 0.1)
-            y_half = max(y_half, float(np.abs(rel[..., 1]).max()) + 0.1)
-            c = colors[m % len(colors)]
-            for ep in rel:
+            c = colors[methods.index(method) % len(colors)]
+            for ep in rel[method, lock]:
                 ax.plot(ep[:, 0], ep[:, 1], color=c, lw=0.6, alpha=0.3)
-            mean = rel.mean(axis=0)
-            ax.plot(mean[:, 0], mean[:, 1], color=c, lw=1.8, label=method if k == 0 else None)
-        ax.set_title(lock, fontsize=10)
+            mean = rel[method, lock].mean(axis=0)
+            first = layout == "locks" and k == 0
+            ax.plot(mean[:, 0], mean[:, 1], color=c, lw=1.8, label=method if first else None)
+        if layout == "locks" or ax in axes[0]:
+            ax.set_title(lock, fontsize=10)
         ax.grid(alpha=0.3)
-    for ax in axes.flat:
         ax.set_xlim(x_lo, x_hi)
         ax.set_ylim(-y_half, y_half)
         ax.set_aspect("equal", adjustable="box")
     for ax in axes[-1]:
         ax.set_xlabel("x (m)")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("y (m)")
+    for i, ax in enumerate(axes[:, 0]):
+        ax.set_ylabel(
+            f"{methods[i]}\ny (m)" if layout == "grid" else "y (m)",
+            fontsize=9 if layout == "grid" else None,
+        )
     fig.tight_layout()
     fig.legend(
         loc="lower center",
         bbox_to_anchor=(0.5, 1.0),
-        ncol=len(trajs) + 1,
+        ncol=len(trajs) + 1 if layout == "locks" else 1,
         fontsize=8,
         frameon=False,
     )  # above the panels; savefig's tight bbox keeps it
