@@ -65,7 +65,7 @@ def divergence(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str
         keys = [k for k in ra if k in rb and not is_timing(k)
                 and isinstance(ra[k], numeric) and isinstance(rb[k], numeric)]  # fmt: skip
         rel = {k: relative_difference(float(ra[k]), float(rb[k])) for k in keys}
-        worst = max(rel, key=rel.__getitem__) if rel else "—"
+        worst = max(rel, key=rel.__getitem__) if rel and max(rel.values()) > 0 else "—"
         out.append({
             "step": ra.get("step"), "compared": len(keys),
             "differing": sum(v > 0 for v in rel.values()),

@@ -570,7 +570,7 @@ def test_run_divergence_finds_the_first_differing_iteration(tmp_path: Path) -> N
     assert div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     text = out.read_text()
     assert "first differ at iteration 3" in text
-    assert _rows(text, "1")[0][1] == "0/4" and _rows(text, "2")[0][1] == "0/4"
+    assert _rows(text, "1")[0][1:4] == ["0/4", "0.0e+00", "—"] and _rows(text, "2")[0][1] == "0/4"
     row3 = _rows(text, "3")[0]
     assert row3[1:4] == ["1/4", "9.9e-03", "loss/critic"]  # 0.01 / 1.01
     assert div.main([str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]) == 0
