@@ -14,11 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from faultquad.training import metrics_log
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import seed_table  # noqa: E402
 
 # Logged keys that measure the clock, not the computation.
 TIMING_KEYS = frozenset({"time", "wall_s", "iteration_s"})
@@ -111,10 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     rows_a, rows_b = (metrics_log.read_metrics(r) for r in (args.run_a, args.run_b))
     if not rows_a or not rows_b:
         raise SystemExit(f"{args.run_a if not rows_a else args.run_b}: no metric records")
-    text = markdown(divergence(rows_a, rows_b), str(args.run_a), str(args.run_b))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding="utf-8")
-    print(text)
+    seed_table.write_report(args.out, markdown(divergence(rows_a, rows_b), str(args.run_a),
+                                               str(args.run_b)))  # fmt: skip
     return 0
 
 

@@ -128,10 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{r['between_share']:.2f} | {np.nanmedian(rho):+.2f} "
                     f"[{np.nanmin(rho):+.2f}, {np.nanmax(rho):+.2f}] | {near} |"
                 )
-    text = "\n".join(lines) + "\n"
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text, encoding="utf-8")
-    print(text)
+    seed_table.write_report(args.out, "\n".join(lines) + "\n")
     return 0
 
 
