@@ -354,15 +354,16 @@ def main(argv: list[str] | None = None) -> int:
                    "runs) those of one ARM, as in seed_table.py")  # fmt: skip
     args = p.parse_args(argv)
     eval_dirs = [d for d, _ in args.eval_dirs]
+    labels = [name for _, name in args.eval_dirs]
     paper = metrics.load_paper_table3(args.paper) if args.paper else None
     if args.runs is None:
-        budgets = training_budgets(eval_dirs, [name for _, name in args.eval_dirs])
+        budgets = training_budgets(eval_dirs, labels)
     else:
         missing = [str(r) for r in args.runs if not (r / "config.json").is_file()]
         if missing:
             raise SystemExit(f"--runs: no config.json in {missing}")
         budgets = {r.name.removeprefix("run_"): run_budget(r, r.parent.name) for r in args.runs}
-    data = seed_table.load(eval_dirs, [name for _, name in args.eval_dirs])
+    data = seed_table.load(eval_dirs, labels)
     for spec in args.pool:
         arm, names = seed_table.parse_pool(spec)
         seed_table.pool(data, arm, names)

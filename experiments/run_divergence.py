@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from faultquad.training import metrics_log
+from faultquad.training.config import flatten_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import seed_table  # noqa: E402
@@ -38,15 +39,7 @@ def config_differences(a: Path, b: Path) -> list[str]:
     files = [p / "config.json" for p in (a, b)]
     if not all(f.is_file() for f in files):
         return []
-    ca, cb = (json.loads(f.read_text()) for f in files)
-
-    def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, Mapping) else {prefix + k: v})
-        return out
-
-    fa, fb = flat(ca), flat(cb)
+    fa, fb = (flatten_dict(json.loads(f.read_text())) for f in files)
     return sorted(k for k in set(fa) | set(fb) if k != "name" and fa.get(k) != fb.get(k))
 
 
@@ -64,8 +57,8 @@ def divergence(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str
     numeric, non-timing metrics differ), ``compared``, the largest relative difference
     ``max_rel`` and its ``key``, and each run's ``episode_return``."""
     out = []
+    numeric = (int, float)
     for ra, rb in zip(rows_a, rows_b, strict=False):
-        numeric = (int, float)
         keys = [k for k in ra if k in rb and not is_timing(k)
                 and isinstance(ra[k], numeric) and isinstance(rb[k], numeric)]  # fmt: skip
         rel = {k: relative_difference(float(ra[k]), float(rb[k])) for k in keys}

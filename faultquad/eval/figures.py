@@ -179,7 +179,8 @@ def plot_trajectories(
         panels = [(ax, methods, lock) for ax, lock in zip(axes.flat, locks, strict=False)]
         for ax in list(axes.flat)[len(locks) :]:
             ax.set_visible(False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    color = {m: cycle[i % len(cycle)] for i, m in enumerate(methods)}
     ideal = v_d * duration
     x_lo, x_hi, y_half = -0.1, ideal + 0.1, 0.5
     for paths in rel.values():
@@ -191,7 +192,7 @@ def plot_trajectories(
         for method in shown:
             if (method, lock) not in rel:
                 continue
-            c = colors[methods.index(method) % len(colors)]
+            c = color[method]
             for ep in rel[method, lock]:
                 ax.plot(ep[:, 0], ep[:, 1], color=c, lw=0.6, alpha=0.3)
             mean = rel[method, lock].mean(axis=0)

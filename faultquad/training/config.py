@@ -37,6 +37,7 @@ __all__ = [
     "config_from_dict",
     "config_to_argv",
     "config_to_dict",
+    "flatten_dict",
     "load_config_file",
     "parse_args_and_config",
     "parse_config",
@@ -489,7 +490,7 @@ def config_from_dict(
 def config_to_argv(cfg: Any) -> list[str]:
     """Command-line flags that reproduce `cfg` exactly with `parse_config(type(cfg), argv)`."""
     argv: list[str] = []
-    flat = _flatten_dict(config_to_dict(cfg))
+    flat = flatten_dict(config_to_dict(cfg))
     for leaf in _leaves(type(cfg)):
         value = flat[leaf.key]
         if leaf.tp is bool:
@@ -499,11 +500,13 @@ def config_to_argv(cfg: Any) -> list[str]:
     return argv
 
 
-def _flatten_dict(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_dict(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested mapping's leaves keyed by their dotted paths: ``{"a": {"b": 1}}`` ->
+    ``{"a.b": 1}``."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         if isinstance(v, Mapping):
-            out.update(_flatten_dict(v, f"{prefix}{k}."))
+            out.update(flatten_dict(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out

@@ -36,9 +36,9 @@ from faultquad.training.checkpoints import (
 from faultquad.training.config import (
     _MISSING,
     ConfigError,
-    _flatten_dict,
     config_from_dict,
     config_to_dict,
+    flatten_dict,
     load_config_file,
 )
 from faultquad.training.metrics_log import MetricsLogger
@@ -144,7 +144,7 @@ class RunDir:
         if self.config_path.is_file():
             old = json.loads(self.config_path.read_text())
             if old != new:
-                fo, fn = _flatten_dict(old), _flatten_dict(new)
+                fo, fn = flatten_dict(old), flatten_dict(new)
                 diffs = [
                     f"{k}: {fo.get(k, '<absent>')!r} -> {fn.get(k, '<absent>')!r}"
                     for k in sorted(set(fo) | set(fn))
