@@ -1,6 +1,9 @@
 """Where two training runs of one config part: per iteration, how many logged metrics differ and
 by how much (timings left out), so that a run repeated from one snapshot, seed and card shows
-whether the program is deterministic there.
+whether the program is deterministic there; and what each run's iterations cost (the
+first record's wall-clock, compilation included, and the median ``iteration_s`` from
+``--timing-from`` on), so that one config run under two XLA settings on one card shows the
+setting's price.
 
     python experiments/run_divergence.py DIR/run_det_a DIR/run_det_b --out DIR/divergence.md
 
@@ -72,7 +75,34 @@ def divergence(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mapping[str
     return out
 
 
-def markdown(rows: Sequence[Mapping[str, Any]], a: str, b: str) -> str:
+def timings(rows: Sequence[Mapping[str, Any]], timing_from: int) -> dict[str, float]:
+    """One run's clock: ``first_wall_s`` (wall-clock at its first record: setup and
+    compilation included), ``iteration_s`` (median over the records whose ``step`` is at least
+    ``timing_from``; NaN where none is) and ``last_wall_s``."""
+    late = sorted(float(r["iteration_s"]) for r in rows
+                  if "iteration_s" in r and int(r.get("step", 0)) >= timing_from)  # fmt: skip
+    n = len(late)
+    median = (late[n // 2] if n % 2 else 0.5 * (late[n // 2 - 1] + late[n // 2])) if n else math.nan
+    return {"first_wall_s": float(rows[0].get("wall_s", math.nan)), "iteration_s": median,
+            "last_wall_s": float(rows[-1].get("wall_s", math.nan))}  # fmt: skip
+
+
+def timing_markdown(clock_a: Mapping[str, float], clock_b: Mapping[str, float],
+                    timing_from: int) -> list[str]:  # fmt: skip
+    lines = ["", "## Timings", "",
+             f"| | wall-clock at iteration 1 (s, compilation included) | median iteration_s from "
+             f"iteration {timing_from} | wall-clock at the last iteration (s) |",
+             "| --- | --- | --- | --- |"]  # fmt: skip
+    for name, c in (("A", clock_a), ("B", clock_b)):
+        lines.append(f"| {name} | {c['first_wall_s']:.1f} | {c['iteration_s']:.4f} | "
+                     f"{c['last_wall_s']:.1f} |")  # fmt: skip
+    ratio = clock_b["iteration_s"] / clock_a["iteration_s"]
+    lines += ["", f"B / A per iteration: {ratio:.2f}×."]
+    return lines
+
+
+def markdown(rows: Sequence[Mapping[str, Any]], a: str, b: str,
+             timing_lines: Sequence[str] = ()) -> str:  # fmt: skip
     first = next((r["step"] for r in rows if r["differing"]), None)
     verdict = ("identical in every logged metric (timings left out)" if first is None
                else f"first differ at iteration {first}")  # fmt: skip
@@ -91,7 +121,7 @@ def markdown(rows: Sequence[Mapping[str, Any]], a: str, b: str) -> str:
                for v in (r["return_a"], r["return_b"])]  # fmt: skip
         lines.append(f"| {r['step']} | {r['differing']}/{r['compared']} | {r['max_rel']:.1e} | "
                      f"{r['key']} | {ret[0]} | {ret[1]} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    return "\n".join([*lines, *timing_lines]) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,7 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("run_a", type=Path, help="run directory or metrics file")
     p.add_argument("run_b", type=Path, help="run directory or metrics file")
     p.add_argument("--out", type=Path, required=True, help="markdown file to write")
+    p.add_argument("--timing-from", type=int, default=10,
+                   help="first iteration of the median iteration_s (default 10: past the "
+                        "random-action iterations of the GPU config)")  # fmt: skip
     args = p.parse_args(argv)
+    if args.timing_from < 1:
+        raise SystemExit(f"--timing-from: {args.timing_from}; must be an iteration >= 1")
     differ = config_differences(args.run_a, args.run_b)
     if differ:
         raise SystemExit(f"{args.run_a} and {args.run_b}: configs differ in {differ}; a repeat "
@@ -108,8 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     rows_a, rows_b = (metrics_log.read_metrics(r) for r in (args.run_a, args.run_b))
     if not rows_a or not rows_b:
         raise SystemExit(f"{args.run_a if not rows_a else args.run_b}: no metric records")
+    clocks = [timings(rows, args.timing_from) for rows in (rows_a, rows_b)]
+    timing_lines = (timing_markdown(*clocks, args.timing_from)
+                    if all(math.isfinite(c["iteration_s"]) for c in clocks) else [])  # fmt: skip
     seed_table.write_report(args.out, markdown(divergence(rows_a, rows_b), str(args.run_a),
-                                               str(args.run_b)))  # fmt: skip
+                                               str(args.run_b), timing_lines))  # fmt: skip
     return 0
 
 

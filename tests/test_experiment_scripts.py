@@ -556,12 +556,13 @@ def test_reward_by_lock_table_per_source_and_lock(tiny_export: Path, tmp_path: P
 
 def test_run_divergence_finds_the_first_differing_iteration(tmp_path: Path) -> None:
     """experiments/run_divergence.py: two logs equal up to iteration 2 but for their timings,
-    one metric off by 1 % at iteration 3; configs that differ beyond the name are refused."""
+    one metric off by 1 % at iteration 3; B's iterations cost twice A's (median from
+    ``--timing-from``); configs that differ beyond the name are refused."""
     div = load_experiment("run_divergence")
-    for name, last in (("a", 1.00), ("b", 1.01)):
+    for name, last, cost in (("a", 1.00, 1.0), ("b", 1.01, 2.0)):
         run = tmp_path / name
         run.mkdir()
-        rows = [{"step": i, "wall_s": 0.1 * i + len(name), "iteration_s": 0.3 + i,
+        rows = [{"step": i, "wall_s": 0.1 * i + cost, "iteration_s": (0.3 + i) * cost,
                  "env_steps_per_s": 1e5 * i, "episode_return": -1.0 * i, "kl": 2.0,
                  "loss/critic": last if i == 3 else 5.0} for i in (1, 2, 3)]  # fmt: skip
         (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -573,6 +574,16 @@ def test_run_divergence_finds_the_first_differing_iteration(tmp_path: Path) -> N
     assert _rows(text, "1")[0][1:4] == ["0/4", "0.0e+00", "—"] and _rows(text, "2")[0][1] == "0/4"
     row3 = _rows(text, "3")[0]
     assert row3[1:4] == ["1/4", "9.9e-03", "loss/critic"]  # 0.01 / 1.01
+    assert "## Timings" not in text  # no iteration from the default 10 on
+    assert div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out),
+                     "--timing-from", "2"]) == 0  # fmt: skip
+    text = out.read_text()
+    assert _rows(text, "A")[0][1:] == ["1.1", "2.8000", "1.3"]  # median of 2.3 and 3.3
+    assert _rows(text, "B")[0][1:] == ["2.1", "5.6000", "2.3"]
+    assert "B / A per iteration: 2.00×." in text
+    with pytest.raises(SystemExit, match="--timing-from: 0"):
+        div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out),
+                  "--timing-from", "0"])  # fmt: skip
     assert div.main([str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]) == 0
     assert "identical in every logged metric" in out.read_text()
     (tmp_path / "b" / "config.json").write_text(json.dumps({"name": "b", "agent": {"lr": 1e-3}}))
