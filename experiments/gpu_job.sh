@@ -42,8 +42,19 @@
 # made); land it with experiments/land_job.py. FQ_NO_INSTALL=1 skips the wheel install (a dry run
 # on a workstation that has faultquad installed). DETERMINISTIC=1 adds XLA's
 # --xla_gpu_deterministic_ops=true to XLA_FLAGS (docs/training.md, "Reproducibility").
+# REQUIRE_CARD=H200 runs nothing (exit 3, naming the card, before anything is installed or
+# written) unless nvidia-smi's card name contains it: a job whose wall-clock budget must compare
+# with others' on one card model, e.g.
+#   REQUIRE_CARD=H200 bash experiments/reproduce.sh grbal || bash experiments/reproduce.sh det
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [[ -n ${REQUIRE_CARD:-} ]]; then
+  card=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n 1 || true)
+  if [[ $card != *"$REQUIRE_CARD"* ]]; then
+    echo "REQUIRE_CARD=$REQUIRE_CARD: this machine's card is '${card:-none}'; nothing run" >&2
+    exit 3
+  fi
+fi
 PACK=${OUT:-$PWD/out}
 OUT=${STAGE:-/tmp/job_stage}
 rm -rf "$OUT"  # a warm machine keeps /tmp: start each job's tarball empty (runs stay in /tmp/runs)

@@ -53,11 +53,13 @@ DECIMALS = seed_table.DECIMALS
 WALK_MIN_X_M = 0.25
 HEADING_CRITERIA = ("cos_theta", "yaw")
 # The orderings the paper claims on the test locks: Ref+MetaRL ahead of Ref+SAC, Ref+SAC ahead of
-# the NoRef variants, Ref+MetaRL ahead of GrBAL and ReBAL; and what the context adds (Ref+SAC
-# trained on the front-leg locks only, the training set of Ref+MetaRL).
+# the NoRef variants, Ref+MetaRL ahead of GrBAL and ReBAL; what the context adds (Ref+SAC
+# trained on the front-leg locks only, the training set of Ref+MetaRL); and what the generator
+# adds with everything else equal (NoRef+MetaRL: the same locks, context and reward).
 CLAIMS = (
     ("ref_metarl", "ref_sac"),
     ("ref_metarl", "ref_sac_train"),
+    ("ref_metarl", "noref_metarl"),
     ("ref_sac", "noref_sac"),
     ("ref_sac", "noref_metarl"),
     ("ref_metarl", "grbal"),
@@ -119,10 +121,22 @@ def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float 
     return float(grad_steps), train.agent.batch_size * train.tasks_per_grad_step
 
 
+def job_card(job_dir: Path) -> str | None:
+    """The GPU model a job ran on: the first field of the ``gpu.txt`` that
+    ``experiments/gpu_job.sh`` writes (``nvidia-smi``'s name, memory, driver); None where the
+    folder has none (a CPU run)."""
+    f = job_dir / "gpu.txt"
+    if not f.is_file():
+        return None
+    lines = f.read_text(encoding="utf-8").splitlines()
+    name = lines[0].split(",")[0].strip() if lines else ""
+    return name or None
+
+
 def run_budget(run: Path, job: str) -> dict[str, Any]:
-    """``{job, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
-    batch_per_grad_step, reward, pushes}`` of one run folder (its ``config.json`` and the
-    last ``metrics.jsonl`` record)."""
+    """``{job, card, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
+    batch_per_grad_step, reward, pushes}`` of one run folder (its ``config.json``, the last
+    ``metrics.jsonl`` record and the job's ``gpu.txt`` beside it)."""
     cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
     last = _last_record(run)
     seeds = int(cfg.get("num_seeds") or 1)
@@ -130,6 +144,7 @@ def run_budget(run: Path, job: str) -> dict[str, Any]:
     grad_steps, batch = _grad_budget(cfg, last.get("iteration"))
     return {
         "job": job,
+        "card": job_card(run.parent),
         "train_locks": cfg.get("train_locks"),
         "seeds": seeds,
         "wall_s": last.get("wall_s"),
@@ -205,7 +220,9 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str],
         vals = [m[key] for m in members]
         return None if None in vals else float(np.mean(vals))
 
+    cards = sorted({m["card"] for m in members if m["card"]})
     budgets[arm] = {**members[0], "job": ", ".join(sorted({m["job"] for m in members})),
+                    "card": ", ".join(cards) or None,
                     "seeds": sum(m["seeds"] for m in members), "wall_s": mean("wall_s"),
                     "env_steps_per_seed": mean("env_steps_per_seed"),
                     "grad_steps_per_seed": mean("grad_steps_per_seed")}  # fmt: skip
@@ -213,17 +230,18 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str],
 
 def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
     lines = ["", "## Training: locks, budget and reward per method", "",
-             "| method | job | train locks | trained seeds | training wall-clock (s) | "
+             "| method | job | card | train locks | trained seeds | training wall-clock (s) | "
              "env steps per seed | gradient steps per seed | transitions per gradient step | "
              "reward weights (non-zero) | training pushes |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
     def cell(value: float | None, fmt: str, missing: str = "?") -> str:
         return missing if value is None else format(value, fmt)
 
     for name, b in budgets.items():
         weights = ", ".join(f"{k} {v:g}" for k, v in sorted(b["reward"].items()) if v)
-        lines.append(f"| {name} | {b['job']} | {b['train_locks']} | {b['seeds']} | "
+        lines.append(f"| {name} | {b['job']} | {b.get('card') or '—'} | {b['train_locks']} | "
+                     f"{b['seeds']} | "
                      f"{cell(b['wall_s'], '.0f')} | {cell(b['env_steps_per_seed'], '.3g')} | "
                      f"{cell(b.get('grad_steps_per_seed'), '.4g', '—')} | "
                      f"{cell(b.get('batch_per_grad_step'), 'd', '—')} | {weights} | "
@@ -237,9 +255,19 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
             f"**{len(rewards)} different reward weightings**: the comparison is not like for like"
         )
     )
+    cards = {c for b in budgets.values() for c in (b.get("card") or "").split(", ") if c}
+    on_cards = (
+        f" on one card model ({next(iter(cards))})"
+        if len(cards) == 1
+        else f" **on {len(cards)} card models** ({', '.join(sorted(cards))}): equal seconds are "
+        "not equal budgets across them"
+        if cards
+        else ""
+    )
     lines += [
         "",
-        f"The methods were trained with {same}. Gradient steps and transitions per "
+        f"The methods were trained with {same}{on_cards} (card —: no `gpu.txt` beside the run). "
+        "Gradient steps and transitions per "
         "gradient step (batch size × tasks per step) are given for the PEARL/SAC runs (—: "
         "a model-based baseline or a run without those fields). The training pushes are a random "
         "yaw torque and sideways force on the torso drawn per training episode (no evaluation "

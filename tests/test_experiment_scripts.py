@@ -15,6 +15,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import mujoco
@@ -589,3 +592,35 @@ def test_run_divergence_finds_the_first_differing_iteration(tmp_path: Path) -> N
     (tmp_path / "b" / "config.json").write_text(json.dumps({"name": "b", "agent": {"lr": 1e-3}}))
     with pytest.raises(SystemExit, match=r"configs differ in \['agent.lr'\]"):
         div.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)])
+
+
+def test_gpu_job_require_card_runs_nothing_on_another_card(tmp_path: Path) -> None:
+    """experiments/gpu_job.sh REQUIRE_CARD=H200: on a machine whose nvidia-smi names an H100 (or
+    that has none) it exits 3 naming the card, before anything is installed or written; on an
+    H200 it goes on (no steps: it records the card and packs the empty job)."""
+    script = Path(__file__).parents[1] / "experiments" / "gpu_job.sh"
+    fake_bin = tmp_path / "bin"
+    fake_bin.mkdir()
+
+    def run(card: str | None) -> subprocess.CompletedProcess[str]:
+        smi = fake_bin / "nvidia-smi"
+        smi.unlink(missing_ok=True)
+        if card is not None:
+            smi.write_text(f"#!/bin/sh\necho '{card}'\n")
+            smi.chmod(0o755)
+        env = {**os.environ, "REQUIRE_CARD": "H200",
+               "PATH": f"{fake_bin}:{Path(sys.executable).parent}:/usr/bin:/bin",
+               "FQ_NO_INSTALL": "1", "OUT": str(tmp_path / "out"),
+               "STAGE": str(tmp_path / "stage")}  # fmt: skip
+        return subprocess.run(["bash", str(script)], env=env, capture_output=True, text=True,
+                              timeout=120, check=False)  # fmt: skip
+
+    for card, shown in (("NVIDIA H100 80GB HBM3", "NVIDIA H100 80GB HBM3"), (None, "none")):
+        done = run(card)
+        assert done.returncode == 3, done.stderr
+        assert f"REQUIRE_CARD=H200: this machine's card is '{shown}'; nothing run" in done.stderr
+        assert not (tmp_path / "out").exists() and not (tmp_path / "stage").exists()
+    done = run("NVIDIA H200")
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "stage" / "gpu.txt").read_text().startswith("NVIDIA H200")
+    assert (tmp_path / "out" / "job.tar.gz").is_file()
