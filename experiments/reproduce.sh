@@ -34,7 +34,12 @@
 #                                               SEEDS (3) vmapped models, TRAIN_S (300) seconds
 #                                               of training (compilation included; the
 #                                               config's iteration count lifted so the time
-#                                               ends it), eval
+#                                               ends it), the dynamics-model export of every
+#                                               model (packed before the sweep starts: a job
+#                                               cut short by the 10 minutes keeps them; on
+#                                               the same warm machine GPU_SEEDS=3 bash
+#                                               experiments/gpu_job.sh eval:JOB runs the sweep
+#                                               alone from /tmp/runs), eval
 #   reference                                   the generator alone: eval + reference table
 #   ab NAME                                     one A/B arm of ref_metarl (results/ab_hindhip/):
 #                                               SEEDS (5) x 2048 envs, ITERATIONS (730) training
@@ -90,7 +95,7 @@ case $job in
       "train:rebal:${MB_TRAIN_S:-90}" eval:grbal,rebal mpc ;;
   grbal|rebal)
     GPU_SEEDS=${SEEDS:-3} TRAIN_FLAGS="--iterations 100000 ${TRAIN_FLAGS:-}" \
-      bash experiments/gpu_job.sh "train:$job:${TRAIN_S:-300}" "eval:$job" ;;
+      bash experiments/gpu_job.sh "train:$job:${TRAIN_S:-300}" "export:$job" "eval:$job" ;;
   reference)
     bash experiments/gpu_job.sh eval:reference reference ;;
   ab)
