@@ -45,7 +45,7 @@
 # REQUIRE_CARD=H200 runs nothing (exit 3, naming the card, before anything is installed or
 # written) unless nvidia-smi's card name contains it: a job whose wall-clock budget must compare
 # with others' on one card model, e.g.
-#   REQUIRE_CARD=H200 bash experiments/reproduce.sh grbal || bash experiments/reproduce.sh det
+#   REQUIRE_CARD=H200 bash experiments/reproduce.sh grbal; [ $? -eq 3 ] && bash experiments/reproduce.sh det
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [[ -n ${REQUIRE_CARD:-} ]]; then

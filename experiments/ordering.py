@@ -264,10 +264,12 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
         if cards
         else ""
     )
+    no_card = (" (card —: no `gpu.txt` beside the run)"
+               if any(not b.get("card") for b in budgets.values()) else "")  # fmt: skip
     lines += [
         "",
-        f"The methods were trained with {same}{on_cards} (card —: no `gpu.txt` beside the run). "
-        "Gradient steps and transitions per "
+        f"The methods were trained with {same}{on_cards}{no_card}. Gradient steps and "
+        "transitions per "
         "gradient step (batch size × tasks per step) are given for the PEARL/SAC runs (—: "
         "a model-based baseline or a run without those fields). The training pushes are a random "
         "yaw torque and sideways force on the torso drawn per training episode (no evaluation "

@@ -923,7 +923,7 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     text = out.read_text()
     assert "| grbal | mb | NVIDIA H100 80GB HBM3 | train |" in text
     assert ("**on 2 card models** (NVIDIA H100 80GB HBM3, NVIDIA H200): equal seconds are not "
-            "equal budgets across them") in text  # fmt: skip
+            "equal budgets across them. Gradient steps") in text  # fmt: skip
     assert "| ref_sac > noref_sac | yaw | +0.340 ± " in text
     assert "| not comparable: noref_sac does not walk | — |" in text
     assert "| test | ref_sac > noref_sac | x_distance | +2.48 ± 0.00 | ref_sac ahead | — |" in text
