@@ -121,20 +121,20 @@ def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float 
     return float(grad_steps), train.agent.batch_size * train.tasks_per_grad_step
 
 
-def job_card(job_dir: Path) -> str | None:
-    """The GPU model a job ran on: the first field of the ``gpu.txt`` that
-    ``experiments/gpu_job.sh`` writes (``nvidia-smi``'s name, memory, driver); None where the
+def job_cards(job_dir: Path) -> tuple[str, ...]:
+    """The GPU model a job ran on, as a 1-tuple: the first field of the ``gpu.txt`` that
+    ``experiments/gpu_job.sh`` writes (``nvidia-smi``'s name, memory, driver); ``()`` where the
     folder has none (a CPU run)."""
     f = job_dir / "gpu.txt"
     if not f.is_file():
-        return None
+        return ()
     lines = f.read_text(encoding="utf-8").splitlines()
     name = lines[0].split(",")[0].strip() if lines else ""
-    return name or None
+    return (name,) if name else ()
 
 
 def run_budget(run: Path, job: str) -> dict[str, Any]:
-    """``{job, card, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
+    """``{job, cards, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
     batch_per_grad_step, reward, pushes}`` of one run folder (its ``config.json``, the last
     ``metrics.jsonl`` record and the job's ``gpu.txt`` beside it)."""
     cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
@@ -144,7 +144,7 @@ def run_budget(run: Path, job: str) -> dict[str, Any]:
     grad_steps, batch = _grad_budget(cfg, last.get("iteration"))
     return {
         "job": job,
-        "card": job_card(run.parent),
+        "cards": job_cards(run.parent),
         "train_locks": cfg.get("train_locks"),
         "seeds": seeds,
         "wall_s": last.get("wall_s"),
@@ -220,9 +220,8 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str],
         vals = [m[key] for m in members]
         return None if None in vals else float(np.mean(vals))
 
-    cards = sorted({m["card"] for m in members if m["card"]})
     budgets[arm] = {**members[0], "job": ", ".join(sorted({m["job"] for m in members})),
-                    "card": ", ".join(cards) or None,
+                    "cards": tuple(sorted({c for m in members for c in m["cards"]})),
                     "seeds": sum(m["seeds"] for m in members), "wall_s": mean("wall_s"),
                     "env_steps_per_seed": mean("env_steps_per_seed"),
                     "grad_steps_per_seed": mean("grad_steps_per_seed")}  # fmt: skip
@@ -240,8 +239,8 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
 
     for name, b in budgets.items():
         weights = ", ".join(f"{k} {v:g}" for k, v in sorted(b["reward"].items()) if v)
-        lines.append(f"| {name} | {b['job']} | {b.get('card') or '—'} | {b['train_locks']} | "
-                     f"{b['seeds']} | "
+        card = ", ".join(b["cards"]) or "—"
+        lines.append(f"| {name} | {b['job']} | {card} | {b['train_locks']} | {b['seeds']} | "
                      f"{cell(b['wall_s'], '.0f')} | {cell(b['env_steps_per_seed'], '.3g')} | "
                      f"{cell(b.get('grad_steps_per_seed'), '.4g', '—')} | "
                      f"{cell(b.get('batch_per_grad_step'), 'd', '—')} | {weights} | "
@@ -255,17 +254,15 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
             f"**{len(rewards)} different reward weightings**: the comparison is not like for like"
         )
     )
-    cards = {c for b in budgets.values() for c in (b.get("card") or "").split(", ") if c}
-    on_cards = (
-        f" on one card model ({next(iter(cards))})"
-        if len(cards) == 1
-        else f" **on {len(cards)} card models** ({', '.join(sorted(cards))}): equal seconds are "
-        "not equal budgets across them"
-        if cards
-        else ""
-    )
+    cards = sorted({c for b in budgets.values() for c in b["cards"]})
+    on_cards = ""
+    if len(cards) == 1:
+        on_cards = f" on one card model ({cards[0]})"
+    elif cards:
+        on_cards = (f" **on {len(cards)} card models** ({', '.join(cards)}): equal seconds are "
+                    "not equal budgets across them")  # fmt: skip
     no_card = (" (card —: no `gpu.txt` beside the run)"
-               if any(not b.get("card") for b in budgets.values()) else "")  # fmt: skip
+               if any(not b["cards"] for b in budgets.values()) else "")  # fmt: skip
     lines += [
         "",
         f"The methods were trained with {same}{on_cards}{no_card}. Gradient steps and "

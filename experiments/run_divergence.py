@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -79,10 +80,9 @@ def timings(rows: Sequence[Mapping[str, Any]], timing_from: int) -> dict[str, fl
     """One run's clock: ``first_wall_s`` (wall-clock at its first record: setup and
     compilation included), ``iteration_s`` (median over the records whose ``step`` is at least
     ``timing_from``; NaN where none is) and ``last_wall_s``."""
-    late = sorted(float(r["iteration_s"]) for r in rows
-                  if "iteration_s" in r and int(r.get("step", 0)) >= timing_from)  # fmt: skip
-    n = len(late)
-    median = (late[n // 2] if n % 2 else 0.5 * (late[n // 2 - 1] + late[n // 2])) if n else math.nan
+    late = [float(r["iteration_s"]) for r in rows
+            if "iteration_s" in r and int(r.get("step", 0)) >= timing_from]  # fmt: skip
+    median = statistics.median(late) if late else math.nan
     return {"first_wall_s": float(rows[0].get("wall_s", math.nan)), "iteration_s": median,
             "last_wall_s": float(rows[-1].get("wall_s", math.nan))}  # fmt: skip
 
