@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from experiment_module import load_experiment
 from jaxpr_equations import qr_operand_ranks
 
 from faultquad import evaluate, play
@@ -610,6 +611,44 @@ def test_mb_export_round_trip(grbal_run, mb_export, capsys):
     assert "seed_index 1 outside [0, 1)" in capsys.readouterr().err
     assert export.main([str(grbal_run), str(mb_export)]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+def test_export_reward_copy_changes_what_the_planner_scores(mb_export, tmp_path, capsys):
+    """experiments/export_reward.py: the copy's MPC reward is the new weights' (a moving
+    observation scores differently), its model is the original's, bad input writes nothing."""
+    script = load_experiment("export_reward")
+    out = tmp_path / "capped"
+    script.main([str(mb_export), str(out), "--set", "velocity_tracking=0",
+                 "--set", "forward_velocity=1"])  # fmt: skip
+    old, new = sources.load_source(str(mb_export)), sources.load_source(str(out))
+    assert (new.env_config.reward.velocity_tracking, new.env_config.reward.forward_velocity) == (
+        0.0, 1.0)  # fmt: skip
+    assert (
+        dataclasses.replace(
+            new.env_config.reward,
+            velocity_tracking=old.env_config.reward.velocity_tracking,
+            forward_velocity=old.env_config.reward.forward_velocity,
+        )
+        == old.env_config.reward
+    )
+    for a, b in zip(jax.tree.leaves(old.params), jax.tree.leaves(new.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    s_next = jnp.zeros(OBS_SIZE).at[OBS_SLICES["base_lin_vel"].start].set(0.1)
+    r_old = tmb.env_reward_fn(old.env_config)(s_next, None, s_next)
+    r_new = tmb.env_reward_fn(new.env_config)(s_next, None, s_next)
+    # 0.1 m/s of v_d 0.5: tracking form exp(-0.4^2/0.25^2), capped form 0.1/0.5
+    np.testing.assert_allclose(float(r_new - r_old), 0.2 - np.exp(-(0.4**2) / 0.25**2), atol=1e-5)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["reward_override"]["after"] == {"velocity_tracking": 0.0, "forward_velocity": 1.0}
+    assert m["reward_override"]["before"] == {"velocity_tracking": 1.0, "forward_velocity": 0.0}
+    with pytest.raises(SystemExit, match="exists"):  # never over an existing path
+        script.main([str(mb_export), str(out), "--set", "pose=0"])
+    with pytest.raises(SystemExit):
+        script.main([str(mb_export), str(tmp_path / "b"), "--set", "speed=1"])
+    assert "TERM one of velocity_tracking" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no manifest.json"):
+        script.main([str(tmp_path), str(tmp_path / "c"), "--set", "pose=0"])
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
 
 
 @pytest.mark.slow
