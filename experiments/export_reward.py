@@ -3,7 +3,8 @@
 An MPC baseline's planner scores candidate action sequences with the reward of its export's
 env config (`env.reward_from_obs`), so evaluating a copy with other weights asks how the same
 trained dynamics model walks under another planning objective (the evaluation's metrics do not
-depend on the reward). For a PEARL/SAC export the weights only change the logged return.
+depend on the reward). For a PEARL/SAC export they change the logged return and, for a context
+method, its encoder's context too (each context transition carries its reward).
 
     python experiments/export_reward.py results/jobs_matrix/rebal/export_rebal /tmp/rebal_capped \
         --set velocity_tracking=0 --set forward_velocity=1
