@@ -70,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
         f"# {args.field} overridden at evaluation",
         "",
         f"{args.seeds} rng streams × {args.episodes} episodes per row and lock, the paper's "
-        "protocol; cells: falls / x (m) / mean |yaw| (rad). `trained` is the run's own value"
+        "protocol; cells: falls / x (m) / cos θ / mean |yaw| (rad). `trained` is the run's "
+        "own value"
         + (f"; every other value with{extra[1:]}." if also else "."),
         "",
         "| source | " + args.field + " | " + " | ".join(fault_set.names) + " |",

@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         "episodes per cell, the paper's protocol (an exploration for the context, then the "
         f"scored {lengths} s episode). Posture: the joint's mean measured angle while walking "
         "healthy; Σ(q − J_init)²: the whole posture's distance from the standing pose (rad², "
-        "mean over those steps). Cells: falls / x (m) / mean |yaw| (rad).",
+        "mean over those steps). Cells: falls / x (m) / cos θ / mean |yaw| (rad).",
         "",
         "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | "
         + " | ".join(f"@{a:g}" for a in angles)

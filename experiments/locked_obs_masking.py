@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         "policy, z given (no exploration). `measured`: the env's observation; `reference`: the "
         "locked joint's angle and velocity replaced by the generator's.",
         "",
-        "| lock | locked joint's obs | z of | falls | x (m) | yaw (rad) |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| lock | locked joint's obs | z of | falls | x (m) | cos θ | yaw (rad) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)

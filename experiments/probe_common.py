@@ -144,10 +144,12 @@ def policy_episode(
 
 
 def criteria(per_episode: Mapping[str, np.ndarray], sep: str = " | ") -> str:
-    """Mean fall rate, x-distance (m) and mean |yaw| (rad) over episodes, joined by ``sep``."""
+    """Mean fall rate, x-distance (m), cos θ of the path and mean |yaw| (rad) over episodes (the
+    bar's four criteria), joined by ``sep``."""
     return sep.join((
         f"{np.mean(per_episode['fall_rate']):.2f}",
         f"{np.mean(per_episode['x_distance']):.2f}",
+        f"{np.mean(per_episode['cos_theta']):.4f}",
         f"{np.mean(per_episode['yaw']):.3f}",
     ))  # fmt: skip
 

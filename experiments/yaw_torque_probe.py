@@ -12,9 +12,9 @@ against the force.
     python experiments/yaw_torque_probe.py EXPORT EVAL_DIR/latents.npz --seed-index 0 \
         --locks HR_knee --torques 0 --lateral-forces=-20,0,20 --episodes 16 --out OUT.md
 
-Per lock, torque and force: falls, x-distance (m), mean |yaw| (rad), the mean signed yaw (rad)
-over all control steps of all episodes, cos θ of the start-to-end path and its mean signed
-angle (deg, positive: to the left). Torque and force 0 run the episodes of
+Per lock, torque and force: falls, x-distance (m), cos θ of the start-to-end path, mean |yaw|
+(rad), the mean signed yaw (rad) over all control steps of all episodes and the path's mean
+signed angle (deg, positive: to the left). Torque and force 0 run the episodes of
 ``z_substitution.py``'s "own" row (same keys).
 """
 
@@ -71,11 +71,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.episodes} episodes of {env.episode_steps * env.config.ctrl_dt:g} s per row; a "
         "constant torque about the world z axis on the torso (positive turns the nose left) "
         "and a constant force along the world y axis at its CoM (positive pushes it left); "
-        "z = the lock's mean posterior z; signed yaw averaged over every control step; path: "
-        "cos θ and the signed angle of the start-to-end vector, mean over episodes.",
+        "z = the lock's mean posterior z; signed yaw averaged over every control step; path "
+        "angle: the signed angle of the start-to-end vector, mean over episodes.",
         "",
-        "| lock | torque (N·m) | lateral force (N) | falls | x (m) | yaw (rad) | signed yaw "
-        "(rad) | cos θ | path angle (deg) |",
+        "| lock | torque (N·m) | lateral force (N) | falls | x (m) | cos θ | yaw (rad) | signed "
+        "yaw (rad) | path angle (deg) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lock in args.locks.split(","):
@@ -86,11 +86,10 @@ def main(argv: list[str] | None = None) -> int:
             )
             per_episode = metrics.episode_metrics(rec["xy"], rec["yaw"], rec["fallen"])
             signed = float(np.mean(rec["yaw"]))
-            cos = float(np.mean(per_episode["cos_theta"]))
             path = rec["xy"][:, -1] - rec["xy"][:, 0]
             angle = float(np.mean(np.degrees(np.arctan2(path[:, 1], path[:, 0]))))
             lines.append(f"| {lock} | {torque:g} | {force:g} | {criteria(per_episode)} | "
-                         f"{signed:+.3f} | {cos:.4f} | {angle:+.1f} |")  # fmt: skip
+                         f"{signed:+.3f} | {angle:+.1f} |")  # fmt: skip
             print(lines[-1], flush=True)
     write_markdown(args.out, lines)
     return 0

@@ -68,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             else "."
         ),
         "",
-        "| lock | z of | falls | x (m) | yaw (rad) | fall step: median [min, max] |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| lock | z of | falls | x (m) | cos θ | yaw (rad) | fall step: median [min, max] |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)

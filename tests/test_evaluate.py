@@ -690,7 +690,8 @@ def test_context_probes_run_an_export(
     assert [r[1] for r in rows] == ["own", "none", "zero"]
     zsub_own = rows[0]
     assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
-    assert all(len(r) == 6 for r in rows)  # lock, z, falls, x, yaw, fall step
+    assert all(len(r) == 7 for r in rows)  # lock, z, falls, x, cos θ, yaw, fall step
+    assert all(-1.0 <= float(r[4]) <= 1.0 for r in rows)  # cos θ
     # the first K steps on the zero z: the zero row is the same episodes either way
     assert zsub.main([*common, "--locks", "HR_knee", "--prior-steps", "5", "--out", str(out)]) == 0
     text = out.read_text()
@@ -726,12 +727,11 @@ def test_context_probes_run_an_export(
     rows_t = [r.split(" | ") for r in out_t.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [(r[1], r[2]) for r in rows_t] == [(t, f) for t in ("-4", "0", "4")
                                                for f in ("-60", "0", "60")]  # fmt: skip
-    assert rows_t[4][3:6] == zsub_own[2:5]  # falls, x, yaw of the same episodes
-    signed = [float(rows_t[i][6]) for i in (1, 4, 7)]  # force 0
+    assert rows_t[4][3:7] == zsub_own[2:6]  # falls, x, cos θ, yaw of the same episodes
+    signed = [float(rows_t[i][7]) for i in (1, 4, 7)]  # force 0
     assert signed[0] < signed[1] < signed[2]
     angle = [float(rows_t[i][8].strip(" |")) for i in (3, 4, 5)]  # torque 0
     assert angle[0] < angle[1] < angle[2]
-    assert all(-1.0 <= float(r[7]) <= 1.0 for r in rows_t)  # cos θ
     with pytest.raises(SystemExit):
         ytp.main([*common, "--locks", "HR_knee", "--torques", "2,x", "--out", str(out_t)])
     assert "argument --torques: '2,x': expected comma-separated finite numbers" in (

@@ -71,8 +71,8 @@ def tiny_export(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_lock_angle_sweep_one_row_per_joint_one_cell_per_angle(tmp_path: Path) -> None:
     """The reference generator (its 5 s episodes): one row per (source, joint) with the healthy
     posture, near the stored GPU sweep's (results/ab_hindhip/lock_angle_sweep.md: HL_hip -1.11
-    rad, Σ 0.39 rad², 16 episodes), and a falls / x / |yaw| cell per lock angle, no falls; an
-    unknown joint is refused before any rollout, nothing written."""
+    rad, Σ 0.39 rad², 16 episodes), and a falls / x / cos θ / |yaw| cell per lock angle, no
+    falls; an unknown joint is refused before any rollout, nothing written."""
     sweep = load_experiment("lock_angle_sweep")
     out = tmp_path / "angles.md"
     argv = ["reference", "--joints", "HL_hip", "--angles=-1.2,-0.6", "--episodes", "2"]
@@ -85,8 +85,9 @@ def test_lock_angle_sweep_one_row_per_joint_one_cell_per_angle(tmp_path: Path) -
     assert float(row[1]) == pytest.approx(0.39, abs=0.1)
     assert float(row[3]) == pytest.approx(-1.11, abs=0.1)
     for cell in row[4:]:
-        falls, x, yaw = _floats(cell)
+        falls, x, cos_theta, yaw = _floats(cell)
         assert falls == 0.0 and 0.5 < x < 2.5 and 0.0 <= yaw < 1.0  # stored: 1.64, 1.30 m
+        assert -1.0 <= cos_theta <= 1.0
     with pytest.raises(faults.FaultSpecError, match="unknown motor 'HL_hop'"):
         sweep.main(["reference", "--joints", "HL_hop", "--out", str(tmp_path / "bad.md")])
     assert not (tmp_path / "bad.md").exists()
