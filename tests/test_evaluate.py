@@ -728,6 +728,7 @@ def test_context_probes_run_an_export(
     assert [(r[1], r[2]) for r in rows_t] == [(t, f) for t in ("-4", "0", "4")
                                                for f in ("-60", "0", "60")]  # fmt: skip
     assert rows_t[4][3:7] == zsub_own[2:6]  # falls, x, cos θ, yaw of the same episodes
+    assert all(-1.0 <= float(r[5]) <= 1.0 for r in rows_t)  # cos θ
     signed = [float(rows_t[i][7]) for i in (1, 4, 7)]  # force 0
     assert signed[0] < signed[1] < signed[2]
     angle = [float(rows_t[i][8].strip(" |")) for i in (3, 4, 5)]  # torque 0
