@@ -7,7 +7,8 @@
 seed, each criterion is averaged over a lock group (the test, hind-leg, locks and the training,
 front-leg, locks) from the seed's per-lock means; the table gives the group's mean ± 95 % CI
 over the seeds and the seed × lock cells at the walking bar. Then each ordering the paper
-claims (A ahead of B) is checked per criterion: A − B with a Welch 95 % CI over the two methods'
+claims (A ahead of B) is checked per criterion, and on ``at_bar`` (each seed's share of the
+group's locks where its means meet the bar): A − B with a Welch 95 % CI over the two methods'
 seeds, and the verdict "A ahead" or "B ahead" only where that interval excludes zero, else
 "within the spread"; cos θ and yaw are not compared where a method does not walk over the group
 (x below ``WALK_MIN_X_M``). Where the paper's Table III has both methods, its own difference
@@ -47,7 +48,13 @@ GROUPS = {
 BETTER = {"x_distance": 1.0, "cos_theta": 1.0, "yaw": -1.0, "fall_rate": -1.0}
 HEADS = {"x_distance": "x (m) ↑", "cos_theta": "cos θ ↑", "yaw": "yaw (rad) ↓",
          "fall_rate": "falls ↓"}  # fmt: skip
-DECIMALS = seed_table.DECIMALS
+# The walking bar as a criterion of its own: per trained seed, the fraction of the group's locks
+# at which the seed's means meet it (seed_table.meets_bar). The group's means of x, cos θ and yaw
+# can hide one seed's failures in another's margins; this counts them, with the seed spread
+# (a share of 4 locks per seed takes 5 values, so its t interval is an approximation).
+AT_BAR = "at_bar"
+CLAIMED = {**BETTER, AT_BAR: 1.0}
+DECIMALS = {**seed_table.DECIMALS, AT_BAR: 2}
 # A method whose mean x-distance over a lock group is below this (m; a tenth of the 2.5 m of the
 # commanded speed) does not walk there: its heading criteria say nothing of steering.
 WALK_MIN_X_M = 0.25
@@ -76,14 +83,18 @@ PerSeed = Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]
 
 def group_means(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
                 ) -> dict[str, np.ndarray]:  # fmt: skip
-    """``{criterion: (seeds,)}``: each seed's mean over ``locks`` of its per-lock episode means."""
+    """``{criterion: (seeds,)}``: each seed's mean over ``locks`` of its per-lock episode means,
+    and (``AT_BAR``) the fraction of ``locks`` at which the seed's means meet the bar."""
     missing = [lock for lock in locks if lock not in by_lock]
     if missing:
         raise ValueError(f"locks {missing} were not evaluated (have {sorted(by_lock)})")
-    return {
+    means = {
         c: np.mean([np.asarray(by_lock[lock][c]).mean(axis=1) for lock in locks], axis=0)
         for c in BETTER
     }
+    at_bar = [[seed_table.meets_bar(m) for m in seed_table.seed_means(by_lock[lock])]
+              for lock in locks]  # fmt: skip
+    return {**means, AT_BAR: np.mean(np.asarray(at_bar, dtype=float), axis=0)}
 
 
 def bar_cells(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
@@ -303,7 +314,8 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
         "Per method: each criterion averaged over the lock group per trained seed, mean ± 95 % "
         "CI over seeds; bar cells = seed × lock cells at the walking bar (x 2.2-2.75 m, "
         "cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls). Claims: A − B with a Welch 95 % CI; "
-        "a side is ahead only where the interval excludes zero; cos θ and yaw are not compared "
+        "a side is ahead only where the interval excludes zero; at_bar is each seed's fraction "
+        "of the group's locks at the bar; cos θ and yaw are not compared "
         f"where a method does not walk (x below {WALK_MIN_X_M} m over the group). In the "
         "paper's protocol Ref+SAC and NoRef+SAC train on locks drawn from all 8, so the hind-leg "
         "locks are not unseen for them; the other methods train on the front-leg locks only "
@@ -340,7 +352,7 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
                 continue
             found += 1
             standing = [m for m in (a, b) if float(np.mean(g[m]["x_distance"])) < WALK_MIN_X_M]
-            for c, better in BETTER.items():
+            for c, better in CLAIMED.items():
                 diff, half = metrics.difference_interval95(g[a][c], g[b][c])
                 said = verdict(diff, half, better, a, b)
                 if standing and c in HEADING_CRITERIA:

@@ -892,7 +892,18 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
     data = order.seed_table.load([jobs / "pearl" / "eval", jobs / "mb" / "eval"])
     g = order.group_means(data["ref_metarl"], order.GROUPS["test (hind-leg) locks"])
     np.testing.assert_allclose(g["yaw"], [0.05, 0.06, 0.07])
+    np.testing.assert_allclose(g["at_bar"], [1.0, 1.0, 1.0])
     assert order.bar_cells(data["ref_metarl"], ("HL_hip", "HR_hip")) == (6, 6)
+    # at_bar per seed: seed 1 falls once on HL_hip (1 of 4 episodes), seed 2 drifts on both
+    # hind knees (cos θ 0.99 < 0.995): fractions 1, 3/4, 2/4 of the four hind-leg locks
+    partial = {lock: {c: np.array(v) for c, v in crits.items()}
+               for lock, crits in data["ref_metarl"].items()}  # fmt: skip
+    partial["HL_hip"]["fall_rate"][1, 0] = 1.0
+    for lock in ("HL_knee", "HR_knee"):
+        partial[lock]["cos_theta"][2] = 0.99
+    g = order.group_means(partial, order.GROUPS["test (hind-leg) locks"])
+    np.testing.assert_allclose(g["at_bar"], [1.0, 0.75, 0.5])
+    assert order.bar_cells(partial, order.GROUPS["test (hind-leg) locks"]) == (9, 12)
     paper = order.metrics.load_paper_table3(Path(__file__).parents[1] / "docs" / "paper_table3.csv")
     out = tmp_path / "ordering.md"
     assert order.main([str(jobs / "pearl" / "eval"), str(jobs / "mb" / "eval"), "--paper",
@@ -912,6 +923,9 @@ def test_ordering_checks_the_papers_claims_with_the_seed_spread(tmp_path: Path) 
         .endswith(f"| {paper_diff:+.3f} |")
     )
     assert "| ref_metarl > ref_sac | x_distance | +0.00 ± 0.00 | within the spread | — |" in text
+    # the bar as a criterion: every ref_metarl seed meets it on every lock, no ref_sac seed does
+    assert "| test | ref_metarl > ref_sac | at_bar | +1.00 ± 0.00 | ref_metarl ahead | — |" in text
+    assert "| test | ref_metarl > grbal | at_bar | +0.00 ± 0.00 | within the spread | — |" in text
     row = ("| ref_sac | pearl | NVIDIA H200 | all8 | 3 | 301 | 3e+03 | — | — | "
            "heading 1, velocity_tracking 1 |")  # fmt: skip
     assert row + " — |" in text
