@@ -51,7 +51,8 @@ def probe_parser(doc: str | None, default_locks: str) -> argparse.ArgumentParser
 @dataclass(frozen=True)
 class ContextPolicy:
     """One exported seed's deterministic actor and the mean posterior z of every lock a sweep
-    evaluated it on (``mean_z[lock]``, from ``latents.npz``, whose method is ``method``)."""
+    evaluated it on (``mean_z[lock]``, from ``latents.npz``, whose method is ``method``), with
+    the spread of that lock's episodes around it (``z_spread[lock]``: RMS distance, z's units)."""
 
     source: PolicySource
     env: fq_env.FaultQuadEnv
@@ -59,6 +60,7 @@ class ContextPolicy:
     obs_offset: jax.Array
     obs_scale: jax.Array
     mean_z: Mapping[str, np.ndarray]
+    z_spread: Mapping[str, float]
     method: str
 
     def act(self, obs: jax.Array, z: jax.Array) -> jax.Array:
@@ -95,7 +97,12 @@ def load_context_policy(parser: argparse.ArgumentParser, args: argparse.Namespac
                 f"--seed-index {args.seed_index}: {method} in {args.latents} holds seeds "
                 f"0..{seeds - 1}"
             )
-        mean_z = {k.split("/", 1)[1]: lat[k][args.seed_index].mean(0) for k in keys}
+        episodes_z = {k.split("/", 1)[1]: lat[k][args.seed_index] for k in keys}  # (E, latent)
+    mean_z = {lock: z.mean(0) for lock, z in episodes_z.items()}
+    z_spread = {
+        lock: float(np.sqrt(np.mean(np.sum((z - mean_z[lock]) ** 2, axis=-1))))
+        for lock, z in episodes_z.items()
+    }
     missing = [lock for lock in args.locks.split(",") if lock not in mean_z]
     if missing:
         parser.error(f"--locks {args.locks}: {missing} not in {args.latents} "
@@ -107,6 +114,7 @@ def load_context_policy(parser: argparse.ArgumentParser, args: argparse.Namespac
         obs_offset=jnp.asarray(src.params.obs_offset),
         obs_scale=jnp.asarray(src.params.obs_scale),
         mean_z=mean_z,
+        z_spread=z_spread,
         method=method,
     )
 

@@ -8,8 +8,10 @@ the `explore` collection in training, where an episode's first second runs on a 
         --locks HL_hip,HR_hip --episodes 16 [--prior-steps 50] --out OUT.md
 
 If some substituted z walks the lock while its own does not, the encoder's inference is what
-fails; if none does, the actor has no behaviour for that lock. The last column gives the
-control steps at which the falling episodes fell (median [min, max]).
+fails; if none does, the actor has no behaviour for that lock. ``|z - own|`` is the row's z's
+distance from the lock's own mean z (z's units), beside the spread of the lock's own episodes'
+z around that mean (RMS distance) under each lock's rows; the last column gives the control
+steps at which the falling episodes fell (median [min, max]).
 """
 
 from __future__ import annotations
@@ -68,15 +70,26 @@ def main(argv: list[str] | None = None) -> int:
             else "."
         ),
         "",
-        "| lock | z of | falls | x (m) | cos θ | yaw (rad) | fall step: median [min, max] |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    header = [
+        "| lock | z of | \\|z − own\\| | falls | x (m) | cos θ | yaw (rad) "
+        "| fall step: median [min, max] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
+        own = policy.z("own", lock)
+        lines += header
         for name in ["own", *[k for k in policy.mean_z if k != lock], "zero"]:
-            rec = jax.device_get(run(fault, policy.z(name, lock)))
-            lines.append(f"| {lock} | {name} | {record_criteria(rec)} | {fall_steps(rec)} |")
+            z = policy.z(name, lock)
+            rec = jax.device_get(run(fault, z))
+            distance = float(jnp.linalg.norm(z - own))
+            lines.append(
+                f"| {lock} | {name} | {distance:.2f} | {record_criteria(rec)} | {fall_steps(rec)} |"
+            )
             print(lines[-1], flush=True)
+        lines += ["", f"{lock}'s own episodes' z spread {policy.z_spread[lock]:.2f} around their "
+                  "mean (RMS distance).", ""]  # fmt: skip
     write_markdown(args.out, lines)
     return 0
 

@@ -689,9 +689,18 @@ def test_context_probes_run_an_export(
     rows = [r.split(" | ") for r in out.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [r[1] for r in rows] == ["own", "none", "zero"]
     zsub_own = rows[0]
-    assert all(0.0 <= float(r[2]) <= 1.0 for r in rows)  # a fall rate
-    assert all(len(r) == 7 for r in rows)  # lock, z, falls, x, cos θ, yaw, fall step
-    assert all(-1.0 <= float(r[4]) <= 1.0 for r in rows)  # cos θ
+    assert all(len(r) == 8 for r in rows)  # lock, z, |z - own|, falls, x, cos θ, yaw, fall step
+    with np.load(lat) as latents:
+        episodes_z = {k.split("/", 1)[1]: latents[k][0] for k in latents.files}
+    own_z, none_z = episodes_z["HR_knee"].mean(0), episodes_z["none"].mean(0)
+    # the distance column: 0 for its own z, |mean z(none) - own| and |own| (the zero z) after
+    assert [float(r[2]) for r in rows] == pytest.approx(
+        [0.0, np.linalg.norm(none_z - own_z), np.linalg.norm(own_z)], abs=0.006
+    )
+    spread = np.sqrt(np.mean(np.sum((episodes_z["HR_knee"] - own_z) ** 2, axis=-1)))
+    assert f"HR_knee's own episodes' z spread {spread:.2f} around" in out.read_text()
+    assert all(0.0 <= float(r[3]) <= 1.0 for r in rows)  # a fall rate
+    assert all(-1.0 <= float(r[5]) <= 1.0 for r in rows)  # cos θ
     # the first K steps on the zero z: the zero row is the same episodes either way
     assert zsub.main([*common, "--locks", "HR_knee", "--prior-steps", "5", "--out", str(out)]) == 0
     text = out.read_text()
@@ -704,9 +713,9 @@ def test_context_probes_run_an_export(
         == 0
     )
     whole = [
-        r.split(" | ")[2:] for r in out.read_text().splitlines() if r.startswith("| HR_knee |")
+        r.split(" | ")[3:] for r in out.read_text().splitlines() if r.startswith("| HR_knee |")
     ]
-    assert whole == [rows[2][2:]] * 3  # the zero z all episode long: every row is the zero row
+    assert whole == [rows[2][3:]] * 3  # the zero z all episode long: every row is the zero row
     assert (
         zsub.fall_steps({"fallen": np.array([[0, 0, 1, 0], [0, 0, 0, 0], [0, 0, 0, 1]])})
         == "2.5 [2, 3]"
@@ -727,7 +736,7 @@ def test_context_probes_run_an_export(
     rows_t = [r.split(" | ") for r in out_t.read_text().splitlines() if r.startswith("| HR_knee |")]
     assert [(r[1], r[2]) for r in rows_t] == [(t, f) for t in ("-4", "0", "4")
                                                for f in ("-60", "0", "60")]  # fmt: skip
-    assert rows_t[4][3:7] == zsub_own[2:6]  # falls, x, cos θ, yaw of the same episodes
+    assert rows_t[4][3:7] == zsub_own[3:7]  # falls, x, cos θ, yaw of the same episodes
     assert all(-1.0 <= float(r[5]) <= 1.0 for r in rows_t)  # cos θ
     signed = [float(rows_t[i][7]) for i in (1, 4, 7)]  # force 0
     assert signed[0] < signed[1] < signed[2]
