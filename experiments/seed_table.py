@@ -12,10 +12,12 @@ each method's evaluation streams and episodes are pooled into that seed's episod
 multi-seed runs of one arm trained from different ``--seed`` roots join with ``--join
 ARM=A,B``: ARM's trained seeds are A's, then B's. ``--versus BASE,ARM`` adds, per lock and
 criterion, ARM − BASE with a Welch 95 % CI over the two arms' trained seeds, marked where it
-excludes zero. The bar (one trained seed, one lock, means over its episodes): x-distance
-2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls; "Cells at the bar" counts, per
-method or arm, the seed × lock cells that meet it (in all, per seed, on the hind-leg locks and
-on the hind hips).
+excludes zero; ``--paired BASE,ARM`` does the same for one arm's trained seeds under two
+evaluations (e.g. two adaptation protocols), with a paired t interval over the per-seed
+differences and the cells at the bar that one evaluation meets and the other misses. The bar
+(one trained seed, one lock, means over its episodes): x-distance 2.2-2.75 m, cos θ ≥ 0.995,
+mean |yaw| ≤ 0.08 rad, no falls; "Cells at the bar" counts, per method or arm, the seed × lock
+cells that meet it (in all, per seed, on the hind-leg locks and on the hind hips).
 
     python experiments/seed_table.py DIR/jobs/ref_metarl_pose03/eval \
         DIR/jobs/ref_metarl_pose03_seed1/eval DIR/jobs/ref_metarl_ytq4/eval \
@@ -143,42 +145,84 @@ def join(data: dict[str, dict[str, dict[str, np.ndarray]]], arm: str, methods: l
     }
 
 
-def parse_versus(spec: str) -> tuple[str, str]:
+def parse_versus(spec: str, option: str = "--versus") -> tuple[str, str]:
     """``"BASE,ARM"`` -> ``("BASE", "ARM")``; SystemExit on another shape."""
     names = spec.split(",")
     if len(names) != 2 or not all(names) or names[0] == names[1]:
-        raise SystemExit(f"--versus {spec!r}: expected BASE,ARM (two different methods or arms)")
+        raise SystemExit(f"{option} {spec!r}: expected BASE,ARM (two different methods or arms)")
     return names[0], names[1]
 
 
-def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str, arm: str
-                    ) -> str:  # fmt: skip
+def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str, arm: str,
+                    paired: bool = False) -> str:  # fmt: skip
     """Per lock the difference ARM − BASE of each criterion's per-seed means, with its Welch
-    95 % CI over the two arms' trained seeds; **bold** where the interval excludes zero."""
+    95 % CI over the two arms' trained seeds; **bold** where the interval excludes zero.
+
+    ``paired``: ARM and BASE are the same trained seeds, in the same order, under two
+    evaluations (``--paired``): the CI is Student's t over the per-seed differences, and the
+    table ends with the seed × lock cells at the bar that each evaluation has and the cells
+    that one meets and the other misses."""
+    option = "--paired" if paired else "--versus"
     missing = [n for n in (base, arm) if n not in data]
     if missing:
-        raise SystemExit(f"--versus {base},{arm}: {missing} not among the loaded methods and "
+        raise SystemExit(f"{option} {base},{arm}: {missing} not among the loaded methods and "
                          f"arms ({', '.join(data)})")  # fmt: skip
     seeds = {n: next(iter(data[n].values()))["x_distance"].shape[0] for n in (base, arm)}
+    locks = [lock for lock in data[base] if lock in data[arm]]
+    if paired and seeds[base] != seeds[arm]:
+        raise SystemExit(f"--paired {base},{arm}: pairs need equal trained seeds, got "
+                         f"{seeds[base]} and {seeds[arm]}")  # fmt: skip
+    interval = (
+        f"Student's t 95 % CI over the {seeds[arm]} per-seed differences (the same "
+        "trained seeds under both)"
+        if paired
+        else f"Welch 95 % CI over the trained seeds ({seeds[arm]} against {seeds[base]})"
+    )
     lines = [
         "",
-        f"## {arm} − {base}",
+        f"## {arm} − {base}" + (" (paired)" if paired else ""),
         "",
-        f"Per lock, {arm} minus {base} of each criterion's per-seed means, with the Welch 95 % "
-        f"CI over the trained seeds ({seeds[arm]} against {seeds[base]}); **bold** where the "
-        "interval excludes zero (beyond the seed spread).",
+        f"Per lock, {arm} minus {base} of each criterion's per-seed means, with the {interval}; "
+        "**bold** where the interval excludes zero (beyond the seed spread).",
         "",
         "| lock | " + " | ".join(HEADS[c] for c in CRITERIA) + " |",
         "| --- | " + " | ".join("---" for _ in CRITERIA) + " |",
     ]
-    for lock in (lock for lock in data[base] if lock in data[arm]):
+    for lock in locks:
         cells = []
         for c in CRITERIA:
-            diff, half = metrics.difference_interval95(data[arm][lock][c], data[base][lock][c])
+            if paired:
+                d = seed_values(data[arm][lock][c]) - seed_values(data[base][lock][c])
+                diff, half = metrics.confidence_interval95(d)
+            else:
+                diff, half = metrics.difference_interval95(data[arm][lock][c],
+                                                           data[base][lock][c])  # fmt: skip
             cell = f"{diff:+.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}"
             cells.append(f"**{cell}**" if abs(diff) > half else cell)
         lines.append(f"| {lock} | " + " | ".join(cells) + " |")
+    if paired:
+        met = {n: [[meets_bar(m) for m in seed_means(data[n][lock])] for lock in locks]
+               for n in (base, arm)}  # fmt: skip
+
+        def only(a: str, b: str) -> str:
+            """The cells that evaluation ``a`` meets and ``b`` misses."""
+            cells = []
+            for lock, oka, okb in zip(locks, met[a], met[b], strict=True):
+                cells += [f"{lock} seed {k}" for k, (x, y) in enumerate(zip(oka, okb, strict=True))
+                          if x and not y]  # fmt: skip
+            return ", ".join(cells) or "none"
+
+        lines += [
+            "",
+            f"Cells at the bar: {base} {_count(met[base])}, {arm} {_count(met[arm])}; "
+            f"met by {arm} only: {only(arm, base)}; by {base} only: {only(base, arm)}.",
+        ]
     return "\n".join(lines) + "\n"
+
+
+def seed_values(values: np.ndarray) -> np.ndarray:
+    """Per-seed means ``(S,)`` of ``(S, E)`` per-episode values."""
+    return np.asarray(values, dtype=np.float64).mean(axis=1)
 
 
 def select(data: dict[str, dict[str, dict[str, np.ndarray]]], names: list[str]) -> None:
@@ -272,6 +316,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar="BASE,ARM",
         help="add ARM − BASE per lock with a Welch 95 %% CI (after --pool/--join)",
     )
+    p.add_argument(
+        "--paired",
+        action="append",
+        default=[],
+        metavar="BASE,ARM",
+        help="add ARM − BASE per lock for the same trained seeds under two evaluations, with "
+        "a paired t 95 %% CI, and the cells at the bar each meets (after --pool/--join)",
+    )
     p.add_argument("--only", metavar="NAME,...", help="report only these methods or arms, "
                    "in this order (after pooling); default: every one loaded")  # fmt: skip
     args = p.parse_args(argv)
@@ -281,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.join:
         join(data, *parse_pool(spec, "--join"))
     comparisons = [versus_markdown(data, *parse_versus(spec)) for spec in args.versus]
+    comparisons += [versus_markdown(data, *parse_versus(spec, "--paired"), paired=True)
+                    for spec in args.paired]  # fmt: skip
     if args.only is not None:
         select(data, args.only.split(","))
     write_report(args.out, markdown(data) + "".join(comparisons))

@@ -637,6 +637,44 @@ def test_seed_table_joins_vmapped_runs_and_compares_arms(tmp_path: Path) -> None
     assert "| arm | 3/3 | 1 1 1 | 3/3 | 3/3 |" in text
 
 
+def test_seed_table_pairs_one_arm_under_two_evaluations(tmp_path: Path) -> None:
+    """experiments/seed_table.py --paired base,arm: the same three trained seeds under two
+    evaluations; the interval is Student's t over the per-seed differences (−0.06, −0.05,
+    −0.05: mean −0.0533, sd 0.00577, t(2) = 4.303, half-width 0.0143), where Welch's over the
+    two groups (0.059) does not exclude zero, and the cells at the bar that only one
+    evaluation meets are named."""
+    table = load_experiment("seed_table")
+    crit = dict(x_distance=2.5, cos_theta=0.999, fall_rate=0.0, distance_ratio=1.0)
+
+    def sweep(yaws: list[float]) -> dict[str, np.ndarray]:
+        per_seed = np.asarray(yaws)[:, None] * np.ones((1, 4))
+        return {"yaw": per_seed, **{c: np.full(per_seed.shape, v) for c, v in crit.items()}}
+
+    runs = {"base": sweep([0.10, 0.12, 0.14]), "arm": sweep([0.04, 0.07, 0.09]),
+            "two": sweep([0.04, 0.07])}  # fmt: skip
+    (tmp_path / "eval").mkdir()
+    np.savez(tmp_path / "eval" / "episodes.npz",
+             **{f"{m}/HL_hip/{c}": a for m, r in runs.items() for c, a in r.items()})  # fmt: skip
+    data = table.load([tmp_path / "eval"])
+    text = table.versus_markdown(data, "base", "arm", paired=True)
+    assert "## arm − base (paired)" in text and "over the 3 per-seed differences" in text
+    row = next(r for r in text.splitlines() if r.startswith("| HL_hip |"))
+    assert "| **-0.053 ± 0.014** |" in row
+    welch = next(r for r in table.versus_markdown(data, "base", "arm").splitlines()
+                 if r.startswith("| HL_hip |"))  # fmt: skip
+    # the same difference with the groups' spread (df 3.8 -> 3): within it unpaired
+    assert "| -0.053 ± 0.059 |" in welch
+    assert ("Cells at the bar: base 0/3, arm 2/3; met by arm only: HL_hip seed 0, HL_hip seed "
+            "1; by base only: none.") in text  # fmt: skip
+    with pytest.raises(SystemExit, match="--paired base,two: pairs need equal trained seeds"):
+        table.versus_markdown(data, "base", "two", paired=True)
+    out = tmp_path / "paired.md"
+    assert table.main([str(tmp_path / "eval"), "--paired", "base,arm", "--out", str(out)]) == 0
+    assert "## arm − base (paired)" in out.read_text()
+    with pytest.raises(SystemExit, match="--paired 'base': expected BASE,ARM"):
+        table.main([str(tmp_path / "eval"), "--paired", "base", "--out", str(out)])
+
+
 def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
     """experiments/curve_ab.py: a vmapped 2-seed run against an arm of two single-seed runs
     (one gzipped); each seed's return averaged over the window before each time; a time outside
