@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Mapping
 from pathlib import Path
+
+import numpy as np
 
 from faultquad.common.cli import comma_floats
 from faultquad.envs import faults, robot
@@ -23,6 +26,15 @@ from faultquad.eval.sweep import evaluate_source
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from probe_common import criteria, write_markdown  # noqa: E402
+from seed_table import CRITERIA, meets_bar  # noqa: E402
+
+
+def cell(per_episode: Mapping[str, np.ndarray]) -> str:
+    """One lock angle's falls / x / cos θ / |yaw| over its episodes, **bold** where their
+    means meet the walking bar (``seed_table.meets_bar``)."""
+    text = criteria(per_episode, sep=" / ")
+    means = {c: float(np.mean(per_episode[c])) for c in CRITERIA if c in per_episode}
+    return f"**{text}**" if meets_bar(means) else text
 
 
 def posture(
@@ -64,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         "episodes per cell, the paper's protocol (an exploration for the context, then the "
         f"scored {lengths} s episode). Posture: the joint's mean measured angle while walking "
         "healthy; Σ(q − J_init)²: the whole posture's distance from the standing pose (rad², "
-        "mean over those steps). Cells: falls / x (m) / cos θ / mean |yaw| (rad).",
+        "mean over those steps). Cells: falls / x (m) / cos θ / mean |yaw| (rad), **bold** "
+        "where the means meet the walking bar (x 2.2-2.75 m, cos θ ≥ 0.995, |yaw| ≤ 0.08 rad, "
+        "no falls).",
         "",
         "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | "
         + " | ".join(f"@{a:g}" for a in angles)
@@ -75,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         own, pose = posture(source, joints, args.episodes)
         res = evaluate_source(source, fault_set, seeds=1, episodes=args.episodes)
         for j in joints:
-            cells = [criteria(res.per_episode[f"{j}@{a:g}"], sep=" / ") for a in angles]
+            cells = [cell(res.per_episode[f"{j}@{a:g}"]) for a in angles]
             lines.append(
                 f"| {export} | {pose:.2f} | {j} | {own[j]:.2f} | " + " | ".join(cells) + " |"
             )

@@ -88,9 +88,25 @@ def test_lock_angle_sweep_one_row_per_joint_one_cell_per_angle(tmp_path: Path) -
         falls, x, cos_theta, yaw = _floats(cell)
         assert falls == 0.0 and 0.5 < x < 2.5 and 0.0 <= yaw < 1.0  # stored: 1.64, 1.30 m
         assert -1.0 <= cos_theta <= 1.0
+        assert "**" not in cell  # 0.5-2.5 m with a hip locked: never at the bar
     with pytest.raises(faults.FaultSpecError, match="unknown motor 'HL_hop'"):
         sweep.main(["reference", "--joints", "HL_hop", "--out", str(tmp_path / "bad.md")])
     assert not (tmp_path / "bad.md").exists()
+
+
+def test_lock_angle_sweep_bolds_the_cells_at_the_bar() -> None:
+    """A cell is bold where its episodes' means meet the bar: 2.3 m, cos θ 0.999, yaw 0.05 rad
+    and no fall do; one fall in four episodes, or the mean x 2.19 m, does not."""
+    sweep = load_experiment("lock_angle_sweep")
+
+    def episodes(x: float, falls: list[float]) -> dict[str, np.ndarray]:
+        n = len(falls)
+        return {"x_distance": np.full(n, x), "cos_theta": np.full(n, 0.999),
+                "yaw": np.full(n, 0.05), "fall_rate": np.asarray(falls)}  # fmt: skip
+
+    assert sweep.cell(episodes(2.3, [0, 0, 0, 0])) == "**0.00 / 2.30 / 0.9990 / 0.050**"
+    assert sweep.cell(episodes(2.3, [0, 1, 0, 0])) == "0.25 / 2.30 / 0.9990 / 0.050"
+    assert sweep.cell(episodes(2.19, [0, 0, 0, 0])) == "0.00 / 2.19 / 0.9990 / 0.050"
 
 
 # --------------------------------------------------------------------------- sim2sim
