@@ -109,6 +109,44 @@ def test_lock_angle_sweep_bolds_the_cells_at_the_bar() -> None:
     assert sweep.cell(episodes(2.19, [0, 0, 0, 0])) == "0.00 / 2.19 / 0.9990 / 0.050"
 
 
+def test_lock_angle_tally_counts_bold_cells_and_compares_seeds(tmp_path: Path) -> None:
+    """experiments/lock_angle_tally.py on two hand-written sweep tables: the bold cells are at
+    the bar, a non-zero fall rate is a fall, --sources keeps one arm's matching exports and
+    --joints the named joints; per seed, arm A has shares 1 and 0.5 of its cells at the bar, B
+    0 and 0.5, so A − B is +0.50 with the Welch half-width t(2) · sqrt(2 · 0.125 / 2) = 1.52; at
+    the paper's angle A's 1, 1 against B's 0, 1 leave one degree of freedom, t(1) · 0.5 = 6.35."""
+    tally = load_experiment("lock_angle_tally")
+    head = ("# Lock angle against the policy's posture\n\ntext\n\n"
+            "| source | Σ(q − J_init)² (rad²) | joint | posture (rad) | @-0.9 | @-0.6 |\n"
+            "| --- | --- | --- | --- | --- | --- |\n")  # fmt: skip
+    at, miss, fall = "**0.00 / 2.40 / 0.9990 / 0.020**", "0.00 / 2.00 / 0.9990 / 0.020", \
+        "0.25 / 1.00 / 0.9000 / 0.300"  # fmt: skip
+    (tmp_path / "a.md").write_text(head + f"| x/a1 | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
+                                   f"| x/a2 | 0.3 | HL_hip | -0.9 | {at} | {fall} |\n"
+                                   f"| y/other | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
+                                   f"| x/a1 | 0.3 | FL_hip | -0.9 | {miss} | {miss} |\n")
+    (tmp_path / "b.md").write_text(head + f"| b1 | 0.3 | HL_hip | -0.9 | {miss} | {fall} |\n"
+                                   f"| b2 | 0.3 | HL_hip | -0.9 | {at} | {miss} |\n")
+    out = tmp_path / "tally.md"
+    argv = [f"A={tmp_path / 'a.md'}", f"B={tmp_path / 'b.md'}", "--sources", "A=x/",
+            "--joints", "HL_hip", "--versus", "B,A", "--out", str(out)]  # fmt: skip
+    assert tally.main(argv) == 0
+    text = out.read_text()
+    assert "Seeds: A 2, B 2." in text
+    assert "| hind hips | -0.9 (the paper's) | 2 / 2 (0) | 1 / 2 (0) |" in text
+    assert "| hind hips | -0.6 | 1 / 2 (1) | 0 / 2 (1) |" in text
+    assert "| all | | 3 / 4 (1) | 1 / 4 (1) |" in text
+    assert "| at_bar, all | 0.75 | 0.25 | +0.50 ± 1.52 |" in text
+    assert "| at_bar, paper's angles | 1.00 | 0.50 | +0.50 ± 6.35 |" in text
+    with pytest.raises(SystemExit, match="expected ARM=TEXT with ARM one of A, B"):
+        tally.main([*argv[:2], "--sources", "C=x", "--out", str(out)])
+    with pytest.raises(SystemExit, match="no cells left for A"):
+        tally.main([*argv[:2], "--joints", "HR_hip", "--out", str(out)])
+    (tmp_path / "none.md").write_text("# not a sweep\n")
+    with pytest.raises(SystemExit, match="no lock_angle_sweep.py table"):
+        tally.main([f"A={tmp_path / 'none.md'}", "--out", str(out)])
+
+
 # --------------------------------------------------------------------------- sim2sim
 
 
