@@ -35,6 +35,11 @@ from seed_table import parse_pool, parse_versus  # noqa: E402
 LEG_GROUPS = {"FL": "front", "FR": "front", "HL": "hind", "HR": "hind"}
 
 
+def is_paper_angle(kind: str, angle: float) -> bool:
+    """Whether ``angle`` (rad) is the paper's lock angle of a ``kind`` ("hip", "knee") joint."""
+    return abs(angle - faults.DEFAULT_LOCK_ANGLE_BY_KIND[kind]) < 1e-6
+
+
 class Cell(NamedTuple):
     """One source × joint × lock angle of a sweep table."""
 
@@ -52,7 +57,7 @@ class Cell(NamedTuple):
 
     @property
     def at_paper_angle(self) -> bool:
-        return abs(self.angle - faults.DEFAULT_LOCK_ANGLE_BY_KIND[self.joint.split("_")[1]]) < 1e-6
+        return is_paper_angle(self.joint.split("_")[1], self.angle)
 
 
 def read_sweep(path: Path) -> list[Cell]:
@@ -94,6 +99,13 @@ def per_seed_shares(cells: list[Cell]) -> dict[str, np.ndarray]:
     return out
 
 
+def tally(cells: list[Cell]) -> str:
+    """``"at the bar / cells (with a fall)"``; ``—`` for no cells."""
+    if not cells:
+        return "—"
+    return f"{sum(c.at_bar for c in cells)} / {len(cells)} ({sum(c.falls for c in cells)})"
+
+
 def markdown(arms: dict[str, list[Cell]], versus: list[tuple[str, str]]) -> str:
     keys = sorted({(c.group, c.angle) for cs in arms.values() for c in cs})
     lines = [
@@ -108,17 +120,13 @@ def markdown(arms: dict[str, list[Cell]], versus: list[tuple[str, str]]) -> str:
         "| --- | --- | " + " | ".join("---" for _ in arms) + " |",
     ]
     for group, angle in keys:
-        paper = " (the paper's)" if abs(angle - faults.DEFAULT_LOCK_ANGLE_BY_KIND[
-            group.split()[1][:-1]]) < 1e-6 else ""  # fmt: skip
-        row = []
-        for cs in arms.values():
-            sel = [c for c in cs if (c.group, c.angle) == (group, angle)]
-            row.append(f"{sum(c.at_bar for c in sel)} / {len(sel)} ({sum(c.falls for c in sel)})"
-                       if sel else "—")  # fmt: skip
+        paper = (
+            " (the paper's)" if is_paper_angle(group.split()[1].removesuffix("s"), angle) else ""
+        )
+        row = [tally([c for c in cs if (c.group, c.angle) == (group, angle)])
+               for cs in arms.values()]  # fmt: skip
         lines.append(f"| {group} | {angle:g}{paper} | " + " | ".join(row) + " |")
-    row = [f"{sum(c.at_bar for c in cs)} / {len(cs)} ({sum(c.falls for c in cs)})"
-           for cs in arms.values()]  # fmt: skip
-    lines.append("| all | | " + " | ".join(row) + " |")
+    lines.append("| all | | " + " | ".join(tally(cs) for cs in arms.values()) + " |")
     for base, arm in versus:
         a, b = per_seed_shares(arms[arm]), per_seed_shares(arms[base])
         lines += ["", f"## {arm} − {base}, per seed", "",

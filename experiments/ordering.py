@@ -92,22 +92,13 @@ def group_means(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[st
         c: np.mean([np.asarray(by_lock[lock][c]).mean(axis=1) for lock in locks], axis=0)
         for c in BETTER
     }
-    return {**means, AT_BAR: bar_met(by_lock, locks).mean(axis=0)}
-
-
-def bar_met(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
-            ) -> np.ndarray:  # fmt: skip
-    """``(locks, seeds)`` bools: whether each trained seed's means meet the bar at each lock."""
-    return np.asarray(
-        [[seed_table.meets_bar(m) for m in seed_table.seed_means(by_lock[lock])] for lock in locks],
-        dtype=bool,
-    )
+    return {**means, AT_BAR: seed_table.bar_met(by_lock, locks).mean(axis=0)}
 
 
 def bar_cells(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: tuple[str, ...]
               ) -> tuple[int, int]:  # fmt: skip
     """(cells at the bar, cells): one cell per trained seed and lock."""
-    met = bar_met(by_lock, locks)
+    met = seed_table.bar_met(by_lock, locks)
     return int(met.sum()), met.size
 
 

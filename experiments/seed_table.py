@@ -29,6 +29,7 @@ cells that meet it (in all, per seed, on the hind-leg locks and on the hind hips
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,13 @@ def seed_means(crits: dict[str, np.ndarray]) -> list[dict[str, float]]:
     ``{criterion: (seeds, episodes)}``."""
     seeds = crits["x_distance"].shape[0]
     return [{c: float(np.mean(crits[c][s])) for c in CRITERIA} for s in range(seeds)]
+
+
+def bar_met(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: Sequence[str]) -> np.ndarray:
+    """``(locks, seeds)`` bools: whether each trained seed's means meet the bar at each lock."""
+    return np.asarray(
+        [[meets_bar(m) for m in seed_means(by_lock[lock])] for lock in locks], dtype=bool
+    )
 
 
 def parse_eval_dir(spec: str) -> tuple[Path, str | None]:
@@ -192,7 +200,7 @@ def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str
         cells = []
         for c in CRITERIA:
             if paired:
-                d = seed_values(data[arm][lock][c]) - seed_values(data[base][lock][c])
+                d = np.mean(data[arm][lock][c], axis=1) - np.mean(data[base][lock][c], axis=1)
                 diff, half = metrics.confidence_interval95(d)
             else:
                 diff, half = metrics.difference_interval95(data[arm][lock][c],
@@ -201,8 +209,7 @@ def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str
             cells.append(f"**{cell}**" if abs(diff) > half else cell)
         lines.append(f"| {lock} | " + " | ".join(cells) + " |")
     if paired:
-        met = {n: [[meets_bar(m) for m in seed_means(data[n][lock])] for lock in locks]
-               for n in (base, arm)}  # fmt: skip
+        met = {n: bar_met(data[n], locks) for n in (base, arm)}
 
         def only(a: str, b: str) -> str:
             """The cells that evaluation ``a`` meets and ``b`` misses."""
@@ -218,11 +225,6 @@ def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str
             f"met by {arm} only: {only(arm, base)}; by {base} only: {only(base, arm)}.",
         ]
     return "\n".join(lines) + "\n"
-
-
-def seed_values(values: np.ndarray) -> np.ndarray:
-    """Per-seed means ``(S,)`` of ``(S, E)`` per-episode values."""
-    return np.asarray(values, dtype=np.float64).mean(axis=1)
 
 
 def select(data: dict[str, dict[str, dict[str, np.ndarray]]], names: list[str]) -> None:
