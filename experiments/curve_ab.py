@@ -9,7 +9,10 @@ clock).
     python experiments/curve_ab.py A=runs/a_s0,runs/a_s1,runs/a_s2 B=runs/b_s0,runs/b_s1 ...
 
 writes ``DIR/ab.md`` and ``DIR/ab_wall.png`` / ``DIR/ab_steps.png``. The training return is the
-stochastic policy's on the run's own training locks, not an evaluation.
+stochastic policy's on the run's own training locks, not an evaluation. ``--take-off R`` adds
+each seed's take-off: the first iteration (and its wall-clock) at which its return, averaged
+over the last ``--take-off-window`` logged iterations, exceeds R; a seed that never does within
+its log is counted apart (a seed stuck in a low-return basin).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ def load(path: Path) -> dict[str, Any]:
     seeds = metrics_log.seed_return_keys(rows)
     returns = np.array([[r.get(k, np.nan) for r in rows] for k in seeds], float)
     return {
+        "iteration": np.array([r["step"] for r in rows], int),
         "wall_s": np.array([r["wall_s"] for r in rows], float),
         "env_steps": np.array([r["env_steps"] for r in rows], float) / len(seeds),
         "returns": returns,
@@ -57,6 +61,47 @@ def at_time(runs: list[dict[str, Any]], t: float, window_s: float) -> np.ndarray
     return np.concatenate(out)
 
 
+def take_off(run: dict[str, Any], threshold: float, window: int) -> list[tuple[int, float] | None]:
+    """Per seed of a run: (iteration, wall_s) of the first logged iteration whose mean return
+    over the ``window`` logged iterations ending there exceeds ``threshold``; None where none
+    does (the first ``window - 1`` iterations have no full window and never count)."""
+    kernel = np.ones(window) / window
+    out: list[tuple[int, float] | None] = []
+    for returns in run["returns"]:
+        smooth = np.convolve(returns, kernel, mode="valid")  # smooth[i] ends at i + window - 1
+        above = np.flatnonzero(smooth > threshold)
+        if above.size == 0:
+            out.append(None)
+            continue
+        i = int(above[0]) + window - 1
+        out.append((int(run["iteration"][i]), float(run["wall_s"][i])))
+    return out
+
+
+def take_off_lines(
+    runs: dict[str, list[dict[str, Any]]], threshold: float, window: int
+) -> list[str]:
+    """The markdown section of every arm's take-off per seed."""
+    lines = [
+        "",
+        f"## Take-off: the first iteration whose return (mean of the last {window} logged "
+        f"iterations) exceeds {threshold:g}",
+        "",
+        "| run | seeds | median iteration | latest | never (within the log) | per seed: iteration "
+        "(wall s) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, arm in runs.items():
+        seeds = [t for run in arm for t in take_off(run, threshold, window)]
+        reached = [t[0] for t in seeds if t is not None]
+        cells = ", ".join("never" if t is None else f"{t[0]} ({t[1]:.0f})" for t in seeds)
+        median = f"{np.median(reached):g}" if reached else "—"
+        latest = f"{max(reached)}" if reached else "—"
+        never = len(seeds) - len(reached)
+        lines.append(f"| {name} | {len(seeds)} | {median} | {latest} | {never} | {cells} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -67,8 +112,14 @@ def main(argv: list[str] | None = None) -> int:
         "--at", type=comma_floats, default="60,120,180,240,290", help="wall-clock times (s)"
     )
     p.add_argument("--window-s", type=float, default=20.0, help="averaging window (s)")
+    p.add_argument("--take-off", type=float, default=None,
+                   help="add each seed's take-off iteration: the return to exceed")  # fmt: skip
+    p.add_argument("--take-off-window", type=int, default=10,
+                   help="logged iterations the take-off return is averaged over")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="output prefix")
     args = p.parse_args(argv)
+    if args.take_off_window < 1:
+        p.error(f"--take-off-window {args.take_off_window}: must be >= 1")
     runs = {}
     for spec in args.runs:
         name, sep, path = spec.partition("=")
@@ -93,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + " |")
         last = at_time(run, times[-1], args.window_s)
         per_seed.append(f"- {name}: " + ", ".join(f"{v:.1f}" for v in last))
+    if args.take_off is not None:
+        per_seed += take_off_lines(runs, args.take_off, args.take_off_window)
     text = "\n".join(lines + per_seed) + "\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text(text, encoding="utf-8")

@@ -711,6 +711,32 @@ def test_curve_ab_compares_arms_at_equal_wall_clock(tmp_path: Path) -> None:
         ab.main(argv[:2] + ["--at", "28", "--window-s", "5", "--out", str(out)])
 
 
+def test_curve_ab_take_off_per_seed(tmp_path: Path) -> None:
+    """experiments/curve_ab.py --take-off: the first iteration whose windowed mean return
+    exceeds the threshold, per seed, by hand; a seed that never does is counted apart."""
+    ab = load_experiment("curve_ab")
+    rising, stuck = [0.0, 0.0, 5.0, 5.0, 5.0], [0.0, 1.0, 0.0, 1.0, 0.0]
+    rows = [
+        {"step": i + 1, "wall_s": 10.0 * (i + 1), "env_steps": 100 * (i + 1),
+         "episode_return/seed0": rising[i], "episode_return/seed1": stuck[i]}
+        for i in range(5)
+    ]  # fmt: skip
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    # window 2: means 0, 2.5, 5, 5 end at iterations 2-5; the first above 4 ends at iteration 4
+    assert ab.take_off(ab.load(run), 4.0, 2) == [(4, 40.0), None]
+    # window 1 is the raw return: iteration 3
+    assert ab.take_off(ab.load(run), 4.0, 1)[0] == (3, 30.0)
+    out = tmp_path / "ab"
+    argv = [f"A={run}", "--at", "50", "--take-off", "4", "--take-off-window", "2",
+            "--out", str(out)]  # fmt: skip
+    assert ab.main(argv) == 0
+    assert "| A | 2 | 4 | 4 | 1 | 4 (40), never |" in (tmp_path / "ab.md").read_text()
+    with pytest.raises(SystemExit):
+        ab.main(argv[:-2] + ["--take-off-window", "0", "--out", str(out)])
+
+
 @pytest.mark.slow
 def test_context_probes_run_an_export(
     export_dir: Path, sweep: Path, tmp_path: Path, capsys
