@@ -71,8 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"{args.seeds} rng streams × {args.episodes} episodes per row and lock, the paper's "
         "protocol; cells: falls / x (m) / cos θ / mean |yaw| (rad). `trained` is the run's "
-        "own value"
-        + (f"; every other value with{extra[1:]}." if also else "."),
+        "own value" + (f"; every other value with{extra[1:]}." if also else "."),
         "",
         "| source | " + args.field + " | " + " | ".join(fault_set.names) + " |",
         "| --- | --- | " + " | ".join("---" for _ in fault_set.names) + " |",

@@ -8,7 +8,7 @@ meets the walking bar, per trained seed and for all seeds together.
 ``EVAL`` holds one method ``NAME@STEP`` per checkpoint (``episodes.npz``); ``metrics.jsonl``
 gives each step's ``wall_s`` (seconds since the start, compilation included). A checkpoint meets
 the bar for a seed when that seed's means meet it on every lock of the sweep
-(``seed_table.meets_bar``).
+(``seed_table.bar_met``).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seed_table import load, meets_bar, seed_means  # noqa: E402
+from seed_table import bar_met, load  # noqa: E402
 
 
 def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
@@ -34,12 +34,7 @@ def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
         raise SystemExit(f"{eval_dir}: no NAME@STEP methods (evaluate with --checkpoints)")
     steps = sorted(by_step)
     locks = sorted(data[by_step[steps[0]]])
-    n_seeds = data[by_step[steps[0]]][locks[0]]["x_distance"].shape[0]
-    at_bar = np.zeros((len(steps), n_seeds, len(locks)), bool)
-    for i, step in enumerate(steps):
-        cells = data[by_step[step]]
-        for k, lock in enumerate(locks):
-            at_bar[i, :, k] = [meets_bar(m) for m in seed_means(cells[lock])]
+    at_bar = np.stack([bar_met(data[by_step[step]], locks).T for step in steps])
     return steps, locks, at_bar
 
 

@@ -121,12 +121,16 @@ def test_lock_angle_tally_counts_bold_cells_and_compares_seeds(tmp_path: Path) -
             "| --- | --- | --- | --- | --- | --- |\n")  # fmt: skip
     at, miss, fall = "**0.00 / 2.40 / 0.9990 / 0.020**", "0.00 / 2.00 / 0.9990 / 0.020", \
         "0.25 / 1.00 / 0.9000 / 0.300"  # fmt: skip
-    (tmp_path / "a.md").write_text(head + f"| x/a1 | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
-                                   f"| x/a2 | 0.3 | HL_hip | -0.9 | {at} | {fall} |\n"
-                                   f"| y/other | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
-                                   f"| x/a1 | 0.3 | FL_hip | -0.9 | {miss} | {miss} |\n")
-    (tmp_path / "b.md").write_text(head + f"| b1 | 0.3 | HL_hip | -0.9 | {miss} | {fall} |\n"
-                                   f"| b2 | 0.3 | HL_hip | -0.9 | {at} | {miss} |\n")
+    (tmp_path / "a.md").write_text(
+        head + f"| x/a1 | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
+        f"| x/a2 | 0.3 | HL_hip | -0.9 | {at} | {fall} |\n"
+        f"| y/other | 0.3 | HL_hip | -0.9 | {at} | {at} |\n"
+        f"| x/a1 | 0.3 | FL_hip | -0.9 | {miss} | {miss} |\n"
+    )
+    (tmp_path / "b.md").write_text(
+        head + f"| b1 | 0.3 | HL_hip | -0.9 | {miss} | {fall} |\n"
+        f"| b2 | 0.3 | HL_hip | -0.9 | {at} | {miss} |\n"
+    )
     out = tmp_path / "tally.md"
     argv = [f"A={tmp_path / 'a.md'}", f"B={tmp_path / 'b.md'}", "--sources", "A=x/",
             "--joints", "HL_hip", "--versus", "B,A", "--out", str(out)]  # fmt: skip
