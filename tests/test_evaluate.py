@@ -77,6 +77,17 @@ def _has_gl() -> bool:
     return True
 
 
+def test_a_vmapped_run_logs_the_per_seed_metrics(run_dir: Path) -> None:
+    """The 2-seed run's records hold each per-seed metric per seed, and its mean is theirs."""
+    from faultquad.training.metrics_log import PER_SEED_METRICS, read_metrics
+
+    last = read_metrics(run_dir)[-1]
+    for key in PER_SEED_METRICS:
+        per_seed = [last[f"{key}/seed{k}"] for k in range(2)]
+        assert f"{key}/seed2" not in last
+        assert last[key] == pytest.approx(np.nanmean(per_seed), nan_ok=True), key
+
+
 # --------------------------------------------------------------------------- fast unit tests
 
 

@@ -46,10 +46,12 @@ from faultquad.training.config import (
     parse_config,
 )
 from faultquad.training.metrics_log import (
+    PER_SEED_METRICS,
     MetricsLogger,
     ProgressTracker,
     format_progress,
     read_metrics,
+    seed_mean_metrics,
 )
 from faultquad.training.rundir import LOCK_NAME, RunDir, RunLock, RunLockedError
 from faultquad.training.seeding import host_rng, seed_everything
@@ -407,6 +409,25 @@ def test_read_metrics_reads_plain_and_gzipped_logs_and_skips_a_torn_last_line(
         read_metrics(plain)
     with pytest.raises(FileNotFoundError, match="metrics.jsonl.gz"):
         read_metrics(tmp_path)
+
+
+def test_seed_mean_metrics_means_and_per_seed_keys() -> None:
+    """Each metric's NaN-ignoring mean over the seeds; the per-seed metrics also per seed, the
+    others (and a metric with more axes than the seeds') not; one seed adds no per-seed keys."""
+    assert {"episode_return", "fall_rate", "alpha"} <= set(PER_SEED_METRICS)
+    out = seed_mean_metrics({
+        "episode_return": np.array([1.0, 3.0]), "fall_rate": np.array([0.5, np.nan]),
+        "alpha": np.array([0.1, 0.3]), "loss/critic": np.array([2.0, 4.0]),
+        "policy/action_abs": np.ones((2, 3)),
+    })  # fmt: skip
+    assert out["episode_return"] == 2.0 and out["fall_rate"] == 0.5
+    assert out["alpha"] == pytest.approx(0.2) and out["loss/critic"] == 3.0
+    assert (out["episode_return/seed0"], out["episode_return/seed1"]) == (1.0, 3.0)
+    assert out["fall_rate/seed0"] == 0.5 and np.isnan(out["fall_rate/seed1"])
+    assert (out["alpha/seed0"], out["alpha/seed1"]) == (0.1, 0.3)
+    assert "loss/critic/seed0" not in out and "policy/action_abs/seed0" not in out
+    one = seed_mean_metrics({"episode_return": np.array(5.0), "alpha": np.array(0.1)})
+    assert one == {"episode_return": 5.0, "alpha": pytest.approx(0.1)}
 
 
 def test_tensorboard_drops_the_events_after_a_resumed_checkpoint(tmp_path: Path) -> None:

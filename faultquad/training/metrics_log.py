@@ -30,6 +30,7 @@ __all__ = [
     "ProgressTracker",
     "format_progress",
     "read_metrics",
+    "PER_SEED_METRICS",
     "seed_mean_metrics",
     "seed_return_keys",
 ]
@@ -107,16 +108,23 @@ class _TBWriter:
         self._writer.close()
 
 
+#: Metrics a vmapped run also logs per seed, as ``<metric>/seed<k>``: a seed that learns apart
+#: from the others (one that never takes off) shows in its own return, falls, entropy
+#: temperature and residual size, not in their means.
+PER_SEED_METRICS = ("episode_return", "fall_rate", "alpha", "policy/action_abs")
+
+
 def seed_mean_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
     """One iteration's metrics on the host: each the NaN-ignoring mean over the seeds (a leading
-    axis of vmapped seeds, or a scalar for one), plus ``episode_return/seed<k>`` per seed."""
+    axis of vmapped seeds, or a scalar for one), plus ``<metric>/seed<k>`` per seed for the
+    :data:`PER_SEED_METRICS` (``episode_return/seed<k>``, ...)."""
     out: dict[str, float] = {}
     for k, v in metrics.items():
         v = np.asarray(v, np.float64)
         out[k] = float(np.nanmean(v)) if np.any(np.isfinite(v)) else float("nan")
-        if k == "episode_return" and v.size > 1:
+        if k in PER_SEED_METRICS and v.ndim == 1 and v.size > 1:
             for i, x in enumerate(v):
-                out[f"{SEED_RETURN_PREFIX}{i}"] = float(x)
+                out[f"{k}/seed{i}"] = float(x)
     return out
 
 
