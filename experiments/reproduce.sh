@@ -45,8 +45,9 @@
 #                                               SEEDS (5) x 2048 envs, ITERATIONS (730) training
 #                                               iterations (equal env and gradient steps on any
 #                                               card; 400 s wall-clock cap), TRAIN_FLAGS = the
-#                                               arm's one change, the export of seed 0
-#                                               (EXPORT_SEEDS: how many; for the CPU
+#                                               arm's one change, the export of every
+#                                               seed (EXPORT_SEEDS: how many; side by side
+#                                               on the CPU, 5 in about 20 s; for the CPU
 #                                               diagnoses), eval of the run;
 #                                               e.g. TRAIN_FLAGS="--env.reward.heading 0
 #                                               --env.reward.pose 0 --env.reward.heading-abs 0"
@@ -101,7 +102,7 @@ case $job in
   ab)
     name=ref_metarl_${2:?usage: reproduce.sh ab NAME (the arm, e.g. baseline or pose02)}
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name TRAIN_FLAGS="--num-envs 2048 --replay-capacity \
-100000 --iterations ${ITERATIONS:-730} ${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-1} \
+100000 --iterations ${ITERATIONS:-730} ${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-${SEEDS:-5}} \
       bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "export:$name" "eval:$name" ;;
   ttb)
     name=ref_metarl_${2:-ttb}
