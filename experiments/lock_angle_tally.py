@@ -30,14 +30,9 @@ from faultquad.eval import metrics
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from probe_common import write_markdown  # noqa: E402
-from seed_table import parse_pool, parse_versus  # noqa: E402
+from seed_table import interval_cell, parse_pool, parse_versus  # noqa: E402
 
 LEG_GROUPS = {"FL": "front", "FR": "front", "HL": "hind", "HR": "hind"}
-
-
-def is_paper_angle(kind: str, angle: float) -> bool:
-    """Whether ``angle`` (rad) is the paper's lock angle of a ``kind`` ("hip", "knee") joint."""
-    return abs(angle - faults.DEFAULT_LOCK_ANGLE_BY_KIND[kind]) < 1e-6
 
 
 class Cell(NamedTuple):
@@ -57,7 +52,9 @@ class Cell(NamedTuple):
 
     @property
     def at_paper_angle(self) -> bool:
-        return is_paper_angle(self.joint.split("_")[1], self.angle)
+        """Whether the lock angle is the paper's for this joint kind (hip or knee)."""
+        kind = self.joint.split("_")[1]
+        return abs(self.angle - faults.DEFAULT_LOCK_ANGLE_BY_KIND[kind]) < 1e-6
 
 
 def read_sweep(path: Path) -> list[Cell]:
@@ -107,7 +104,7 @@ def tally(cells: list[Cell]) -> str:
 
 
 def markdown(arms: dict[str, list[Cell]], versus: list[tuple[str, str]]) -> str:
-    keys = sorted({(c.group, c.angle) for cs in arms.values() for c in cs})
+    keys = sorted({(c.group, c.angle, c.at_paper_angle) for cs in arms.values() for c in cs})
     lines = [
         "# Cells at the walking bar per lock angle",
         "",
@@ -119,10 +116,8 @@ def markdown(arms: dict[str, list[Cell]], versus: list[tuple[str, str]]) -> str:
         "| locks | angle (rad) | " + " | ".join(arms) + " |",
         "| --- | --- | " + " | ".join("---" for _ in arms) + " |",
     ]
-    for group, angle in keys:
-        paper = (
-            " (the paper's)" if is_paper_angle(group.split()[1].removesuffix("s"), angle) else ""
-        )
+    for group, angle, at_paper_angle in keys:
+        paper = " (the paper's)" if at_paper_angle else ""
         row = [tally([c for c in cs if (c.group, c.angle) == (group, angle)])
                for cs in arms.values()]  # fmt: skip
         lines.append(f"| {group} | {angle:g}{paper} | " + " | ".join(row) + " |")
@@ -137,9 +132,8 @@ def markdown(arms: dict[str, list[Cell]], versus: list[tuple[str, str]]) -> str:
                   "| --- | --- | --- | --- |"]  # fmt: skip
         for name in a:
             diff, half = metrics.difference_interval95(a[name], b[name])
-            cell = f"{diff:+.2f} ± {half:.2f}"
             lines.append(f"| {name} | {np.mean(a[name]):.2f} | {np.mean(b[name]):.2f} | "
-                         f"{f'**{cell}**' if abs(diff) > half else cell} |")  # fmt: skip
+                         f"{interval_cell(diff, half, 2)} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

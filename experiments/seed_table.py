@@ -66,6 +66,12 @@ def bar_met(by_lock: Mapping[str, Mapping[str, np.ndarray]], locks: Sequence[str
     )
 
 
+def interval_cell(diff: float, half: float, decimals: int) -> str:
+    """``"+d ± h"`` with ``decimals`` digits, **bold** where the interval excludes zero."""
+    cell = f"{diff:+.{decimals}f} ± {half:.{decimals}f}"
+    return f"**{cell}**" if abs(diff) > half else cell
+
+
 def parse_eval_dir(spec: str) -> tuple[Path, str | None]:
     """``"DIR"`` -> ``(DIR, None)``; ``"NAME=DIR"`` -> ``(DIR, NAME)``: the folder's one method
     loads as NAME (two jobs of one method, e.g. ``ref_sac_train``, side by side)."""
@@ -205,8 +211,7 @@ def versus_markdown(data: dict[str, dict[str, dict[str, np.ndarray]]], base: str
             else:
                 diff, half = metrics.difference_interval95(data[arm][lock][c],
                                                            data[base][lock][c])  # fmt: skip
-            cell = f"{diff:+.{DECIMALS[c]}f} ± {half:.{DECIMALS[c]}f}"
-            cells.append(f"**{cell}**" if abs(diff) > half else cell)
+            cells.append(interval_cell(diff, half, DECIMALS[c]))
         lines.append(f"| {lock} | " + " | ".join(cells) + " |")
     if paired:
         met = {n: bar_met(data[n], locks) for n in (base, arm)}
