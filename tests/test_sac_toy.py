@@ -185,3 +185,46 @@ def test_initial_log_std_shifts_only_the_log_std_bias():
     kernels = (plain.params.actor["params"]["mlp"]["out"]["kernel"],
                low.params.actor["params"]["mlp"]["out"]["kernel"])  # fmt: skip
     assert bool(jnp.array_equal(*kernels))
+
+
+def test_policy_mean_reg_override_is_the_config_weight_traced():
+    """A traced ``policy_mean_reg`` in ``sgd_step`` is the same step as that weight in the
+    config, and the penalty it adds to the actor loss is λ·E[Σ mean²] of the actor's pre-tanh
+    mean computed directly from the network."""
+    from faultquad.agents.pearl.losses import actor_loss
+
+    state = init_training_state(NETWORKS, CONFIG, jax.random.PRNGKey(5))
+    k = jax.random.split(jax.random.PRNGKey(6), 3)
+    batch = Transition(
+        obs=jax.random.normal(k[0], (1, 32, 1)),
+        action=jax.random.uniform(k[1], (1, 32, 1), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (1, 32)),
+        next_obs=jax.random.normal(k[0], (1, 32, 1)),
+        terminated=jnp.zeros((1, 32)),
+    )
+    strong = AgentConfig(**{**CONFIG.__dict__, "policy_mean_reg": 10.0})
+    # a freshly initialised actor's mean is ~0: move it so the penalty is not vanishing
+    state = sgd_step(NETWORKS, AgentConfig(**{**CONFIG.__dict__, "actor_lr": 0.5}), state,
+                     batch, None, k[2])[0]  # fmt: skip
+    by_config, _ = jax.jit(lambda s: sgd_step(NETWORKS, strong, s, batch, None, k[2]))(state)
+    traced, _ = jax.jit(
+        lambda s, lam: sgd_step(NETWORKS, CONFIG, s, batch, None, k[2], policy_mean_reg=lam)
+    )(state, jnp.float32(10.0))
+    pairs = zip(jax.tree.leaves(by_config.params), jax.tree.leaves(traced.params), strict=True)
+    assert all(bool(jnp.allclose(x, y, rtol=1e-6, atol=1e-7)) for x, y in pairs)
+    default, _ = jax.jit(lambda s: sgd_step(NETWORKS, CONFIG, s, batch, None, k[2]))(state)
+    moved = zip(
+        jax.tree.leaves(default.params.actor), jax.tree.leaves(traced.params.actor), strict=True
+    )
+    assert not all(bool(jnp.allclose(x, y)) for x, y in moved)
+
+    z_bar = jnp.zeros((1, 0))
+    no_std = AgentConfig(**{**CONFIG.__dict__, "policy_std_reg": 0.0})
+    loss = lambda lam: actor_loss(  # noqa: E731
+        NETWORKS, no_std, state.params.actor, state.params.critic, batch, z_bar, k[1],
+        policy_mean_reg=lam,
+    )[0]  # fmt: skip
+    mean, _ = NETWORKS.actor.apply(state.params.actor, batch.obs)
+    penalty = 3.0 * float(jnp.mean(jnp.sum(jnp.square(mean), -1)))
+    assert penalty > 1e-4
+    assert float(loss(3.0) - loss(0.0)) == pytest.approx(penalty, rel=1e-4)

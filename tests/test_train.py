@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jaxpr_equations import qr_operand_ranks
-from tiny_configs import tiny_train_config
+from tiny_configs import TINY_AGENT, tiny_train_config
 
 from faultquad import train as train_cli
 from faultquad.agents.pearl import train
@@ -245,6 +245,56 @@ def test_yaw_torque_ramp_schedule_and_its_checks(tmp_path):
         tiny(tmp_path, yaw_torque_ramp=(0, 10))
     force_only = tiny(tmp_path, env=EnvConfig(lateral_force_max=10.0), yaw_torque_ramp=(0, 10))
     assert force_only.yaw_torque_ramp == (0, 10)
+
+
+def test_policy_mean_reg_release_schedule_and_its_checks(tmp_path):
+    """``policy_mean_reg_release`` START,END: the weight is ``agent.policy_mean_reg`` up to
+    START, log-linear to ``policy_mean_reg_final`` at END (the geometric mean halfway), the
+    final value after; a step when START == END; 0,0 gives no traced value; a release that
+    cannot be log-linear, or runs backwards, is refused by name."""
+    strong = dataclasses.replace(TINY_AGENT, policy_mean_reg=10.0)
+
+    def schedule(**kw):
+        cfg = tiny(tmp_path, agent=strong, **kw)
+        return train.Trainer(config=cfg, env=None, vec=None, networks=None).policy_mean_reg
+
+    lam = schedule(policy_mean_reg_release=(2, 6), policy_mean_reg_final=1e-3)
+    got = [float(lam(jnp.int32(i))) for i in (0, 2, 4, 6, 9)]
+    assert got == pytest.approx([10.0, 10.0, 0.1, 1e-3, 1e-3], rel=1e-5)
+    step = schedule(policy_mean_reg_release=(3, 3), policy_mean_reg_final=0.5)
+    assert [float(step(jnp.int32(i))) for i in (2, 3, 4)] == pytest.approx([10.0, 0.5, 0.5])
+    assert schedule()(jnp.int32(5)) is None
+    with pytest.raises(ValueError, match=r"policy_mean_reg_release=\(5, 2\) must be START,END"):
+        tiny(tmp_path, policy_mean_reg_release=(5, 2))
+    with pytest.raises(ValueError, match="policy_mean_reg_final must be > 0, got 0.0"):
+        tiny(tmp_path, policy_mean_reg_final=0.0)
+    off = dataclasses.replace(strong, policy_mean_reg=0.0)
+    with pytest.raises(ValueError, match="agent.policy_mean_reg=0.0 to"):
+        tiny(tmp_path, agent=off, policy_mean_reg_release=(0, 4))
+
+
+@pytest.mark.slow
+def test_policy_mean_reg_release_reaches_the_gradient_steps(tmp_path):
+    """A run with a release logs the weight its gradient steps used in every iteration that
+    updates (none in the warm-up), and its actor ends apart from the same run's without the
+    release (same seed; the two differ from iteration END on)."""
+    strong = dataclasses.replace(TINY_AGENT, policy_mean_reg=10.0)
+
+    def run(**extra):
+        trainer = train.Trainer.build(tiny(tmp_path, agent=strong, iterations=4, **extra))
+        state, logged = trainer.init(), []
+        for it in range(4):
+            warmup = it < trainer.config.warmup_iterations
+            state, metrics = trainer.iteration_fn(warmup=warmup)(state)
+            logged.append(metrics.get("agent/policy_mean_reg"))
+        return state, logged
+
+    released, logged = run(policy_mean_reg_release=(2, 3), policy_mean_reg_final=1e-3)
+    assert logged[0] is None  # the one warm-up iteration makes no update
+    assert [float(v[0]) for v in logged[1:]] == pytest.approx([10.0, 10.0, 1e-3], rel=1e-5)
+    constant, logged_constant = run()
+    assert all(v is None for v in logged_constant)
+    assert not _leaves_equal(released.agent.params.actor, constant.agent.params.actor)
 
 
 @pytest.mark.slow

@@ -350,17 +350,20 @@ def actor_loss(
     z_bar: Array,
     rng: Array,
     alpha: Array | float | None = None,
+    policy_mean_reg: Array | float | None = None,
 ) -> tuple[Array, tuple[Array, Array, Metrics]]:
     """Eq. 14: alpha log pi(a|s, z-bar) - min_i Q_i(s, a, z-bar), a = tanh(mean + std eps),
     plus policy_mean_reg * mean^2 + policy_std_reg * log_std^2 (PEARL). Returns aux
-    (min_q_new, log_prob_new) for the value loss (stop-gradient there)."""
+    (min_q_new, log_prob_new) for the value loss (stop-gradient there). ``alpha`` and
+    ``policy_mean_reg`` (None: the config's) may be traced, e.g. a schedule's value."""
     zb = z_bar[:, None, :]
     action, log_prob, mean, log_std = nets.policy_sample_full(
         networks, actor_params, batch.obs, zb, rng
     )
     q_new = nets.q_values(networks, critic_params, batch.obs, action, zb)
     min_q = jnp.min(q_new, axis=-1)
-    reg = config.policy_mean_reg * jnp.mean(jnp.sum(jnp.square(mean), -1)) + (
+    mean_reg = config.policy_mean_reg if policy_mean_reg is None else policy_mean_reg
+    reg = mean_reg * jnp.mean(jnp.sum(jnp.square(mean), -1)) + (
         config.policy_std_reg * jnp.mean(jnp.sum(jnp.square(log_std), -1))
     )
     alpha = config.alpha if alpha is None else alpha
@@ -411,6 +414,7 @@ def sgd_step(
     context_mask: Array | None = None,
     axis_name: str | None = None,
     update_actor: Array | bool = True,
+    policy_mean_reg: Array | float | None = None,
 ) -> tuple[TrainingState, Metrics]:
     """One gradient step on all networks (eq. 12-14) + Polyak update of V-bar.
 
@@ -427,6 +431,9 @@ def sgd_step(
 
     ``update_actor`` (bool or traced scalar): False keeps the actor, its optimizer state and the
     entropy weight unchanged (a critic burn-in: the critic, value and encoder still learn).
+
+    ``policy_mean_reg`` (float or traced scalar; None: ``config.policy_mean_reg``): the actor's
+    policy-mean regulariser weight for this step (a schedule's current value).
     """
     _check_shapes(networks, batch, context)
     opt = make_optimizers(config)
@@ -458,7 +465,9 @@ def sgd_step(
 
     # --- actor (eq. 14) --------------------------------------------------------------------
     (pi_loss, (min_q_new, log_prob_new, pi_metrics)), g_actor = jax.value_and_grad(
-        lambda p: actor_loss(networks, config, p, params.critic, batch, z_bar, rng_pi, alpha),
+        lambda p: actor_loss(
+            networks, config, p, params.critic, batch, z_bar, rng_pi, alpha, policy_mean_reg
+        ),
         has_aux=True,
     )(params.actor)
 

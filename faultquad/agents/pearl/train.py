@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -94,6 +95,22 @@ class TrainConfig:
             "help": "training only: START,END iterations over which the bounds of the "
             "episodes' pushes (env.yaw_torque_max, env.lateral_force_max) grow linearly from 0 "
             "to full (0 before START); 0,0: full from the first iteration"
+        },
+    )
+    policy_mean_reg_release: tuple[int, int] = field(
+        default=(0, 0),
+        metadata={
+            "help": "START,END iterations over which the actor's policy-mean regulariser falls "
+            "log-linearly from agent.policy_mean_reg to policy_mean_reg_final (the first "
+            "before START, the second from END; a step at START when START == END); 0,0: "
+            "agent.policy_mean_reg throughout"
+        },
+    )
+    policy_mean_reg_final: float = field(
+        default=1e-3,
+        metadata={
+            "help": "policy_mean_reg_release: the regulariser's weight from END on (> 0; "
+            "PEARL's 1e-3)"
         },
     )
     iterations: int = field(default=80, metadata={"help": "training iterations"})
@@ -205,6 +222,22 @@ class TrainConfig:
                 f"TrainConfig.yaw_torque_ramp=({start}, {end}) ramps pushes that are off: set "
                 "env.yaw_torque_max > 0 (N·m) or env.lateral_force_max > 0 (N), or leave the "
                 "ramp at 0,0"
+            )
+        start, end = self.policy_mean_reg_release
+        if not 0 <= start <= end:
+            raise ValueError(
+                f"TrainConfig.policy_mean_reg_release=({start}, {end}) must be START,END "
+                "iterations with 0 <= START <= END"
+            )
+        if not self.policy_mean_reg_final > 0:
+            raise ValueError(
+                f"TrainConfig.policy_mean_reg_final must be > 0, got {self.policy_mean_reg_final}"
+            )
+        if end > 0 and not self.agent.policy_mean_reg > 0:
+            raise ValueError(
+                f"TrainConfig.policy_mean_reg_release=({start}, {end}) interpolates "
+                f"log-linearly from agent.policy_mean_reg={self.agent.policy_mean_reg} to "
+                f"policy_mean_reg_final={self.policy_mean_reg_final}: both must be > 0"
             )
         if self.collection not in COLLECTIONS:
             raise ValueError(
@@ -432,6 +465,22 @@ class Trainer:
         if end == start:
             return (iteration >= start).astype(jnp.float32)
         return jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+
+    def policy_mean_reg(self, iteration: jax.Array) -> jax.Array | None:
+        """The actor's policy-mean regulariser weight in ``iteration`` (from 0):
+        ``config.policy_mean_reg_release``, log-linear from ``agent.policy_mean_reg`` at START
+        to ``policy_mean_reg_final`` at END; None without a release (the config's constant,
+        no traced value)."""
+        cfg = self.config
+        start, end = cfg.policy_mean_reg_release
+        if end == 0:
+            return None
+        if end == start:
+            frac = (iteration >= start).astype(jnp.float32)
+        else:
+            frac = jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+        first, last = math.log(cfg.agent.policy_mean_reg), math.log(cfg.policy_mean_reg_final)
+        return jnp.exp(first + frac * (last - first))
 
     def init_one(self, rng: jax.Array) -> TrainState:
         """A fresh state of one seed. The envs' first episodes are staggered (each starts at a
@@ -688,6 +737,7 @@ class Trainer:
         window = self._window(shards)
         burn_in_end = cfg.warmup_iterations + cfg.critic_warmup_iterations
         update_actor = ts.iteration >= burn_in_end
+        mean_reg = self.policy_mean_reg(ts.iteration)
 
         def grad_step(agent, key):
             k_tasks, k_batch, k_ctx, k_sgd = jax.random.split(key, 4)
@@ -711,13 +761,16 @@ class Trainer:
                 )  # fmt: skip
             return losses.sgd_step(
                 self.networks, cfg.agent, agent, batch, context, k_sgd, context_mask=mask,
-                axis_name=axis_name, update_actor=update_actor,
+                axis_name=axis_name, update_actor=update_actor, policy_mean_reg=mean_reg,
             )  # fmt: skip
 
         agent, metrics = jax.lax.scan(
             grad_step, ts.agent, jax.random.split(k_steps, cfg.grad_steps_per_iteration)
         )
-        return ts.replace(agent=agent, rng=rng), jax.tree.map(jnp.mean, metrics)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        if mean_reg is not None:  # logged only where a release runs
+            metrics["agent/policy_mean_reg"] = mean_reg
+        return ts.replace(agent=agent, rng=rng), metrics
 
     @functools.cache  # noqa: B019 - trainers live as long as the process by design
     def iteration_fn(self, warmup: bool):
