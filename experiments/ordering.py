@@ -15,7 +15,8 @@ seeds, and the verdict "A ahead" or "B ahead" only where that interval excludes 
 over the same locks is given beside ours. The training table gives each run's locks, seeds,
 wall-clock, env and gradient steps, transitions per gradient step and reward weights
 (``--runs``: run folders, default the ``run_*`` folders beside each eval folder) and flags
-rewards that differ; ``--pool ARM=A,B,C`` makes single-seed runs the trained seeds of one arm,
+rewards that differ; below it, the config settings in which the PEARL/SAC runs differ (so an
+A/B shows its one change); ``--pool ARM=A,B,C`` makes single-seed runs the trained seeds of one arm,
 ``NAME=DIR`` loads a folder's one method (and its job's one run) as NAME and ``--join ARM=A,B``
 makes two vmapped runs' seeds those of one arm, as in ``seed_table.py`` (two jobs of one method
 trained from different ``--seed`` roots).
@@ -35,7 +36,7 @@ import numpy as np
 from faultquad.agents.pearl.train import TrainConfig
 from faultquad.eval import metrics
 from faultquad.training import metrics_log
-from faultquad.training.config import config_from_dict
+from faultquad.training.config import config_from_dict, config_to_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import seed_table  # noqa: E402
@@ -128,6 +129,36 @@ def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float 
     return float(grad_steps), train.agent.batch_size * train.tasks_per_grad_step
 
 
+# config keys that are not training settings (or are the row's identity), and those the
+# training table shows in columns of their own
+NOT_SETTINGS = frozenset({"method", "name", "seed", "num_seeds", "run_root", "tensorboard",
+                          "checkpoint_every", "keep_checkpoints", "num_devices"})  # fmt: skip
+SHOWN_APART = ("train_locks", "env.reward.", "env.yaw_torque_max", "env.lateral_force_max",
+               "yaw_torque_ramp")  # fmt: skip
+
+
+def training_settings(cfg: Mapping[str, Any]) -> dict[str, str] | None:
+    """A PEARL/SAC run's config as ``{dotted key: JSON value}``, every field filled as the run
+    read it (a stored config's missing fields take their stored defaults), without
+    ``NOT_SETTINGS`` and the ``SHOWN_APART`` keys; None for another config (the model-based
+    baselines')."""
+    if "batch_size" not in cfg.get("agent", {}):
+        return None
+    full = config_to_dict(config_from_dict(TrainConfig, cfg, source="config.json", stored=True))
+    flat: dict[str, str] = {}
+
+    def walk(prefix: str, node: Mapping[str, Any]) -> None:
+        for k, v in node.items():
+            key = prefix + k
+            if isinstance(v, Mapping):
+                walk(key + ".", v)
+            elif key not in NOT_SETTINGS and not key.startswith(SHOWN_APART):
+                flat[key] = json.dumps(v)
+
+    walk("", full)
+    return flat
+
+
 def job_cards(job_dir: Path) -> tuple[str, ...]:
     """The GPU model a job ran on, as a 1-tuple: the first field of the ``gpu.txt`` that
     ``experiments/gpu_job.sh`` writes (``nvidia-smi``'s name, memory, driver); ``()`` where the
@@ -160,6 +191,7 @@ def run_budget(run: Path, job: str) -> dict[str, Any]:
         "batch_per_grad_step": batch,
         "reward": cfg.get("env", {}).get("reward", {}),
         "pushes": push_label(cfg),
+        "settings": training_settings(cfg),
     }
 
 
@@ -227,11 +259,18 @@ def pool_budgets(budgets: dict[str, dict[str, Any]], arm: str, runs: list[str],
         vals = [m[key] for m in members]
         return None if None in vals else float(np.mean(vals))
 
+    settings = None
+    if all(m.get("settings") is not None for m in members):
+        keys = sorted(set().union(*(m["settings"] for m in members)))
+        settings = {k: " / ".join(sorted({m["settings"].get(k, "—") for m in members}))
+                    for k in keys}  # fmt: skip
+
     budgets[arm] = {**members[0], "job": ", ".join(sorted({m["job"] for m in members})),
                     "cards": tuple(sorted({c for m in members for c in m["cards"]})),
                     "seeds": sum(m["seeds"] for m in members), "wall_s": mean("wall_s"),
                     "env_steps_per_seed": mean("env_steps_per_seed"),
-                    "grad_steps_per_seed": mean("grad_steps_per_seed")}  # fmt: skip
+                    "grad_steps_per_seed": mean("grad_steps_per_seed"),
+                    "settings": settings}  # fmt: skip
 
 
 def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -279,6 +318,27 @@ def _budget_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
         "yaw torque and sideways force on the torso drawn per training episode (no evaluation "
         "has them).",
     ]
+    return lines + _settings_lines(budgets)
+
+
+def _settings_lines(budgets: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The config settings in which the PEARL/SAC runs of the table differ, one row per
+    setting and one column per method (the methods' own identity, name, seed, logging and the
+    table's columns left out), or a line saying there is none."""
+    settings = {n: b["settings"] for n, b in budgets.items() if b.get("settings") is not None}
+    if len(settings) < 2:
+        return []
+    keys = sorted(set().union(*settings.values()))
+    differ = [k for k in keys if len({s.get(k, "—") for s in settings.values()}) > 1]
+    if not differ:
+        return ["", "The PEARL/SAC runs' configs differ in nothing but the table's columns "
+                "(method, name, seed and logging left out)."]  # fmt: skip
+    lines = ["", "Config settings in which the PEARL/SAC runs differ (beyond the table's "
+             "columns; method, name, seed and logging left out):", "",
+             "| setting | " + " | ".join(settings) + " |",
+             "| --- |" + " --- |" * len(settings)]  # fmt: skip
+    for k in differ:
+        lines.append(f"| `{k}` | " + " | ".join(s.get(k, "—") for s in settings.values()) + " |")
     return lines
 
 

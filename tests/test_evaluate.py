@@ -1080,6 +1080,50 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
                     "--out", str(out)])  # fmt: skip
 
 
+def test_ordering_names_the_config_settings_in_which_runs_differ(tmp_path: Path) -> None:
+    """ordering.py's training table is followed by the config settings in which the PEARL/SAC
+    runs differ, one column per method: a stored config's missing field counts at the value
+    the run read (its stored default), the seed, name and the table's own columns are left
+    out, a model-based run's config is not compared, and runs alike but for those get a line
+    saying so."""
+    order = load_experiment("ordering")
+    crit = dict(x_distance=2.5, cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
+    agent = {"batch_size": 256, "latent_size": 5, "policy_mean_reg": 1e-3}
+    configs = {
+        "ref_metarl": {"seed": 0, "collection": "explore", "agent": agent},
+        "meanreg10": {"seed": 1, "collection": "explore", "env": {"reward": {"pose": 0.3}},
+                      "agent": {**agent, "policy_mean_reg": 10.0}},
+        "old": {"seed": 0, "agent": agent},  # stored before `collection` existed
+        "grbal": {"mpc": {"horizon": 10}},  # a model-based baseline's config
+    }  # fmt: skip
+    for name, cfg in configs.items():
+        (tmp_path / name / "eval").mkdir(parents=True)
+        np.savez(tmp_path / name / "eval" / "episodes.npz",
+                 **{f"{name}/{lock}/{c}": np.full((2, 3), v) for lock in locks
+                    for c, v in crit.items()})  # fmt: skip
+        run = tmp_path / name / f"run_{name}"
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"train_locks": "train", **cfg}))
+        (run / "metrics.jsonl").write_text(json.dumps({"env_steps": 10, "wall_s": 1.0}) + "\n")
+    out = tmp_path / "o.md"
+    evals = [str(tmp_path / n / "eval") for n in configs]
+    assert order.main([*evals, "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| setting | ref_metarl | meanreg10 | old |" in text
+    assert "| `agent.policy_mean_reg` | 0.001 | 10.0 | 0.001 |" in text
+    assert '| `collection` | "explore" | "explore" | "iteration" |' in text
+    assert "`seed`" not in text and "`env.reward.pose`" not in text  # the header: no grbal
+    assert order.main([evals[0], str(tmp_path / "grbal" / "eval"), "--out", str(out)]) == 0
+    assert "Config settings" not in out.read_text()  # one PEARL/SAC run: nothing to compare
+    same = dict(configs["ref_metarl"], seed=7)
+    (tmp_path / "old" / "run_old" / "config.json").write_text(
+        json.dumps({"train_locks": "train", **same})
+    )
+    assert order.main([evals[0], evals[2], "--out", str(out)]) == 0
+    assert "configs differ in nothing but the table's columns" in out.read_text()
+
+
 def test_ordering_joins_two_jobs_of_one_method_with_their_budgets(tmp_path: Path) -> None:
     """ordering.py NAME=DIR --join ARM=A,B: two vmapped 2-seed jobs of one method (each a run
     ``run_ref_metarl``) load under their names and join into ARM's 4 trained seeds, in the
