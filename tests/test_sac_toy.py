@@ -134,12 +134,9 @@ def test_agent_config_validation_names_the_field():
 
 
 @pytest.mark.slow
-def test_critic_burn_in_keeps_the_actor_and_temperature():
-    """update_actor=False: the critic and value learn, the actor, its Adam state and alpha do
-    not; update_actor=True moves them."""
-    config = AgentConfig(**{**CONFIG.__dict__, "learn_alpha": True, "alpha": 0.1})
-    state = init_training_state(NETWORKS, config, jax.random.PRNGKey(0))
-    k = jax.random.split(jax.random.PRNGKey(1), 3)
+def random_batch(key: jax.Array) -> tuple[jax.Array, Transition]:
+    """Three keys and one task's batch of 32 random transitions of the 1-D reach's shapes."""
+    k = jax.random.split(key, 3)
     batch = Transition(
         obs=jax.random.normal(k[0], (1, 32, 1)),
         action=jax.random.uniform(k[1], (1, 32, 1), minval=-1, maxval=1),
@@ -147,6 +144,15 @@ def test_critic_burn_in_keeps_the_actor_and_temperature():
         next_obs=jax.random.normal(k[0], (1, 32, 1)),
         terminated=jnp.zeros((1, 32)),
     )
+    return k, batch
+
+
+def test_critic_burn_in_keeps_the_actor_and_temperature():
+    """update_actor=False: the critic and value learn, the actor, its Adam state and alpha do
+    not; update_actor=True moves them."""
+    config = AgentConfig(**{**CONFIG.__dict__, "learn_alpha": True, "alpha": 0.1})
+    state = init_training_state(NETWORKS, config, jax.random.PRNGKey(0))
+    k, batch = random_batch(jax.random.PRNGKey(1))
     step = jax.jit(lambda s, u: sgd_step(NETWORKS, config, s, batch, None, k[2], update_actor=u))
     frozen, _ = step(state, jnp.bool_(False))
     moved, _ = step(state, jnp.bool_(True))
@@ -194,14 +200,7 @@ def test_policy_mean_reg_override_is_the_config_weight_traced():
     from faultquad.agents.pearl.losses import actor_loss
 
     state = init_training_state(NETWORKS, CONFIG, jax.random.PRNGKey(5))
-    k = jax.random.split(jax.random.PRNGKey(6), 3)
-    batch = Transition(
-        obs=jax.random.normal(k[0], (1, 32, 1)),
-        action=jax.random.uniform(k[1], (1, 32, 1), minval=-1, maxval=1),
-        reward=jax.random.normal(k[2], (1, 32)),
-        next_obs=jax.random.normal(k[0], (1, 32, 1)),
-        terminated=jnp.zeros((1, 32)),
-    )
+    k, batch = random_batch(jax.random.PRNGKey(6))
     strong = AgentConfig(**{**CONFIG.__dict__, "policy_mean_reg": 10.0})
     # a freshly initialised actor's mean is ~0: move it so the penalty is not vanishing
     state = sgd_step(NETWORKS, AgentConfig(**{**CONFIG.__dict__, "actor_lr": 0.5}), state,

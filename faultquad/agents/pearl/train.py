@@ -363,6 +363,14 @@ class TrainState:
     env_steps: jax.Array  # int32, summed over envs
 
 
+def ramp_fraction(iteration: jax.Array, start: int, end: int) -> jax.Array:
+    """0 up to iteration ``start``, linear to 1 at ``end``, 1 after (a step at ``start`` where
+    ``start == end``): the progress of a START,END schedule, traced from the iteration."""
+    if end == start:
+        return (iteration >= start).astype(jnp.float32)
+    return jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+
+
 @dataclass(frozen=True)
 class Trainer:
     """Static pieces of a run (env, networks, config) and its pure functions."""
@@ -460,11 +468,7 @@ class Trainer:
         episodes starting in ``iteration`` (from 0) draw their pushes from:
         ``config.yaw_torque_ramp``, linear from START to END."""
         start, end = self.config.yaw_torque_ramp
-        if end == 0:
-            return 1.0
-        if end == start:
-            return (iteration >= start).astype(jnp.float32)
-        return jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+        return 1.0 if end == 0 else ramp_fraction(iteration, start, end)
 
     def policy_mean_reg(self, iteration: jax.Array) -> jax.Array | None:
         """The actor's policy-mean regulariser weight in ``iteration`` (from 0):
@@ -475,10 +479,7 @@ class Trainer:
         start, end = cfg.policy_mean_reg_release
         if end == 0:
             return None
-        if end == start:
-            frac = (iteration >= start).astype(jnp.float32)
-        else:
-            frac = jnp.clip((iteration - start) / (end - start), 0.0, 1.0).astype(jnp.float32)
+        frac = ramp_fraction(iteration, start, end)
         first, last = math.log(cfg.agent.policy_mean_reg), math.log(cfg.policy_mean_reg_final)
         return jnp.exp(first + frac * (last - first))
 
