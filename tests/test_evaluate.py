@@ -85,7 +85,9 @@ def test_a_vmapped_run_logs_the_per_seed_metrics(run_dir: Path) -> None:
     for key in PER_SEED_METRICS:
         per_seed = [last[f"{key}/seed{k}"] for k in range(2)]
         assert f"{key}/seed2" not in last
-        assert last[key] == pytest.approx(np.nanmean(per_seed), nan_ok=True), key
+        finite = [v for v in per_seed if np.isfinite(v)]  # a seed with no episode ended: NaN
+        expected = float(np.mean(finite)) if finite else float("nan")
+        assert last[key] == pytest.approx(expected, nan_ok=True), key
 
 
 # --------------------------------------------------------------------------- fast unit tests
