@@ -837,6 +837,54 @@ def test_context_probes_run_an_export(
 
 
 @pytest.mark.slow
+def test_residual_by_lock_measures_the_actions_of_z_substitutions_own_episodes(
+    export_dir: Path, sweep: Path, tmp_path: Path
+) -> None:
+    """experiments/residual_by_lock.py on the tiny export: its falls, x, cos θ and yaw are
+    those of z_substitution.py's "own" row (the same episodes), and its mean |action| per leg
+    and per joint kind is what a plain step-by-step rollout of the same actor, z and reset
+    finds over the steps before the episode ended."""
+    lat = str(sweep / "latents.npz")
+    common = [export_dir.as_posix(), lat, "--method", "export", "--episodes", "1"]
+    res = load_experiment("residual_by_lock")
+    assert res.main([*common, "--locks", "none,HR_knee", "--out", str(tmp_path / "r.md")]) == 0
+    rows = [r.strip("| ").split(" | ") for r in (tmp_path / "r.md").read_text().splitlines()
+            if r.startswith(("| none |", "| HR_knee |"))]  # fmt: skip
+    assert [r[0] for r in rows] == ["none", "HR_knee"] and all(len(r) == 13 for r in rows)
+    zsub = load_experiment("z_substitution")
+    assert zsub.main([*common, "--locks", "HR_knee", "--out", str(tmp_path / "z.md")]) == 0
+    own = next(r.split(" | ") for r in (tmp_path / "z.md").read_text().splitlines()
+               if r.startswith("| HR_knee | own |"))  # fmt: skip
+    assert rows[1][1:5] == own[3:7]
+
+    src = sources.load_export_source(export_dir.as_posix())
+    env = fq_env.FaultQuadEnv(src.env_config)
+    actor = jax.tree.map(lambda x: x[0], src.params.actor)
+    with np.load(lat) as latents:
+        z = jnp.asarray(latents["export/HR_knee"][0].mean(0))
+    offset, scale = jnp.asarray(src.params.obs_offset), jnp.asarray(src.params.obs_scale)
+    act = jax.jit(lambda obs: pn.policy_deterministic(
+        src.agent.networks, actor, (obs - offset) * scale, z))  # fmt: skip
+    step = jax.jit(env.step)
+    key = jax.random.split(jax.random.PRNGKey(load_experiment("probe_common").PROBE_KEY_SEED), 1)[0]
+    state = env.reset(key, faults.parse_fault("HR_knee")[1])
+    total, steps = np.zeros(env.action_size), 0
+    for _ in range(env.episode_steps):
+        action = act(state.obs)
+        total, steps = total + np.abs(np.asarray(action)), steps + 1
+        state = step(state, action)
+        if bool(state.done):
+            break
+    per_dim = total / steps
+    names = [env.mj_model.actuator(i).name for i in range(env.mj_model.nu)]
+    legs = [np.mean([per_dim[names.index(f"{leg}_{k}")] for k in res.KINDS]) for leg in res.LEGS]
+    kinds = [np.mean([per_dim[names.index(f"{g}_{k}")] for g in res.LEGS]) for k in res.KINDS]
+    expected = [per_dim.mean(), *legs, *kinds]
+    assert [float(c) for c in rows[1][5:]] == pytest.approx(expected, abs=1.5e-3)
+    assert all(0.0 <= float(c) <= 1.0 for r in rows for c in r[5:])
+
+
+@pytest.mark.slow
 def test_gait_override_probe_evaluates_each_value(
     export_dir: Path, tmp_path: Path, capsys, monkeypatch
 ) -> None:
