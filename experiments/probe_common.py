@@ -1,8 +1,8 @@
 """What the probes of one exported context policy share (``z_substitution.py``,
-``yaw_torque_probe.py``, ``locked_obs_masking.py``; ``lock_angle_sweep.py`` uses the output
-helpers): the command line, the actor with its observation normalisation and a sweep's mean
-posterior z per lock, the batch of episodes every probe runs, one row's criteria and the
-markdown file."""
+``yaw_torque_probe.py``, ``locked_obs_masking.py``, ``residual_by_lock.py``;
+``lock_angle_sweep.py`` uses the output helpers): the command line, the actor with its
+observation normalisation and a sweep's mean posterior z per lock, the batch of episodes every
+probe runs, one row's criteria and the markdown file."""
 
 from __future__ import annotations
 
