@@ -9,7 +9,9 @@ without the exploration noise): over all 12 joints, per leg and per joint kind.
 
 A residual that stays as small under an unseen lock as on the healthy robot, where the walk
 falls short, is a policy that does not correct for that lock; one that grows shows the
-correction and which leg carries it.
+correction and which leg carries it. A second table gives the signed mean action per joint
+(where the policy holds each joint's target off the generator's, as a fraction of the bound;
+abduction turns about +x, so +1 moves a foot to the left).
 """
 
 from __future__ import annotations
@@ -37,11 +39,10 @@ LEGS = ("FL", "FR", "HL", "HR")
 KINDS = ("abd", "hip", "knee")
 
 
-def mean_abs_action(rec: dict[str, np.ndarray]) -> np.ndarray:
-    """(A,) mean |action| per action dimension over the valid steps of a batch of episodes
-    (``rec["out"]`` (E, T, A) holds |action| at valid steps, 0 elsewhere)."""
-    valid = np.asarray(rec["valid"], np.float64)
-    return np.asarray(rec["out"], np.float64).sum((0, 1)) / max(valid.sum(), 1.0)
+def mean_over_valid(out: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(A,) mean per action dimension over the valid steps of a batch of episodes (``out`` (E,
+    T, A) is 0 at the steps that are not valid)."""
+    return np.asarray(out, np.float64).sum((0, 1)) / max(np.asarray(valid, np.float64).sum(), 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             return policy.act(state.obs, z)
 
         def observe(carry, state, action, stepped, valid):
-            return carry, jnp.abs(action) * valid
+            return carry, (jnp.abs(action) * valid, action * valid)
 
         rec, _ = run_episode(env, env.reset(key, fault), env.episode_steps, act, observe, None,
                              key)  # fmt: skip
@@ -79,15 +80,22 @@ def main(argv: list[str] | None = None) -> int:
         + " | ".join(KINDS) + " |",
         "| --- |" + " --- |" * (5 + len(LEGS) + len(KINDS)),
     ]  # fmt: skip
+    signed_rows = []
     for lock in args.locks.split(","):
         _, fault = faults.parse_fault(lock)
         rec = jax.device_get(run(fault, policy.z("own", lock)))
-        per_dim = mean_abs_action(rec)
+        abs_out, signed_out = rec["out"]
+        per_dim = mean_over_valid(abs_out, rec["valid"])
         legs = [per_dim[[column[f"{leg}_{k}"] for k in KINDS]].mean() for leg in LEGS]
         kinds = [per_dim[[column[f"{leg}_{k}"] for leg in LEGS]].mean() for k in KINDS]
         cells = [f"{v:.3f}" for v in (per_dim.mean(), *legs, *kinds)]
         lines.append(f"| {lock} | {record_criteria(rec)} | " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
+        signed = mean_over_valid(signed_out, rec["valid"])
+        signed_rows.append(f"| {lock} | " + " | ".join(f"{v:+.2f}" for v in signed) + " |")
+    lines += ["", "Signed mean action per joint (fraction of the bound; the steps as above):", "",
+              "| lock | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names),
+              *signed_rows]  # fmt: skip
     write_markdown(args.out, lines)
     return 0
 

@@ -843,12 +843,13 @@ def test_residual_by_lock_measures_the_actions_of_z_substitutions_own_episodes(
     """experiments/residual_by_lock.py on the tiny export: its falls, x, cos θ and yaw are
     those of z_substitution.py's "own" row (the same episodes), and its mean |action| per leg
     and per joint kind is what a plain step-by-step rollout of the same actor, z and reset
-    finds over the steps before the episode ended."""
+    finds over the steps before the episode ended, as is its signed mean action per joint."""
     lat = str(sweep / "latents.npz")
     common = [export_dir.as_posix(), lat, "--method", "export", "--episodes", "1"]
     res = load_experiment("residual_by_lock")
     assert res.main([*common, "--locks", "none,HR_knee", "--out", str(tmp_path / "r.md")]) == 0
-    rows = [r.strip("| ").split(" | ") for r in (tmp_path / "r.md").read_text().splitlines()
+    sizes, signed_table = (tmp_path / "r.md").read_text().split("Signed mean action per joint")
+    rows = [r.strip("| ").split(" | ") for r in sizes.splitlines()
             if r.startswith(("| none |", "| HR_knee |"))]  # fmt: skip
     assert [r[0] for r in rows] == ["none", "HR_knee"] and all(len(r) == 13 for r in rows)
     zsub = load_experiment("z_substitution")
@@ -868,10 +869,11 @@ def test_residual_by_lock_measures_the_actions_of_z_substitutions_own_episodes(
     step = jax.jit(env.step)
     key = jax.random.split(jax.random.PRNGKey(load_experiment("probe_common").PROBE_KEY_SEED), 1)[0]
     state = env.reset(key, faults.parse_fault("HR_knee")[1])
-    total, steps = np.zeros(env.action_size), 0
+    total, signed, steps = np.zeros(env.action_size), np.zeros(env.action_size), 0
     for _ in range(env.episode_steps):
         action = act(state.obs)
         total, steps = total + np.abs(np.asarray(action)), steps + 1
+        signed = signed + np.asarray(action)
         state = step(state, action)
         if bool(state.done):
             break
@@ -882,6 +884,10 @@ def test_residual_by_lock_measures_the_actions_of_z_substitutions_own_episodes(
     expected = [per_dim.mean(), *legs, *kinds]
     assert [float(c) for c in rows[1][5:]] == pytest.approx(expected, abs=1.5e-3)
     assert all(0.0 <= float(c) <= 1.0 for r in rows for c in r[5:])
+    assert "| lock | " + " | ".join(names) + " |" in signed_table
+    signed_row = next(r for r in signed_table.splitlines() if r.startswith("| HR_knee |"))
+    cells = [float(c) for c in signed_row.strip("| ").split(" | ")[1:]]
+    assert cells == pytest.approx(list(signed / steps), abs=6e-3)
 
 
 @pytest.mark.slow
