@@ -112,19 +112,25 @@ def _last_record(run: Path) -> dict[str, Any]:
     return records[-1] if records else {}
 
 
-def _grad_budget(cfg: Mapping[str, Any], iterations: int | None) -> tuple[float | None, int | None]:
-    """(gradient steps per seed, transitions per gradient step) of a PEARL/SAC run: every
-    iteration after the warm-up takes ``grad_steps_per_iteration`` steps, each on
-    ``batch_size`` transitions of each of ``meta_batch`` tasks (0: every training task).
-    (None, None) for a config without these fields (the model-based baselines)."""
+def stored_train_config(cfg: Mapping[str, Any]) -> TrainConfig | None:
+    """A PEARL/SAC run's stored ``config.json`` as the run read it (missing fields at their
+    stored defaults); None for another config (the model-based baselines')."""
+    if "batch_size" not in cfg.get("agent", {}):
+        return None
+    return config_from_dict(TrainConfig, cfg, source="config.json", stored=True)
+
+
+def _grad_budget(
+    cfg: Mapping[str, Any], train: TrainConfig | None, iterations: int | None
+) -> tuple[float | None, int | None]:
+    """(gradient steps per seed, transitions per gradient step) of a PEARL/SAC run (``train``,
+    its ``cfg`` parsed): every iteration after the warm-up takes ``grad_steps_per_iteration``
+    steps, each on ``batch_size`` transitions of each of ``meta_batch`` tasks (0: every
+    training task). (None, None) for a config without these fields (the model-based
+    baselines)."""
     keys = ("grad_steps_per_iteration", "warmup_iterations", "meta_batch")
-    if (
-        iterations is None
-        or any(k not in cfg for k in keys)
-        or "batch_size" not in cfg.get("agent", {})
-    ):
+    if train is None or iterations is None or any(k not in cfg for k in keys):
         return None, None
-    train = config_from_dict(TrainConfig, cfg, source="config.json", stored=True)
     grad_steps = max(0, iterations - train.warmup_iterations) * train.grad_steps_per_iteration
     return float(grad_steps), train.agent.batch_size * train.tasks_per_grad_step
 
@@ -137,14 +143,12 @@ SHOWN_APART = ("train_locks", "env.reward.", "env.yaw_torque_max", "env.lateral_
                "yaw_torque_ramp")  # fmt: skip
 
 
-def training_settings(cfg: Mapping[str, Any]) -> dict[str, str] | None:
-    """A PEARL/SAC run's config as ``{dotted key: JSON value}``, every field filled as the run
-    read it (a stored config's missing fields take their stored defaults), without
-    ``NOT_SETTINGS`` and the ``SHOWN_APART`` keys; None for another config (the model-based
-    baselines')."""
-    if "batch_size" not in cfg.get("agent", {}):
+def training_settings(train: TrainConfig | None) -> dict[str, str] | None:
+    """A PEARL/SAC run's config (:func:`stored_train_config`) as ``{dotted key: JSON value}``,
+    without ``NOT_SETTINGS`` and the ``SHOWN_APART`` keys; None for another run."""
+    if train is None:
         return None
-    full = config_to_dict(config_from_dict(TrainConfig, cfg, source="config.json", stored=True))
+    full = config_to_dict(train)
     flat: dict[str, str] = {}
 
     def walk(prefix: str, node: Mapping[str, Any]) -> None:
@@ -173,13 +177,14 @@ def job_cards(job_dir: Path) -> tuple[str, ...]:
 
 def run_budget(run: Path, job: str) -> dict[str, Any]:
     """``{job, cards, train_locks, seeds, wall_s, env_steps_per_seed, grad_steps_per_seed,
-    batch_per_grad_step, reward, pushes}`` of one run folder (its ``config.json``, the last
-    ``metrics.jsonl`` record and the job's ``gpu.txt`` beside it)."""
+    batch_per_grad_step, reward, pushes, settings}`` of one run folder (its ``config.json``,
+    the last ``metrics.jsonl`` record and the job's ``gpu.txt`` beside it)."""
     cfg = json.loads((run / "config.json").read_text(encoding="utf-8"))
     last = _last_record(run)
     seeds = int(cfg.get("num_seeds") or 1)
     steps = last.get("env_steps")
-    grad_steps, batch = _grad_budget(cfg, last.get("iteration"))
+    train = stored_train_config(cfg)
+    grad_steps, batch = _grad_budget(cfg, train, last.get("iteration"))
     return {
         "job": job,
         "cards": job_cards(run.parent),
@@ -191,7 +196,7 @@ def run_budget(run: Path, job: str) -> dict[str, Any]:
         "batch_per_grad_step": batch,
         "reward": cfg.get("env", {}).get("reward", {}),
         "pushes": push_label(cfg),
-        "settings": training_settings(cfg),
+        "settings": training_settings(train),
     }
 
 
