@@ -11,9 +11,11 @@ claims (A ahead of B) is checked per criterion, and on ``at_bar`` (each seed's s
 group's locks where its means meet the bar): A − B with a Welch 95 % CI over the two methods'
 seeds, and the verdict "A ahead" or "B ahead" only where that interval excludes zero, else
 "within the spread"; cos θ and yaw are not compared where a method does not walk over the group
-(x below ``WALK_MIN_X_M``). Where the paper's Table III has both methods, its own difference
-over the same locks is given beside ours. The training table gives each run's locks, seeds,
-wall-clock, env and gradient steps, transitions per gradient step and reward weights
+(x below ``WALK_MIN_X_M``), and a side farther on x whose group mean is beyond the bar's
+2.75 m is said to run over the command, not to be ahead. Where the paper's Table III has both
+methods, its own difference over the same locks is given beside ours. The training table
+gives each run's locks, seeds, wall-clock, env and gradient steps, transitions per gradient
+step and reward weights
 (``--runs``: run folders, default the ``run_*`` folders beside each eval folder) and flags
 rewards that differ; below it, the config settings in which the PEARL/SAC runs differ (so an
 A/B shows its one change); ``--pool ARM=A,B,C`` makes single-seed runs the trained seeds of one arm,
@@ -356,6 +358,17 @@ def verdict(diff: float, half: float, better: float, a: str, b: str) -> str:
     return f"{a} ahead" if diff * better > 0 else f"{b} ahead"
 
 
+def x_verdict(said: str, group_x_m: Mapping[str, float]) -> str:
+    """The x-distance verdict ``said`` ("M ahead"), restated where M's mean x over the group
+    (``group_x_m``, m) is beyond the bar's upper edge: farther than the command asks is not
+    better tracking of it (the paper's methods all fall short of it, so its arrow is ↑)."""
+    ahead = said.removesuffix(" ahead")
+    x = group_x_m[ahead]
+    if x <= seed_table.BAR_X_M[1]:
+        return said
+    return f"{ahead} farther, over the command ({x:.2f} m > {seed_table.BAR_X_M[1]} m)"
+
+
 def _paper_group(paper: Mapping[str, Mapping[str, Mapping[str, tuple[float, float]]]],
                  method: str, locks: tuple[str, ...], crit: str) -> float | None:  # fmt: skip
     by_lock = paper.get(PAPER_NAMES.get(method, method))
@@ -418,6 +431,8 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
                 said = verdict(diff, half, better, a, b)
                 if standing and c in HEADING_CRITERIA:
                     said = f"not comparable: {' and '.join(standing)} does not walk"
+                if c == "x_distance" and said.endswith(" ahead"):
+                    said = x_verdict(said, {m: float(np.mean(g[m][c])) for m in (a, b)})
                 pa = _paper_group(paper or {}, a, locks, c)
                 pb = _paper_group(paper or {}, b, locks, c)
                 ref = "—" if pa is None or pb is None else f"{pa - pb:+.{DECIMALS[c]}f}"

@@ -42,10 +42,15 @@ HEADS = {"x_distance": "x (m)", "cos_theta": "cos θ", "yaw": "yaw (rad)",
 DECIMALS = {"x_distance": 2, "cos_theta": 4, "yaw": 3, "fall_rate": 2, "distance_ratio": 2}
 
 
+# The bar's x-distance range (m) in a 5 s episode at the commanded 0.5 m/s (ideal 2.5 m): a
+# distance ratio of 0.88-1.10.
+BAR_X_M = (2.2, 2.75)
+
+
 def meets_bar(seed: dict[str, float]) -> bool:
-    """The bar on one seed's means: x in [2.2, 2.75] m, cos ≥ 0.995, yaw ≤ 0.08 rad, no fall."""
+    """The bar on one seed's means: x in ``BAR_X_M``, cos ≥ 0.995, yaw ≤ 0.08 rad, no fall."""
     return (
-        2.2 <= seed["x_distance"] <= 2.75
+        BAR_X_M[0] <= seed["x_distance"] <= BAR_X_M[1]
         and seed["cos_theta"] >= 0.995
         and seed["yaw"] <= 0.08
         and seed["fall_rate"] == 0.0

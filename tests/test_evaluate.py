@@ -1136,6 +1136,37 @@ def test_ordering_pools_single_seed_runs_with_their_budgets(tmp_path: Path, caps
                     "--out", str(out)])  # fmt: skip
 
 
+def test_ordering_does_not_call_a_run_over_the_command_ahead_on_x(tmp_path: Path) -> None:
+    """ordering.py: a side farther on x whose mean over the group is beyond the bar's 2.75 m
+    runs over the command (as the capped-term GrBAL does, 3.0 m in the 5 s) and is not called
+    ahead; one farther inside the bar is."""
+    order = load_experiment("ordering")
+    locks = [*order.GROUPS["test (hind-leg) locks"], *order.GROUPS["training (front-leg) locks"]]
+    x_by_seed = {"ref_metarl": [2.4, 2.45, 2.5], "grbal": [3.0, 3.05, 3.1],
+                 "rebal": [1.5, 1.6, 1.7]}  # fmt: skip
+    others = dict(cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    for name, xs in x_by_seed.items():
+        crit = {"x_distance": np.repeat(np.array(xs)[:, None], 4, axis=1)}
+        crit |= {c: np.full((3, 4), v) for c, v in others.items()}
+        (tmp_path / name / "eval").mkdir(parents=True)
+        arrays = {f"{name}/{lock}/{c}": v for lock in locks for c, v in crit.items()}
+        np.savez(tmp_path / name / "eval" / "episodes.npz", **arrays)
+    out = tmp_path / "o.md"
+    assert order.main([str(tmp_path / n / "eval") for n in x_by_seed] + ["--out", str(out)]) == 0
+    text = out.read_text()
+    over, over_half = order.metrics.difference_interval95(
+        x_by_seed["ref_metarl"], x_by_seed["grbal"]
+    )
+    claim = f"| test | ref_metarl > grbal | x_distance | {over:+.2f} ± {over_half:.2f} |"
+    assert f"{claim} grbal farther, over the command (3.05 m > 2.75 m) | — |" in text
+    short, short_half = order.metrics.difference_interval95(
+        x_by_seed["ref_metarl"], x_by_seed["rebal"]
+    )
+    claim = f"| test | ref_metarl > rebal | x_distance | {short:+.2f} ± {short_half:.2f} |"
+    assert f"{claim} ref_metarl ahead | — |" in text
+    assert order.x_verdict("a ahead", {"a": 2.75, "b": 2.0}) == "a ahead"  # the bar's own edge
+
+
 def test_ordering_names_the_config_settings_in_which_runs_differ(tmp_path: Path) -> None:
     """ordering.py's training table is followed by the config settings in which the PEARL/SAC
     runs differ, one column per method: a stored config's missing field counts at the value
