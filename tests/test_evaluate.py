@@ -1167,6 +1167,67 @@ def test_ordering_does_not_call_a_run_over_the_command_ahead_on_x(tmp_path: Path
     assert order.x_verdict("a ahead", {"a": 2.75, "b": 2.0}) == "a ahead"  # the bar's own edge
 
 
+def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
+    tmp_path: Path,
+) -> None:
+    """experiments/seed_training_vs_bar.py: per seed, the take-off and final return of its own
+    curve beside the locks it misses; the missing seeds against the others by an exact
+    permutation test of mean ranks (closed form: the two latest of four seeds missing gives
+    p = 2 of 6 splits), a seed that never takes off ranking last."""
+    svt = load_experiment("seed_training_vs_bar")
+    np.testing.assert_allclose(svt.mid_ranks(np.array([5.0, 1.0, 5.0, 2.0])), [3.5, 1, 3.5, 2])
+    p, how = svt.rank_test(np.array([30.0, 40.0]), np.array([10.0, 20.0]))
+    assert (p, how) == (pytest.approx(2 / 6), "exact, 6 splits")
+    assert svt.rank_test(np.array([20.0, 30.0]), np.array([10.0, 40.0]))[0] == 1.0
+    svt.EXACT_MAX_SPLITS = 1  # past it: random splits, near the exact value
+    p, how = svt.rank_test(np.array([30.0, 40.0]), np.array([10.0, 20.0]))
+    assert p == pytest.approx(2 / 6, abs=0.01) and how == "200000 random splits"
+    svt.EXACT_MAX_SPLITS = 500_000
+    job = tmp_path / "job"
+    (job / "eval").mkdir(parents=True)
+    (job / "run_m").mkdir()
+    x = np.full((4, 3), 2.5)
+    crit = dict(cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    arrays = {}
+    for lock in svt.CONDITIONS:
+        for c, v in crit.items():
+            arrays[f"m/{lock}/{c}"] = np.full((4, 3), v)
+        arrays[f"m/{lock}/x_distance"] = x
+    arrays["m/HL_hip/fall_rate"] = np.array([[0, 0, 0], [0, 0, 0], [1.0, 0, 0], [0, 0, 0]])
+    arrays["m/HR_knee/x_distance"] = np.array([[2.5] * 3, [2.5] * 3, [2.5] * 3, [1.0] * 3])
+    np.savez(job / "eval" / "episodes.npz", **arrays)
+    # seed returns: 0 and 1 cross 100 at iterations 3 and 4, seed 2 at 7, seed 3 never
+    crossing = {0: 3, 1: 4, 2: 7, 3: None}
+    rows = []
+    for i in range(10):
+        row = {"step": i, "wall_s": float(i), "env_steps": 100 * i}
+        for k, at in crossing.items():
+            row[f"episode_return/seed{k}"] = 150.0 + k if at is not None and i >= at else 0.0
+        rows.append(json.dumps(row))
+    (job / "run_m" / "metrics.jsonl").write_text("\n".join(rows) + "\n")
+    seeds = svt.job_seeds(job, threshold=100.0, take_off_window=1, final_window=2)
+    assert [s["take_off"] for s in seeds] == [3, 4, 7, None]
+    assert [s["final_return"] for s in seeds] == [150.0, 151.0, 152.0, 0.0]
+    assert [s["missed"] for s in seeds] == [[], [], ["HL_hip"], ["HR_knee"]]
+    assert seeds[2]["falls"] == {"HL_hip": pytest.approx(1 / 3), "HR_hip": 0.0}
+    out = tmp_path / "r.md"
+    args = [str(job), "--take-off-window", "1", "--final-window", "2", "--out", str(out)]
+    assert svt.main(args) == 0
+    text = out.read_text()
+    assert "| job | 3 | never | 0.0 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
+    assert "| job | 2 | 7 | 152.0 | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    # seeds 2 and 3 miss a hind-leg lock and took off last (never ranks after 7): p = 2/6
+    assert "| take-off (iteration) | never | 7, never | 3.5 | 0.333 (exact, 6 splits) |" in text
+    assert svt.main([*args, "--locks", "none"]) == 0
+    assert "One group is empty" in out.read_text()
+    shutil.copytree(job, tmp_path / "other" / "job")  # two jobs of one name: parent/name
+    assert svt.main([str(job), str(tmp_path / "other" / "job"), *args[1:]]) == 0
+    text = out.read_text()
+    assert f"| {tmp_path.name}/job | 3 | never |" in text and "| other/job | 3 | never |" in text
+    with pytest.raises(SystemExit):
+        svt.main([*args, "--locks", "HL_foot"])
+
+
 def test_ordering_names_the_config_settings_in_which_runs_differ(tmp_path: Path) -> None:
     """ordering.py's training table is followed by the config settings in which the PEARL/SAC
     runs differ, one column per method: a stored config's missing field counts at the value

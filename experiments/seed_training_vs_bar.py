@@ -1,0 +1,202 @@
+"""Do the seeds that miss the bar show it in training? Each trained seed's evaluation against its
+own training curve.
+
+    python experiments/seed_training_vs_bar.py results/ab_hindhip/jobs/ref_metarl_abs05_h100 \
+        results/ab_hindhip/jobs/ref_metarl_abs05_h100_seed1 --out seeds_vs_training.md
+
+Each JOB folder is one GPU job as landed (``eval/episodes.npz`` of one method and its one
+``run_*/metrics.jsonl(.gz)``); seed k of the sweep is seed k of the run. Per trained seed: its
+take-off (the first iteration whose training return, averaged over the last ``--take-off-window``
+logged iterations, exceeds ``--take-off``; curve_ab.py's), its final training return (mean over
+the last ``--final-window`` logged iterations), its cells at the walking bar and the locks it
+misses, and its fall rate on each hind hip. Then the seeds that miss the bar on a lock of
+``--locks`` (default the hind-leg locks) against the others, on the take-off and the final
+return: each group's median and values, and a two-sided permutation test of the difference of
+the groups' mean ranks (exact over every split of the seeds up to ``EXACT_MAX_SPLITS``, else
+``MONTE_CARLO_SPLITS`` random splits from a fixed seed). A seed that never takes off ranks
+last (a median over such a seed reads "never"). The training return is the stochastic policy's
+on the run's own training locks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import curve_ab  # noqa: E402
+import seed_table  # noqa: E402
+
+CONDITIONS = ("none", "FL_hip", "FL_knee", "FR_hip", "FR_knee", "HL_hip", "HL_knee", "HR_hip",
+              "HR_knee")  # fmt: skip
+HIND = ("HL_hip", "HL_knee", "HR_hip", "HR_knee")
+HIND_HIPS = ("HL_hip", "HR_hip")
+EXACT_MAX_SPLITS = 500_000
+MONTE_CARLO_SPLITS = 200_000
+
+
+def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: int,
+              label: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """One record per trained seed of ``job`` (named ``label``, default the folder's name): its
+    take-off, final return, bar per condition and hind-hip fall rates."""
+    runs = sorted(job.glob("run_*"))
+    if len(runs) != 1:
+        raise SystemExit(f"{job}: expected one run_* folder beside eval/, found {len(runs)}")
+    data = seed_table.load([job / "eval"])
+    if len(data) != 1:
+        raise SystemExit(f"{job}/eval: expected the sweep of one method, found {sorted(data)}")
+    (by_lock,) = data.values()
+    missing = [c for c in CONDITIONS if c not in by_lock]
+    if missing:
+        raise SystemExit(f"{job}/eval: conditions {missing} were not evaluated")
+    met = seed_table.bar_met(by_lock, CONDITIONS)  # (conditions, seeds)
+    run = curve_ab.load(runs[0])
+    seeds = met.shape[1]
+    if run["returns"].shape[0] != seeds:
+        raise SystemExit(f"{runs[0]}: logs {run['returns'].shape[0]} seeds' returns, its sweep "
+                         f"evaluated {seeds}")  # fmt: skip
+    offs = curve_ab.take_off(run, threshold, take_off_window)
+    final = np.nanmean(run["returns"][:, -final_window:], axis=1)
+    return [
+        {
+            "job": label or job.name,
+            "seed": k,
+            "take_off": None if offs[k] is None else offs[k][0],
+            "final_return": float(final[k]),
+            "missed": [c for i, c in enumerate(CONDITIONS) if not met[i, k]],
+            "falls": {h: float(np.mean(by_lock[h]["fall_rate"][k])) for h in HIND_HIPS},
+        }
+        for k in range(seeds)
+    ]
+
+
+def mid_ranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks, ties given the mean of the ranks they span."""
+    order = np.argsort(values, kind="stable")
+    ranks = np.empty(len(values))
+    ranks[order] = np.arange(1, len(values) + 1)
+    for v in np.unique(values):
+        tied = values == v
+        ranks[tied] = ranks[tied].mean()
+    return ranks
+
+
+def rank_test(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
+    """Two-sided permutation p-value of the difference of mean ranks of ``a`` and ``b`` (pooled
+    mid-ranks), and how it was computed."""
+    ranks = mid_ranks(np.concatenate([a, b]))
+    n, k = len(ranks), len(a)
+    total = ranks.sum()
+
+    def gap(sum_a: np.ndarray | float) -> np.ndarray | float:
+        return np.abs(sum_a / k - (total - sum_a) / (n - k))
+
+    observed = gap(ranks[:k].sum())
+    splits = math.comb(n, k)
+    if splits <= EXACT_MAX_SPLITS:
+        sums = np.array([ranks[list(c)].sum() for c in itertools.combinations(range(n), k)])
+        how = f"exact, {splits} splits"
+    else:
+        rng = np.random.default_rng(0)
+        picks = np.argsort(rng.random((MONTE_CARLO_SPLITS, n)), axis=1)[:, :k]
+        sums = ranks[picks].sum(axis=1)
+        how = f"{MONTE_CARLO_SPLITS} random splits"
+    return float(np.mean(gap(sums) >= observed - 1e-9)), how
+
+
+def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: float,
+             take_off_window: int, final_window: int) -> str:  # fmt: skip
+    """The report: every seed's row, then the missing seeds against the others."""
+    lines = [
+        "# The seeds that miss the bar, against their training curves",
+        "",
+        f"Take-off: the first iteration whose training return (mean of the last "
+        f"{take_off_window} logged iterations) exceeds {threshold:g}; final return: the mean "
+        f"of the last {final_window} logged iterations. Bar per seed and condition: x 2.2-2.75 "
+        "m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls.",
+        "",
+        "| job | seed | take-off (iteration) | final return | cells at the bar | missed | "
+        "falls HL_hip / HR_hip |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for s in seeds:
+        off = "never" if s["take_off"] is None else str(s["take_off"])
+        missed = ", ".join(s["missed"]) or "—"
+        cells = len(CONDITIONS) - len(s["missed"])
+        falls = " / ".join(f"{s['falls'][h]:.2f}" for h in HIND_HIPS)
+        lines.append(f"| {s['job']} | {s['seed']} | {off} | {s['final_return']:.1f} | "
+                     f"{cells}/{len(CONDITIONS)} | {missed} | {falls} |")  # fmt: skip
+    missing = [s for s in seeds if set(s["missed"]) & set(locks)]
+    others = [s for s in seeds if not set(s["missed"]) & set(locks)]
+    lines += ["", f"## Seeds missing the bar on {', '.join(locks)} ({len(missing)}) against the "
+              f"others ({len(others)})", ""]  # fmt: skip
+    if not missing or not others:
+        lines.append("One group is empty: nothing to compare.")
+        return "\n".join(lines) + "\n"
+
+    # a seed that never takes off ranks after every one that does (and ties with the others)
+    def value(s: dict[str, Any], key: str) -> float:
+        return np.inf if s[key] is None else float(s[key])
+
+    def shown(v: float, fmt: str) -> str:
+        return "never" if np.isinf(v) else fmt.format(v)
+
+    lines += [
+        "| criterion | missing: median | missing: per seed | others: median | two-sided p "
+        "(mean ranks) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for key, label, fmt in (("take_off", "take-off (iteration)", "{:g}"),
+                            ("final_return", "final return", "{:.1f}")):  # fmt: skip
+        a = np.array([value(s, key) for s in missing])
+        b = np.array([value(s, key) for s in others])
+        p, how = rank_test(a, b)
+        per_seed = ", ".join(shown(v, fmt) for v in a)
+        lines.append(f"| {label} | {shown(np.median(a), fmt)} | {per_seed} | "
+                     f"{shown(np.median(b), fmt)} | {p:.3f} ({how}) |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("jobs", nargs="+", type=Path,
+                   help="landed GPU job folders, each with eval/ and one run_*/")  # fmt: skip
+    p.add_argument("--locks", default="hind",
+                   help="the locks whose misses split the seeds: 'hind' (the four hind-leg "
+                   "locks), 'hind_hips', 'all' (every condition) or a comma list")  # fmt: skip
+    p.add_argument("--take-off", type=float, default=100.0, help="take-off return")
+    p.add_argument("--take-off-window", type=int, default=10,
+                   help="logged iterations the take-off return is averaged over")  # fmt: skip
+    p.add_argument("--final-window", type=int, default=20,
+                   help="last logged iterations the final return is averaged over")  # fmt: skip
+    p.add_argument("--out", type=Path, required=True, help="markdown report to write")
+    args = p.parse_args(argv)
+    named = {"hind": HIND, "hind_hips": HIND_HIPS, "all": CONDITIONS}
+    locks = named.get(args.locks) or tuple(args.locks.split(","))
+    unknown = [lock for lock in locks if lock not in CONDITIONS]
+    if unknown:
+        p.error(f"--locks {args.locks!r}: unknown {unknown}; allowed: {', '.join(named)} or a "
+                f"comma list of {', '.join(CONDITIONS)}")  # fmt: skip
+    for name in ("take_off_window", "final_window"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
+    windows = (args.take_off, args.take_off_window, args.final_window)
+    labels = [job.name for job in args.jobs]
+    if len(set(labels)) < len(labels):  # two jobs of one name: matrix/ref_metarl, ...
+        labels = [f"{job.parent.name}/{job.name}" for job in args.jobs]
+    seeds = [s for job, label in zip(args.jobs, labels, strict=True)
+             for s in job_seeds(job, *windows, label=label)]  # fmt: skip
+    text = markdown(seeds, locks, args.take_off, args.take_off_window, args.final_window)
+    seed_table.write_report(args.out, text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
