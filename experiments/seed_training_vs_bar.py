@@ -29,13 +29,14 @@ from typing import Any
 
 import numpy as np
 
+from faultquad.envs import faults
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import curve_ab  # noqa: E402
 import seed_table  # noqa: E402
 
-CONDITIONS = ("none", "FL_hip", "FL_knee", "FR_hip", "FR_knee", "HL_hip", "HL_knee", "HR_hip",
-              "HR_knee")  # fmt: skip
-HIND = ("HL_hip", "HL_knee", "HR_hip", "HR_knee")
+CONDITIONS = (faults.HEALTHY, *faults.ALL8_LOCKS)
+HIND = faults.TEST_LOCKS
 HIND_HIPS = ("HL_hip", "HR_hip")
 EXACT_MAX_SPLITS = 500_000
 MONTE_CARLO_SPLITS = 200_000
