@@ -683,3 +683,65 @@ def test_gpu_job_require_card_runs_nothing_on_another_card(tmp_path: Path) -> No
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "stage" / "gpu.txt").read_text().startswith("NVIDIA H200")
     assert (tmp_path / "out" / "job.tar.gz").is_file()
+
+
+def _landed_job(root: Path, name: str, card: str, x_by_seed: list[float]) -> Path:
+    """A landed A/B job as read_arm.sh reads it: eval/episodes.npz of one method, its one
+    run_<name>/ (config and a 400 s log of every seed's return) and gpu.txt."""
+    job = root / name
+    (job / "eval").mkdir(parents=True)
+    seeds = len(x_by_seed)
+    crit = dict(cos_theta=0.999, yaw=0.02, fall_rate=0.0, distance_ratio=1.0)
+    arrays = {}
+    for lock in (faults.HEALTHY, *faults.ALL8_LOCKS):
+        arrays |= {f"{name}/{lock}/{c}": np.full((seeds, 4), v) for c, v in crit.items()}
+        arrays[f"{name}/{lock}/x_distance"] = np.repeat(np.array(x_by_seed)[:, None], 4, axis=1)
+    np.savez(job / "eval" / "episodes.npz", **arrays)
+    run = job / f"run_{name}"
+    run.mkdir()
+    cfg = {"train_locks": "train", "num_seeds": seeds, "agent": {"initial_log_std": 0.0}}
+    (run / "config.json").write_text(json.dumps(cfg))
+    rows = [{"step": i, "wall_s": 5.0 * i, "env_steps": 1000 * i * seeds,
+             **{f"episode_return/seed{k}": 2.0 * i for k in range(seeds)}}
+            for i in range(81)]  # fmt: skip
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (job / "gpu.txt").write_text(f"{card}, 143771 MiB, 580.178.04\n")
+    return job
+
+
+def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Path) -> None:
+    """experiments/read_arm.sh: the recipe's seeds of the card named in the arm's gpu.txt
+    (H200: heading_abs05 and its root key 1), joined, against the arm's: the cells at the bar,
+    the ordering, the curves and the seeds beside their training curves; a card it has no
+    recipe for, or a missing recipe job, is refused before anything is written."""
+    jobs = tmp_path / "jobs"
+    _landed_job(jobs, "ref_metarl_heading_abs05", "NVIDIA H200", [2.5, 2.5])
+    _landed_job(jobs, "ref_metarl_heading_abs05_seed1", "NVIDIA H200", [2.5, 3.0])
+    arm = _landed_job(jobs, "ref_metarl_wide_0", "NVIDIA H200", [2.5, 2.0])
+    env = {**os.environ, "JOBS": str(jobs),
+           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
+
+    def read(job: Path, out: Path, **extra: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(["bash", str(REPO / "experiments" / "read_arm.sh"), str(job),
+                               str(out)], env={**env, **extra}, capture_output=True, text=True,
+                              timeout=300, check=False)  # fmt: skip
+
+    done = read(arm, tmp_path / "out")
+    assert done.returncode == 0, done.stderr
+    assert "read wide_0 against the recipe's h200 seeds" in done.stdout
+    assert "| wide_0 | 9/18 | 9 0 |" in done.stdout  # seed 1 short (2.0 m) everywhere
+    assert "| recipe | 27/36 | 9 9 9 0 |" in done.stdout  # root key 1's seed 1 over (3.0 m)
+    out = tmp_path / "out"
+    assert {p.name for p in out.iterdir()} >= {"versus_recipe.md", "ordering.md", "curves.md",
+                                               "seeds_vs_training.md"}  # fmt: skip
+    assert "| recipe | 4 |" in (out / "ordering.md").read_text()
+    # returns 2 per iteration: the mean of the last 10 first exceeds 100 at iteration 55; the
+    # last 20 iterations (61-80) average 141
+    seeds = (out / "seeds_vs_training.md").read_text()
+    assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | 0/9 |" in seeds
+    (arm / "gpu.txt").write_text("NVIDIA A100\n")
+    done = read(arm, tmp_path / "out2")
+    assert done.returncode == 2 and "set BASE=h100 or h200" in done.stderr
+    done = read(arm, tmp_path / "out3", BASE="h100")  # no H100 recipe jobs in JOBS
+    assert done.returncode == 2 and "the recipe's job is missing" in done.stderr
+    assert not (tmp_path / "out2").exists() and not (tmp_path / "out3").exists()
