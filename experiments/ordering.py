@@ -386,8 +386,8 @@ def markdown(data: PerSeed, paper: Mapping[str, Mapping[str, Mapping[str, tuple[
         "# Does our data give the paper's ordering?",
         "",
         "Per method: each criterion averaged over the lock group per trained seed, mean ± 95 % "
-        "CI over seeds; bar cells = seed × lock cells at the walking bar (x 2.2-2.75 m, "
-        "cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls). Claims: A − B with a Welch 95 % CI; "
+        "CI over seeds; bar cells = seed × lock cells at the walking bar "
+        f"({seed_table.BAR_TEXT}). Claims: A − B with a Welch 95 % CI; "
         "a side is ahead only where the interval excludes zero; at_bar is each seed's fraction "
         "of the group's locks at the bar; cos θ and yaw are not compared "
         f"where a method does not walk (x below {WALK_MIN_X_M} m over the group). In the "

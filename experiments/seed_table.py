@@ -43,16 +43,23 @@ DECIMALS = {"x_distance": 2, "cos_theta": 4, "yaw": 3, "fall_rate": 2, "distance
 
 
 # The bar's x-distance range (m) in a 5 s episode at the commanded 0.5 m/s (ideal 2.5 m): a
-# distance ratio of 0.88-1.10.
+# distance ratio of 0.88-1.10; its cos θ floor and mean |yaw| ceiling (rad); and the bar in
+# words, as every report states it.
 BAR_X_M = (2.2, 2.75)
+BAR_COS_MIN = 0.995
+BAR_YAW_MAX_RAD = 0.08
+BAR_TEXT = (
+    f"x {BAR_X_M[0]}-{BAR_X_M[1]} m, cos θ ≥ {BAR_COS_MIN}, mean |yaw| ≤ {BAR_YAW_MAX_RAD} rad, "
+    "no falls"
+)
 
 
 def meets_bar(seed: dict[str, float]) -> bool:
-    """The bar on one seed's means: x in ``BAR_X_M``, cos ≥ 0.995, yaw ≤ 0.08 rad, no fall."""
+    """The bar on one seed's means (``BAR_TEXT``)."""
     return (
         BAR_X_M[0] <= seed["x_distance"] <= BAR_X_M[1]
-        and seed["cos_theta"] >= 0.995
-        and seed["yaw"] <= 0.08
+        and seed["cos_theta"] >= BAR_COS_MIN
+        and seed["yaw"] <= BAR_YAW_MAX_RAD
         and seed["fall_rate"] == 0.0
     )
 
@@ -252,8 +259,7 @@ def markdown(data: dict[str, dict[str, dict[str, np.ndarray]]]) -> str:
     lines = [
         "# Per trained seed: mean ± 95 % CI (Student t over seeds), the bar per seed",
         "",
-        "Bar (one seed's means over its episodes): x 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ "
-        "0.08 rad, no falls.",
+        f"Bar (one seed's means over its episodes): {BAR_TEXT}.",
         "",
         "| method | lock | " + " | ".join(HEADS[c] for c in CRITERIA) + " | seeds at bar |",
         "| --- | --- | " + " | ".join("---" for _ in CRITERIA) + " | --- |",

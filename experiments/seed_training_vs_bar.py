@@ -119,8 +119,8 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         "",
         f"Take-off: the first iteration whose training return (mean of the last "
         f"{take_off_window} logged iterations) exceeds {threshold:g}; final return: the mean "
-        f"of the last {final_window} logged iterations. Bar per seed and condition: x 2.2-2.75 "
-        "m, cos θ ≥ 0.995, mean |yaw| ≤ 0.08 rad, no falls.",
+        f"of the last {final_window} logged iterations. Bar per seed and condition: "
+        f"{seed_table.BAR_TEXT}.",
         "",
         "| job | seed | take-off (iteration) | final return | cells at the bar | missed | "
         "falls HL_hip / HR_hip |",

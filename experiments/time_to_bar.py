@@ -22,7 +22,7 @@ import numpy as np
 from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from seed_table import bar_met, load  # noqa: E402
+from seed_table import BAR_TEXT, bar_met, load  # noqa: E402
 
 
 def checkpoint_table(eval_dir: Path) -> tuple[list[int], list[str], np.ndarray]:
@@ -62,8 +62,8 @@ def markdown(steps: list[int], locks: list[str], at_bar: np.ndarray, wall: dict[
         "# Time to the walking bar",
         "",
         f"Locks: {', '.join(locks)}; checkpoints: {', '.join(map(str, steps))}. Bar (one seed's "
-        "means over its episodes, on every lock): x 2.2-2.75 m, cos θ ≥ 0.995, mean |yaw| ≤ "
-        "0.08 rad, no falls. Wall-clock from the start of training, compilation included.",
+        f"means over its episodes, on every lock): {BAR_TEXT}. Wall-clock from the start of "
+        "training, compilation included.",
         "",
         "| seed | first checkpoint at the bar | locks at the bar per checkpoint |",
         "| --- | --- | --- |",
