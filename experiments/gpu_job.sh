@@ -24,9 +24,11 @@
 #                         (GPU_SEEDS: vmapped seeds of any method, default 1; TRAIN_FLAGS:
 #                         extra flags; grbal/rebal use experiments/configs/gpu_<method>.toml;
 #                         SECONDS 0: no limit, their iteration count ends them)
-#   export:NAME           export the trained policy (small) -> $OUT/export_NAME, and the other
+#   export:NAME[@STEP]    export the trained policy (small) -> $OUT/export_NAME, and the other
 #                         trained seeds -> $OUT/export_NAME_seed<k> (the first EXPORT_SEEDS,
-#                         default all GPU_SEEDS)
+#                         default all GPU_SEEDS); @STEP: the checkpoint of training iteration
+#                         STEP instead of the newest -> $OUT/export_NAME_itSTEP[_seed<k>] (the
+#                         run must keep it: TRAIN_FLAGS="--checkpoint-every STEP")
 #   eval | eval:A,B       evaluate every run in /tmp/runs plus the reference (or the named runs /
 #                         reference) on EVAL_LOCKS (default none,all8), EVAL_SEEDS (default
 #                         GPU_SEEDS, at least 3) seeds x EVAL_EPISODES (default 32) -> $OUT/eval
@@ -100,14 +102,20 @@ for step in "$@"; do
       # one CPU process per seed, side by side: each spends its seconds on start-up and on
       # reading the checkpoint, which needs no GPU (5 seeds one after another on the GPU: 83 s)
       method=${step#export:}
+      at=(); suffix=""
+      if [[ $method == *@* ]]; then
+        at=(--step "${method#*@}"); suffix=_it${method#*@}; method=${method%%@*}
+      fi
       pids=()
       for ((k = 0; k < ${EXPORT_SEEDS:-${GPU_SEEDS:-1}}; k++)); do
-        dest=$OUT/export_$method; ((k == 0)) || dest=${dest}_seed$k
+        dest=$OUT/export_$method$suffix; ((k == 0)) || dest=${dest}_seed$k
         JAX_PLATFORMS=cpu python3 -m faultquad.export "/tmp/runs/$method" "$dest" \
-          --seed-index "$k" &
+          --seed-index "$k" "${at[@]}" &
         pids+=($!)
       done
-      for pid in "${pids[@]}"; do wait "$pid"; done ;;
+      failed=0
+      for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
+      ((failed == 0)) || { echo "export:$method$suffix: an export failed" >&2; exit 1; } ;;
     eval|eval:*)  # eval: every run in /tmp/runs + reference; eval:A,B: those (names or reference)
       sources=(reference /tmp/runs/*)
       if [[ $step == eval:* ]]; then

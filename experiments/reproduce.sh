@@ -58,7 +58,13 @@
 #                                               --yaw-torque-ramp 0,0 = the arms before the
 #                                               ramped yaw torque); TRAIN_FLAGS="--seed 1"
 #                                               gives 5 more independent seeds (join them
-#                                               with seed_table.py --join)
+#                                               with seed_table.py --join);
+#                                               TRAIN_CAP_S (400): the wall-clock cap;
+#                                               EXPORT_AT=STEP: checkpoints every STEP
+#                                               iterations, and every seed's checkpoint
+#                                               STEP exported too (export_NAME_itSTEP...);
+#                                               SWEEP=cpu: no sweep on the GPU (the
+#                                               exports swept on a CPU, sweep_exports.sh)
 #   ttb [NAME]                                  time to the bar: the ab arm's training with a
 #                                               checkpoint every CHECKPOINT_EVERY (73)
 #                                               iterations, every checkpoint evaluated on
@@ -101,9 +107,19 @@ case $job in
     bash experiments/gpu_job.sh eval:reference reference ;;
   ab)
     name=ref_metarl_${2:?usage: reproduce.sh ab NAME (the arm, e.g. baseline or pose02)}
+    steps=("train:ref_metarl:${TRAIN_CAP_S:-400}:$name" "export:$name")
+    ckpt=""
+    if [[ -n ${EXPORT_AT:-} ]]; then
+      ckpt="--checkpoint-every $EXPORT_AT"; steps+=("export:$name@$EXPORT_AT")
+    fi
+    case ${SWEEP:-gpu} in
+      gpu) steps+=("eval:$name") ;;
+      cpu) ;;
+      *) echo "SWEEP=$SWEEP: expected gpu or cpu" >&2; exit 2 ;;
+    esac
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name TRAIN_FLAGS="--num-envs 2048 --replay-capacity \
-100000 --iterations ${ITERATIONS:-730} ${TRAIN_FLAGS:-}" EXPORT_SEEDS=${EXPORT_SEEDS:-${SEEDS:-5}} \
-      bash experiments/gpu_job.sh "train:ref_metarl:400:$name" "export:$name" "eval:$name" ;;
+100000 --iterations ${ITERATIONS:-730} $ckpt ${TRAIN_FLAGS:-}" \
+      EXPORT_SEEDS=${EXPORT_SEEDS:-${SEEDS:-5}} bash experiments/gpu_job.sh "${steps[@]}" ;;
   ttb)
     name=ref_metarl_${2:-ttb}
     GPU_SEEDS=${SEEDS:-5} EVAL_NAMES=$name EVAL_LOCKS=${EVAL_LOCKS:-none,train} \

@@ -404,6 +404,68 @@ def test_export_evaluates_like_run(sweep: Path) -> None:
             assert exp.shape == (2, 2)
 
 
+def test_export_step_picks_the_checkpoint(run_dir: Path, tmp_path: Path, capsys) -> None:
+    """--step exports the named checkpoint's weights (the older one differs from the newest);
+    a step the run does not hold is refused with the steps it holds, writing nothing."""
+    old, new = tmp_path / "at1", tmp_path / "newest"
+    assert export.main([str(run_dir), str(old), "--seed-index", "1", "--step", "1"]) == 0
+    assert "iteration 1)" in capsys.readouterr().out
+    assert export.main([str(run_dir), str(new), "--seed-index", "1"]) == 0
+    assert "iteration 2)" in capsys.readouterr().out
+    actor1, _, _ = train.load_run_policy(run_dir, 1, step=1)
+    with np.load(old / "params.npz") as a, np.load(new / "params.npz") as b:
+        assert set(a.files) == set(b.files)
+        assert any(not np.array_equal(a[k], b[k]) for k in a.files)
+        flat = export.flatten_params(export._unwrap(actor1), "actor")
+        assert flat and set(flat) <= set(a.files)
+        for k, v in flat.items():
+            np.testing.assert_array_equal(a[k], v, err_msg=k)
+    manifests = [json.loads((d / "manifest.json").read_text()) for d in (old, new)]
+    assert [m["checkpoint_iteration"] for m in manifests] == [1, 2]
+    assert export.main([str(run_dir), str(tmp_path / "at7"), "--step", "7"]) == 2
+    assert "it holds: 1, 2" in capsys.readouterr().err and not (tmp_path / "at7").exists()
+
+
+@pytest.mark.slow
+def test_sweep_exports_pools_a_jobs_exports(run_dir: Path, sweep: Path, tmp_path: Path) -> None:
+    """experiments/sweep_exports.py: a job's per-seed exports swept on this machine become the
+    trained seeds of the job's one method, where a GPU job's sweep would be; its seed 0 walks
+    the episodes of the same export in the plain sweep; @STEP takes the checkpoint's exports."""
+    mod = load_experiment("sweep_exports")
+    job = tmp_path / "ref_metarl_x"
+    for suffix, step in (("", []), ("_it1", ["--step", "1"])):
+        for k in range(2):
+            dest = job / (f"export_ref_metarl_x{suffix}" + (f"_seed{k}" if k else ""))
+            assert export.main([str(run_dir), str(dest), "--seed-index", str(k), *step]) == 0
+    flags = ["--locks", LOCKS, "--episodes", "2"]
+    flags += ["--evaluate-flags", "--episode-length 0.2 --explore-steps 5"]
+    assert mod.main([str(job), *flags]) == 0
+    assert mod.main([str(job), "--step", "1", *flags]) == 0
+    with (
+        np.load(job / "eval" / "episodes.npz") as ev,
+        np.load(job / "eval_it1" / "episodes.npz") as ev1,
+        np.load(job / "eval" / "per_export" / "episodes.npz") as per,
+        np.load(sweep / "episodes.npz") as plain,
+    ):
+        assert {k.split("/")[0] for k in ev.files} == {"ref_metarl_x"}
+        assert {k.split("/")[0] for k in ev1.files} == {"ref_metarl_x@1"}
+        for key in ev.files:
+            lock_crit = key.split("/", 1)[1]
+            assert ev[key].shape == (2, 2), key
+            for k in range(2):
+                np.testing.assert_array_equal(ev[key][k], per[f"s{k}/{lock_crit}"][0])
+            np.testing.assert_allclose(ev[key][0], plain[f"export/{lock_crit}"][0], atol=1e-6)
+        assert any(not np.array_equal(ev[k], ev1[k.replace("x/", "x@1/", 1)]) for k in ev.files)
+    assert "-core CPU" in (job / "eval" / "SWEPT_ON.md").read_text()
+    with pytest.raises(SystemExit, match="written once"):
+        mod.main([str(job), *flags])
+    with pytest.raises(SystemExit, match="no export_ref_metarl_x_it2/"):
+        mod.main([str(job), "--step", "2", *flags])
+    shutil.rmtree(job / "export_ref_metarl_x_it1")  # seed 1 left without seed 0
+    with pytest.raises(SystemExit, match="the job's exports: export_ref_metarl_x,"):
+        mod.main([str(job), "--step", "1", *flags])
+
+
 @pytest.mark.slow
 def test_numpy_policy_matches_jax(run_dir: Path, export_dir: Path, tmp_path: Path) -> None:
     actor, encoder, manifest = train.load_run_policy(run_dir, 0)

@@ -16,6 +16,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -745,3 +746,42 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
     done = read(arm, tmp_path / "out3", BASE="h100")  # no H100 recipe jobs in JOBS
     assert done.returncode == 2 and "the recipe's job is missing" in done.stderr
     assert not (tmp_path / "out2").exists() and not (tmp_path / "out3").exists()
+
+
+def test_reproduce_ab_steps_follow_the_sweep_and_export_options(tmp_path: Path) -> None:
+    """reproduce.sh ab NAME hands gpu_job.sh the arm's steps: by default train (400 s cap,
+    730 iterations), export, sweep; EXPORT_AT=STEP adds the checkpoints every STEP iterations
+    and their export, SWEEP=cpu drops the GPU sweep, TRAIN_CAP_S the cap; a bad SWEEP runs
+    nothing."""
+    root = tmp_path / "repo"
+    (root / "experiments").mkdir(parents=True)
+    shutil.copy(Path(__file__).parents[1] / "experiments" / "reproduce.sh", root / "experiments")
+    (root / "experiments" / "gpu_job.sh").write_text(  # records what it was asked to run
+        'printf "%s\\n" "TRAIN_FLAGS=$TRAIN_FLAGS" "EXPORT_SEEDS=$EXPORT_SEEDS" "$@" '
+        '> "$(dirname "$0")/../called.txt"\n'
+    )
+
+    def run(**env: str) -> tuple[int, list[str], str]:
+        (root / "called.txt").unlink(missing_ok=True)
+        done = subprocess.run(["bash", str(root / "experiments" / "reproduce.sh"), "ab", "x"],
+                              env={**os.environ, **env}, capture_output=True, text=True,
+                              timeout=60, check=False)  # fmt: skip
+        called = root / "called.txt"
+        lines = called.read_text().splitlines() if called.exists() else []
+        return done.returncode, lines, done.stderr
+
+    rc, lines, _ = run()
+    assert rc == 0
+    assert lines[0].split() == ["TRAIN_FLAGS=--num-envs", "2048", "--replay-capacity", "100000",
+                                "--iterations", "730"]  # fmt: skip
+    assert lines[1:] == ["EXPORT_SEEDS=5", "train:ref_metarl:400:ref_metarl_x",
+                         "export:ref_metarl_x", "eval:ref_metarl_x"]  # fmt: skip
+    rc, lines, _ = run(ITERATIONS="1100", EXPORT_AT="730", SWEEP="cpu", TRAIN_CAP_S="520",
+                       TRAIN_FLAGS="--seed 1")  # fmt: skip
+    assert rc == 0
+    assert lines[0].split()[-6:] == ["--iterations", "1100", "--checkpoint-every", "730",
+                                     "--seed", "1"]  # fmt: skip
+    assert lines[2:] == ["train:ref_metarl:520:ref_metarl_x", "export:ref_metarl_x",
+                         "export:ref_metarl_x@730"]  # fmt: skip
+    rc, lines, err = run(SWEEP="gpus")
+    assert rc == 2 and lines == [] and "SWEEP=gpus: expected gpu or cpu" in err

@@ -235,7 +235,7 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
     run.mkdir()
     fake = types.ModuleType("faultquad.agents.pearl.train")
 
-    def missing(run_dir: Path, seed_index: int = 0):
+    def missing(run_dir: Path, seed_index: int = 0, step: int | None = None):
         raise FileNotFoundError(f"{run_dir}/checkpoints")
 
     fake.load_run_policy = missing
@@ -244,8 +244,8 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
     assert "no checkpoint" in capsys.readouterr().err
     seen = []
 
-    def fake_policy(run_dir: Path, seed_index: int = 0):
-        seen.append(seed_index)
+    def fake_policy(run_dir: Path, seed_index: int = 0, step: int | None = None):
+        seen.append(seed_index if step is None else (seed_index, step))
         return p.actor, p.encoder, MANIFEST
 
     fake.load_run_policy = fake_policy
@@ -256,6 +256,11 @@ def test_cli(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys, nets_and_p
     assert "not empty" in capsys.readouterr().err
     assert export.main([str(run), str(tmp_path / "out"), "--overwrite", "--seed-index", "1"]) == 0
     assert seen == [0, 0, 1]
+    argv = [str(run), str(tmp_path / "out"), "--overwrite", "--seed-index", "1", "--step", "4"]
+    assert export.main(argv) == 0 and seen[-1] == (1, 4)  # --step reaches the loader
+    with pytest.raises(SystemExit):  # a negative iteration is refused before any load
+        export.main([str(run), str(tmp_path / "neg"), "--step", "-1"])
+    assert "--step -1" in capsys.readouterr().err and not (tmp_path / "neg").exists()
     assert export.main([str(run), str(run / "inside")]) == 2  # OUT inside RUN_DIR
     assert "outside the run directory" in capsys.readouterr().err
 

@@ -229,7 +229,7 @@ def _fake_train(monkeypatch: pytest.MonkeyPatch, ex: types.SimpleNamespace) -> N
     fake = types.ModuleType("faultquad.agents.pearl.train")
     m = _manifest(ex.dir)
     keep = ("method", "action", "observation_normalization", "generator", "env", "networks")
-    fake.load_run_policy = lambda run_dir, seed_index=0: (
+    fake.load_run_policy = lambda run_dir, seed_index=0, step=None: (
         ex.actor, ex.encoder, {k: m[k] for k in keep}
     )  # fmt: skip
     monkeypatch.setitem(sys.modules, "faultquad.agents.pearl.train", fake)
@@ -263,6 +263,9 @@ def test_cli_format_onnx(
     capsys.readouterr()
     assert export.main([str(tmp_path / "n"), str(tmp_path / "x")]) == 2
     assert "already an export" in capsys.readouterr().err
+    argv = [str(tmp_path / "n"), str(tmp_path / "x"), "--step", "3"]
+    assert export.main(argv) == 2  # an export has no checkpoints to pick from
+    assert "--step needs a run" in capsys.readouterr().err
     assert export.main([str(tmp_path / "n"), str(tmp_path / "n" / "in"), "--format", "onnx"]) == 2
     assert "outside the export directory" in capsys.readouterr().err
     assert export.main([str(tmp_path / "n"), str(tmp_path / "c"), "--format", "onnx"]) == 2

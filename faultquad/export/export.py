@@ -671,7 +671,9 @@ def _main_mb(args: argparse.Namespace) -> int:
         print(f"error: {_MB_NOT_ONNX.format(fmt=MB_FORMAT_NAME)}", file=sys.stderr)
         return 2
     try:
-        _, params, manifest = train_mb.load_mb_controller(args.run_dir, seed_index=args.seed_index)
+        _, params, manifest = train_mb.load_mb_controller(
+            args.run_dir, step=args.step, seed_index=args.seed_index
+        )
     except FileNotFoundError as e:
         print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
         return 2
@@ -718,6 +720,9 @@ def _is_export_dir(path: Path) -> bool:
 
 def _main_convert(args: argparse.Namespace) -> int:
     """The CLI for an existing export: a copy of it with the ONNX graphs added."""
+    if args.step is not None:
+        print(f"error: {args.run_dir} is an export, not a run; --step needs a run", file=sys.stderr)
+        return 2
     if args.export_format != "onnx":
         print(
             f"error: {args.run_dir} is already an export; pass --format onnx to write a copy "
@@ -741,9 +746,11 @@ def _onnx_note(out: Path) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--overwrite] [--format
-    npz|onnx]``; exit 2 on a run without a checkpoint, a bad seed index, an unusable OUT, or
-    ``--format onnx`` without the onnx package or for a GrBAL/ReBAL model."""
+    """``python -m faultquad.export RUN_DIR OUT [--seed-index K] [--step ITERATION]
+    [--overwrite] [--format npz|onnx]``; exit 2 on a run without a checkpoint (or without
+    checkpoint ITERATION: the message names those it holds), a bad seed index, an unusable OUT,
+    ``--step`` for an export, or ``--format onnx`` without the onnx package or for a GrBAL/ReBAL
+    model."""
     parser = ArgumentParser(
         prog="python -m faultquad.export",
         description="Export a training run's policy for numpy-only inference (a GrBAL/ReBAL "
@@ -760,6 +767,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--seed-index", type=int, default=0, help="which trained seed of a multi-seed run"
     )
+    parser.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        metavar="ITERATION",
+        help="the checkpoint to export, by its training iteration (default: the newest)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing export")
     parser.add_argument(
         "--format",
@@ -770,6 +784,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"actor.onnx (+ encoder.onnx) for deployment ({DEPLOY_INSTALL})",
     )
     args = parser.parse_args(argv)
+    if args.step is not None and args.step < 0:
+        parser.error(f"--step {args.step}: a checkpoint's training iteration is >= 0")
     if not args.run_dir.is_dir():
         parser.error(f"RUN_OR_EXPORT {args.run_dir} is not a directory")
     is_export = _is_export_dir(args.run_dir)
@@ -802,7 +818,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     try:
-        actor_params, encoder_params, manifest = load_run_policy(args.run_dir, args.seed_index)
+        actor_params, encoder_params, manifest = load_run_policy(
+            args.run_dir, args.seed_index, args.step
+        )
     except FileNotFoundError as e:
         print(f"error: no checkpoint in {args.run_dir}: {e}", file=sys.stderr)
         return 2
@@ -829,7 +847,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileExistsError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"exported {args.run_dir} (seed {args.seed_index}) -> {out} ({_onnx_note(out)})")
+    at = manifest.get("checkpoint_iteration")
+    print(
+        f"exported {args.run_dir} (seed {args.seed_index}, iteration {at}) -> {out} "
+        f"({_onnx_note(out)})"
+    )
     return 0
 
 

@@ -855,9 +855,12 @@ def load_run(
     return config, trainer, state, step
 
 
-def load_run_policy(run_dir: str | Path, seed_index: int = 0) -> tuple[Any, Any, dict[str, Any]]:
-    """(actor params, encoder params or None, manifest) of one seed of a trained run."""
-    config, trainer, state, step = load_run(run_dir)
+def load_run_policy(
+    run_dir: str | Path, seed_index: int = 0, step: int | None = None
+) -> tuple[Any, Any, dict[str, Any]]:
+    """(actor params, encoder params or None, manifest) of one seed of a trained run at its
+    checkpoint ``step`` (default: the newest verified one)."""
+    config, trainer, state, step = load_run(run_dir, step)
     if not 0 <= seed_index < config.num_seeds:
         raise ValueError(f"seed_index {seed_index} outside [0, {config.num_seeds})")
     params = jax.tree.map(lambda x: np.asarray(x[seed_index]), state.agent.params)
