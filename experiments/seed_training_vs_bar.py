@@ -8,10 +8,12 @@ Each JOB folder is one GPU job as landed (``eval/episodes.npz`` of one method an
 ``run_*/metrics.jsonl(.gz)``); seed k of the sweep is seed k of the run. Per trained seed: its
 take-off (the first iteration whose training return, averaged over the last ``--take-off-window``
 logged iterations, exceeds ``--take-off``; curve_ab.py's), its final training return (mean over
-the last ``--final-window`` logged iterations), its cells at the walking bar and the locks it
-misses, and its fall rate on each hind hip. Then the seeds that miss the bar on a lock of
-``--locks`` (default the hind-leg locks) against the others, on the take-off and the final
-return: each group's median and values, and a two-sided permutation test of the difference of
+the last ``--final-window`` logged iterations), its rise over the last ``--rise-over`` logged
+iterations (the final return minus the same window's mean that many iterations earlier: a seed
+still learning at the end), its cells at the walking bar and the locks it misses, and its fall
+rate on each hind hip. Then the seeds that miss the bar on a lock of ``--locks`` (default the
+hind-leg locks) against the others, on the take-off, the final return and the rise: each
+group's median and values, and a two-sided permutation test of the difference of
 the groups' mean ranks (exact over every split of the seeds up to ``EXACT_MAX_SPLITS``, else
 ``MONTE_CARLO_SPLITS`` random splits from a fixed seed). A seed that never takes off ranks
 last (a median over such a seed reads "never"). The training return is the stochastic policy's
@@ -43,9 +45,11 @@ MONTE_CARLO_SPLITS = 200_000
 
 
 def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: int,
-              label: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+              rise_over: int = 200, label: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """One record per trained seed of ``job`` (named ``label``, default the folder's name): its
-    take-off, final return, bar per condition and hind-hip fall rates."""
+    take-off, final return, its rise over the last ``rise_over`` logged iterations (the final
+    return minus the mean of the same window that many iterations earlier; None where the log
+    is shorter than both), bar per condition and hind-hip fall rates."""
     runs = sorted(job.glob("run_*"))
     if len(runs) != 1:
         raise SystemExit(f"{job}: expected one run_* folder beside eval/, found {len(runs)}")
@@ -64,12 +68,18 @@ def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: i
                          f"evaluated {seeds}")  # fmt: skip
     offs = curve_ab.take_off(run, threshold, take_off_window)
     final = np.nanmean(run["returns"][:, -final_window:], axis=1)
+    logged = run["returns"].shape[1]
+    rise: list[float | None] = [None] * seeds
+    if logged >= final_window + rise_over:
+        earlier = run["returns"][:, logged - final_window - rise_over : logged - rise_over]
+        rise = [float(v) for v in final - np.nanmean(earlier, axis=1)]
     return [
         {
             "job": label or job.name,
             "seed": k,
             "take_off": None if offs[k] is None else offs[k][0],
             "final_return": float(final[k]),
+            "rise": rise[k],
             "missed": [c for i, c in enumerate(CONDITIONS) if not met[i, k]],
             "falls": {h: float(np.mean(by_lock[h]["fall_rate"][k])) for h in HIND_HIPS},
         }
@@ -112,26 +122,29 @@ def rank_test(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
 
 
 def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: float,
-             take_off_window: int, final_window: int) -> str:  # fmt: skip
+             take_off_window: int, final_window: int, rise_over: int = 200) -> str:  # fmt: skip
     """The report: every seed's row, then the missing seeds against the others."""
     lines = [
         "# The seeds that miss the bar, against their training curves",
         "",
         f"Take-off: the first iteration whose training return (mean of the last "
         f"{take_off_window} logged iterations) exceeds {threshold:g}; final return: the mean "
-        f"of the last {final_window} logged iterations. Bar per seed and condition: "
+        f"of the last {final_window} logged iterations; rise: the final return minus the "
+        f"mean of the same {final_window} iterations {rise_over} logged iterations earlier "
+        f"(still learning at the end where it is large). Bar per seed and condition: "
         f"{seed_table.BAR_TEXT}.",
         "",
-        "| job | seed | take-off (iteration) | final return | cells at the bar | missed | "
-        "falls HL_hip / HR_hip |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        f"| job | seed | take-off (iteration) | final return | rise over the last {rise_over} "
+        "iterations | cells at the bar | missed | falls HL_hip / HR_hip |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for s in seeds:
         off = "never" if s["take_off"] is None else str(s["take_off"])
         missed = ", ".join(s["missed"]) or "—"
         cells = len(CONDITIONS) - len(s["missed"])
         falls = " / ".join(f"{s['falls'][h]:.2f}" for h in HIND_HIPS)
-        lines.append(f"| {s['job']} | {s['seed']} | {off} | {s['final_return']:.1f} | "
+        rise = "—" if s["rise"] is None else f"{s['rise']:+.1f}"
+        lines.append(f"| {s['job']} | {s['seed']} | {off} | {s['final_return']:.1f} | {rise} | "
                      f"{cells}/{len(CONDITIONS)} | {missed} | {falls} |")  # fmt: skip
     missing = [s for s in seeds if set(s["missed"]) & set(locks)]
     others = [s for s in seeds if not set(s["missed"]) & set(locks)]
@@ -153,8 +166,11 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         "(mean ranks) |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for key, label, fmt in (("take_off", "take-off (iteration)", "{:g}"),
-                            ("final_return", "final return", "{:.1f}")):  # fmt: skip
+    criteria = [("take_off", "take-off (iteration)", "{:g}"),
+                ("final_return", "final return", "{:.1f}")]  # fmt: skip
+    if all(s["rise"] is not None for s in seeds):
+        criteria.append(("rise", f"rise over the last {rise_over} iterations", "{:+.1f}"))
+    for key, label, fmt in criteria:
         a = np.array([value(s, key) for s in missing])
         b = np.array([value(s, key) for s in others])
         p, how = rank_test(a, b)
@@ -177,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="logged iterations the take-off return is averaged over")  # fmt: skip
     p.add_argument("--final-window", type=int, default=20,
                    help="last logged iterations the final return is averaged over")  # fmt: skip
+    p.add_argument("--rise-over", type=int, default=200,
+                   help="logged iterations the late rise of the return spans")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="markdown report to write")
     args = p.parse_args(argv)
     named = {"hind": HIND, "hind_hips": HIND_HIPS, "all": CONDITIONS}
@@ -185,16 +203,16 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"--locks {args.locks!r}: unknown {unknown}; allowed: {', '.join(named)} or a "
                 f"comma list of {', '.join(CONDITIONS)}")  # fmt: skip
-    for name in ("take_off_window", "final_window"):
+    for name in ("take_off_window", "final_window", "rise_over"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
-    windows = (args.take_off, args.take_off_window, args.final_window)
+    windows = (args.take_off, args.take_off_window, args.final_window, args.rise_over)
     labels = [job.name for job in args.jobs]
     if len(set(labels)) < len(labels):  # two jobs of one name: matrix/ref_metarl, ...
         labels = [f"{job.parent.name}/{job.name}" for job in args.jobs]
     seeds = [s for job, label in zip(args.jobs, labels, strict=True)
              for s in job_seeds(job, *windows, label=label)]  # fmt: skip
-    text = markdown(seeds, locks, args.take_off, args.take_off_window, args.final_window)
+    text = markdown(seeds, locks, *windows)
     seed_table.write_report(args.out, text)
     return 0
 

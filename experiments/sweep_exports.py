@@ -11,12 +11,13 @@ sweep where the GPU's would be, so every reader of landed jobs (``read_arm.sh``,
     python experiments/sweep_exports.py results/ab_hindhip/jobs/ref_metarl_it1100_h200_0
     python experiments/sweep_exports.py results/ab_hindhip/jobs/ref_metarl_it1100_h200_0 --step 730
 
-``JOB/eval/episodes.npz`` (``--step N``: ``JOB/eval_itN/``) holds the method NAME (``NAME@N``)
+``JOB/eval/episodes.npz`` (``--step N``: ``JOB/eval_itN/``; ``--out DIR``: DIR, e.g. to set a
+CPU sweep beside a job's GPU sweep) holds the method NAME (``NAME@N``)
 with the exports as its trained seeds 0, 1, ... in order; the sweep's own files (one method
 per export) are kept in its ``per_export/`` folder, and ``SWEPT_ON.md`` says where and how it
-ran. On the 2-core CPU the sweep of 10 exports took about 10 minutes; the CPU reproduces the
-GPU sweeps' cells at the bar (83 → 82 of 90 on ten exports, ``results/ab_hindhip/
-protocol_online/``).
+ran. On the 2-core CPU the sweep of 5 exports took 267-293 s; it reproduces the GPU sweep of the
+same exports (``results/ab_hindhip/initstd15_h200/cpu_versus_gpu_sweep.md``: the same 40 of 45
+cells at the bar, every per-seed mean within 0.02 m and 0.006 rad).
 """
 
 from __future__ import annotations
@@ -80,13 +81,19 @@ def main(argv: list[str] | None = None) -> int:
                    help="sweep the exports of checkpoint STEP (export_NAME_itSTEP...)")  # fmt: skip
     p.add_argument("--locks", default=LOCKS, help=f"fault spec list (default {LOCKS})")
     p.add_argument("--episodes", type=int, default=EPISODES, help="episodes per lock and seed")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where to write (default JOB/eval; JOB/eval_itSTEP with --step)",
+    )
     p.add_argument("--evaluate-flags", default="",
                    help="extra faultquad.evaluate flags (tests: a short episode)")  # fmt: skip
     args = p.parse_args(argv)
     if not args.job.is_dir():
         p.error(f"JOB {args.job} is not a directory")
     method, exports = job_exports(args.job, args.step)
-    out = args.job / ("eval" if args.step is None else f"eval_it{args.step}")
+    out = args.out or args.job / ("eval" if args.step is None else f"eval_it{args.step}")
     if out.exists():
         raise SystemExit(f"{out} exists: a job's sweep is written once (remove it to redo it)")
     from faultquad import evaluate
@@ -115,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         + (f" --locks {args.locks}" if args.locks != LOCKS else "")
         + (f" --episodes {args.episodes}" if args.episodes != EPISODES else "")
         + (f" --evaluate-flags '{args.evaluate_flags}'" if args.evaluate_flags else "")
+        + (f" --out {args.out}" if args.out is not None else "")
         + "`",
         "- exports: " + ", ".join(f"`{e.name}`" for e in exports),
     ]

@@ -459,6 +459,13 @@ def test_sweep_exports_pools_a_jobs_exports(run_dir: Path, sweep: Path, tmp_path
     assert "-core CPU" in (job / "eval" / "SWEPT_ON.md").read_text()
     with pytest.raises(SystemExit, match="written once"):
         mod.main([str(job), *flags])
+    assert mod.main([str(job), *flags, "--out", str(tmp_path / "beside")]) == 0
+    with (
+        np.load(tmp_path / "beside" / "episodes.npz") as again,
+        np.load(job / "eval" / "episodes.npz") as ev,
+    ):
+        assert sorted(again.files) == sorted(ev.files)  # the same sweep, written elsewhere
+        assert all(np.array_equal(again[k], ev[k]) for k in ev.files)
     with pytest.raises(SystemExit, match="no export_ref_metarl_x_it2/"):
         mod.main([str(job), "--step", "2", *flags])
     shutil.rmtree(job / "export_ref_metarl_x_it1")  # seed 1 left without seed 0
@@ -1267,19 +1274,28 @@ def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
             row[f"episode_return/seed{k}"] = 150.0 + k if at is not None and i >= at else 0.0
         rows.append(json.dumps(row))
     (job / "run_m" / "metrics.jsonl").write_text("\n".join(rows) + "\n")
-    seeds = svt.job_seeds(job, threshold=100.0, take_off_window=1, final_window=2)
+    seeds = svt.job_seeds(job, threshold=100.0, take_off_window=1, final_window=2, rise_over=5)
     assert [s["take_off"] for s in seeds] == [3, 4, 7, None]
     assert [s["final_return"] for s in seeds] == [150.0, 151.0, 152.0, 0.0]
+    # the rise: the last 2 iterations (8, 9) against iterations 3 and 4, 5 logged before
+    assert [s["rise"] for s in seeds] == [0.0, 151.0 - 151.0 / 2, 152.0, 0.0]
+    long = svt.job_seeds(job, threshold=100.0, take_off_window=1, final_window=2, rise_over=9)
+    assert [s["rise"] for s in long] == [None] * 4  # 10 logged < 2 + 9: no earlier window
     assert [s["missed"] for s in seeds] == [[], [], ["HL_hip"], ["HR_knee"]]
     assert seeds[2]["falls"] == {"HL_hip": pytest.approx(1 / 3), "HR_hip": 0.0}
     out = tmp_path / "r.md"
     args = [str(job), "--take-off-window", "1", "--final-window", "2", "--out", str(out)]
-    assert svt.main(args) == 0
+    assert svt.main([*args, "--rise-over", "5"]) == 0
     text = out.read_text()
-    assert "| job | 3 | never | 0.0 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
-    assert "| job | 2 | 7 | 152.0 | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    assert "| job | 3 | never | 0.0 | +0.0 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
+    assert "| job | 2 | 7 | 152.0 | +152.0 | 8/9 | HL_hip | 0.33 / 0.00 |" in text
     # seeds 2 and 3 miss a hind-leg lock and took off last (never ranks after 7): p = 2/6
     assert "| take-off (iteration) | never | 7, never | 3.5 | 0.333 (exact, 6 splits) |" in text
+    assert "| rise over the last 5 iterations | +76.0 | +152.0, +0.0 | +37.8 |" in text
+    assert svt.main(args) == 0  # the default 200 iterations: longer than the log
+    text = out.read_text()
+    assert "| job | 2 | 7 | 152.0 | — | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    assert "rise over the last 200 iterations |" not in text.split("## Seeds missing")[1]
     assert svt.main([*args, "--locks", "none"]) == 0
     assert "One group is empty" in out.read_text()
     shutil.copytree(job, tmp_path / "other" / "job")  # two jobs of one name: parent/name

@@ -737,9 +737,10 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
                                                "seeds_vs_training.md"}  # fmt: skip
     assert "| recipe | 4 |" in (out / "ordering.md").read_text()
     # returns 2 per iteration: the mean of the last 10 first exceeds 100 at iteration 55; the
-    # last 20 iterations (61-80) average 141
+    # last 20 iterations (61-80) average 141; 81 logged iterations are too few for the rise
+    # over 200
     seeds = (out / "seeds_vs_training.md").read_text()
-    assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | 0/9 |" in seeds
+    assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | — | 0/9 |" in seeds
     (arm / "gpu.txt").write_text("NVIDIA A100\n")
     done = read(arm, tmp_path / "out2")
     assert done.returncode == 2 and "set BASE=h100 or h200" in done.stderr
