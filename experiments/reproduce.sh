@@ -64,7 +64,7 @@
 #                                               iterations, and every seed's checkpoint
 #                                               STEP exported too (export_NAME_itSTEP...);
 #                                               SWEEP=cpu: no sweep on the GPU (the
-#                                               exports swept on a CPU, sweep_exports.sh)
+#                                               exports swept on a CPU: sweep_exports.py)
 #   ttb [NAME]                                  time to the bar: the ab arm's training with a
 #                                               checkpoint every CHECKPOINT_EVERY (73)
 #                                               iterations, every checkpoint evaluated on

@@ -611,6 +611,12 @@ def test_mb_export_round_trip(grbal_run, mb_export, capsys):
     assert "seed_index 1 outside [0, 1)" in capsys.readouterr().err
     assert export.main([str(grbal_run), str(mb_export)]) == 2
     assert "not empty" in capsys.readouterr().err
+    # --step: the model of an older checkpoint; one the run does not keep is refused by name
+    older = mb_export.parent / "at1"
+    assert export.main([str(grbal_run), str(older), "--step", "1"]) == 0
+    assert json.loads((older / "manifest.json").read_text())["checkpoint_iteration"] == 1
+    assert export.main([str(grbal_run), str(mb_export.parent / "at5"), "--step", "5"]) == 2
+    assert "it holds: 1, 2" in capsys.readouterr().err
 
 
 def test_export_reward_copy_changes_what_the_planner_scores(mb_export, tmp_path, capsys):
