@@ -13,6 +13,8 @@
 #   ordering.md            ordering.py: lock groups, at_bar, the config settings that differ
 #   curves.md / curves_*.png   curve_ab.py: training return at equal wall-clock, take-off
 #   seeds_vs_training.md   seed_training_vs_bar.py: each seed's misses beside its curve
+#   itN_versus_newest.md   for each JOB_DIR/eval_itN (sweep_exports.py --step N): seed_table.py
+#                          --paired, the same seeds at iteration N against their newest
 set -euo pipefail
 cd "$(dirname "$0")/.."
 job=${1:?usage: read_arm.sh JOB_DIR OUT_DIR (BASE=h100|h200 JOBS=folder)}
@@ -51,5 +53,12 @@ python3 experiments/curve_ab.py "${curves[@]}" "${arm}_k0=$(ls -d "$job"/run_*)"
   --at 120,180,240,300,330 --take-off 100 --out "$out/curves" > /dev/null
 python3 experiments/seed_training_vs_bar.py "${dirs[@]}" "$job" --out "$out/seeds_vs_training.md" \
   > /dev/null
+for ck in "$job"/eval_it*; do  # checkpoints of the arm swept too (sweep_exports.py --step)
+  [[ -d $ck ]] || continue
+  it=${ck##*/eval_it}
+  python3 experiments/seed_table.py "it$it=$ck" "$arm=$job/eval" --paired "it$it,$arm" \
+    --out "$out/it${it}_versus_newest.md" > /dev/null
+  echo "paired: the arm's seeds at iteration $it against their newest -> $out/it${it}_versus_newest.md"
+done
 echo "read $arm against the recipe's $base seeds -> $out"
 sed -n '/^## Cells at the bar/,/^## Every seed/p' "$out/versus_recipe.md" | grep '^|'

@@ -741,6 +741,19 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
     # over 200
     seeds = (out / "seeds_vs_training.md").read_text()
     assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | — | 0/9 |" in seeds
+    assert not list(out.glob("it*_versus_newest.md"))  # no checkpoint swept: no paired table
+    # a checkpoint of the arm swept as well (sweep_exports.py --step 40): the same seeds paired
+    (arm / "eval_it40").mkdir()
+    with np.load(arm / "eval" / "episodes.npz") as ep:
+        older = {k.replace("wide_0/", "wide_0@40/", 1): np.asarray(ep[k]) for k in ep.files}
+    for k in [k for k in older if k.endswith("/x_distance")]:
+        older[k] = older[k] - 0.1
+    np.savez(arm / "eval_it40" / "episodes.npz", **older)
+    done = read(arm, tmp_path / "out_ck")
+    assert done.returncode == 0, done.stderr
+    paired = (tmp_path / "out_ck" / "it40_versus_newest.md").read_text()
+    assert "## wide_0 − it40 (paired)" in paired
+    assert "| none | **+0.10 ± 0.00** |" in paired  # the newest walks 0.1 m farther, every seed
     (arm / "gpu.txt").write_text("NVIDIA A100\n")
     done = read(arm, tmp_path / "out2")
     assert done.returncode == 2 and "set BASE=h100 or h200" in done.stderr
