@@ -96,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or args.job / ("eval" if args.step is None else f"eval_it{args.step}")
     if out.exists():
         raise SystemExit(f"{out} exists: a job's sweep is written once (remove it to redo it)")
+    import jax
+
     from faultquad import evaluate
 
     names = ",".join(f"s{k}" for k in range(len(exports)))
@@ -109,13 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = time.monotonic() - start
     np.savez_compressed(out / "episodes.npz", **pooled_episodes(per_export, method, len(exports)))
     lines = [
-        f"# The sweep of {method}, on this machine's CPU",
+        f"# The sweep of {method}, on this machine",
         "",
         f"{len(exports)} exports as the trained seeds 0-{len(exports) - 1} of `{method}` "
         f"(`episodes.npz`), each swept as one method (`per_export/`, methods {names}): locks "
         f"{args.locks}, {args.episodes} episodes per lock and seed, the paper's protocol.",
         "",
-        f"- machine: {os.cpu_count()}-core CPU ({platform.machine()}), sweep wall-clock "
+        f"- machine: {os.cpu_count()}-core CPU ({platform.machine()}), JAX backend "
+        f"{jax.default_backend()} ({jax.devices()[0].device_kind}), sweep wall-clock "
         f"{wall_s:.0f} s",
         f"- command: `python experiments/sweep_exports.py {args.job}"
         + (f" --step {args.step}" if args.step is not None else "")

@@ -457,6 +457,7 @@ def test_sweep_exports_pools_a_jobs_exports(run_dir: Path, sweep: Path, tmp_path
             np.testing.assert_allclose(ev[key][0], plain[f"export/{lock_crit}"][0], atol=1e-6)
         assert any(not np.array_equal(ev[k], ev1[k.replace("x/", "x@1/", 1)]) for k in ev.files)
     assert "-core CPU" in (job / "eval" / "SWEPT_ON.md").read_text()
+    assert f"JAX backend {jax.default_backend()}" in (job / "eval" / "SWEPT_ON.md").read_text()
     with pytest.raises(SystemExit, match="written once"):
         mod.main([str(job), *flags])
     assert mod.main([str(job), *flags, "--out", str(tmp_path / "beside")]) == 0
