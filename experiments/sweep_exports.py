@@ -26,6 +26,7 @@ import argparse
 import os
 import platform
 import re
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -89,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--evaluate-flags", default="",
                    help="extra faultquad.evaluate flags (tests: a short episode)")  # fmt: skip
-    args = p.parse_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    args = p.parse_args(given)
     if not args.job.is_dir():
         p.error(f"JOB {args.job} is not a directory")
     method, exports = job_exports(args.job, args.step)
@@ -120,13 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- machine: {os.cpu_count()}-core CPU ({platform.machine()}), JAX backend "
         f"{jax.default_backend()} ({jax.devices()[0].device_kind}), sweep wall-clock "
         f"{wall_s:.0f} s",
-        f"- command: `python experiments/sweep_exports.py {args.job}"
-        + (f" --step {args.step}" if args.step is not None else "")
-        + (f" --locks {args.locks}" if args.locks != LOCKS else "")
-        + (f" --episodes {args.episodes}" if args.episodes != EPISODES else "")
-        + (f" --evaluate-flags '{args.evaluate_flags}'" if args.evaluate_flags else "")
-        + (f" --out {args.out}" if args.out is not None else "")
-        + "`",
+        f"- command: `python experiments/sweep_exports.py {shlex.join(given)}`",
         "- exports: " + ", ".join(f"`{e.name}`" for e in exports),
     ]
     (out / "SWEPT_ON.md").write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -458,6 +458,10 @@ def test_sweep_exports_pools_a_jobs_exports(run_dir: Path, sweep: Path, tmp_path
         assert any(not np.array_equal(ev[k], ev1[k.replace("x/", "x@1/", 1)]) for k in ev.files)
     assert "-core CPU" in (job / "eval" / "SWEPT_ON.md").read_text()
     assert f"JAX backend {jax.default_backend()}" in (job / "eval" / "SWEPT_ON.md").read_text()
+    assert (
+        f"sweep_exports.py {job} --step 1 --locks {LOCKS} --episodes 2"
+        in (job / "eval_it1" / "SWEPT_ON.md").read_text()
+    )  # the command as it was given
     with pytest.raises(SystemExit, match="written once"):
         mod.main([str(job), *flags])
     assert mod.main([str(job), *flags, "--out", str(tmp_path / "beside")]) == 0
