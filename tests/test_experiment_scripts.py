@@ -713,8 +713,10 @@ def _landed_job(root: Path, name: str, card: str, x_by_seed: list[float]) -> Pat
 def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Path) -> None:
     """experiments/read_arm.sh: the recipe's seeds of the card named in the arm's gpu.txt
     (H200: heading_abs05 and its root key 1), joined, against the arm's: the cells at the bar,
-    the ordering, the curves and the seeds beside their training curves; a card it has no
-    recipe for, or a missing recipe job, is refused before anything is written."""
+    the ordering, the curves and the seeds beside their training curves; the arm's further
+    root keys join its seeds, checkpoints paired only where every key has them; root keys of
+    two cards, a card it has no recipe for, or a missing recipe job, are refused before
+    anything is written."""
     jobs = tmp_path / "jobs"
     _landed_job(jobs, "ref_metarl_heading_abs05", "NVIDIA H200", [2.5, 2.5])
     _landed_job(jobs, "ref_metarl_heading_abs05_seed1", "NVIDIA H200", [2.5, 3.0])
@@ -722,10 +724,11 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
     env = {**os.environ, "JOBS": str(jobs),
            "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
 
-    def read(job: Path, out: Path, **extra: str) -> subprocess.CompletedProcess[str]:
+    def read(job: Path, out: Path, more: list[Path] = (), **extra: str
+             ) -> subprocess.CompletedProcess[str]:  # fmt: skip
         return subprocess.run(["bash", str(REPO / "experiments" / "read_arm.sh"), str(job),
-                               str(out)], env={**env, **extra}, capture_output=True, text=True,
-                              timeout=300, check=False)  # fmt: skip
+                               str(out), *map(str, more)], env={**env, **extra},
+                              capture_output=True, text=True, timeout=300, check=False)  # fmt: skip
 
     done = read(arm, tmp_path / "out")
     assert done.returncode == 0, done.stderr
@@ -754,6 +757,32 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
     paired = (tmp_path / "out_ck" / "it40_versus_newest.md").read_text()
     assert "## wide_0 − it40 (paired)" in paired
     assert "| none | **+0.10 ± 0.00** |" in paired  # the newest walks 0.1 m farther, every seed
+    # the same arm from root key 1: its seeds join root key 0's as one arm, "wide"
+    arm1 = _landed_job(jobs, "ref_metarl_wide_1", "NVIDIA H200", [2.5, 2.5])
+    done = read(arm, tmp_path / "out_keys", more=[arm1])
+    assert done.returncode == 0, done.stderr
+    assert "read wide against the recipe's h200 seeds" in done.stdout
+    assert "| wide | 27/36 | 9 0 9 9 |" in done.stdout
+    assert "no eval_it40; iteration 40 not paired" in done.stderr  # root key 1 not swept at 40
+    assert not list((tmp_path / "out_keys").glob("it*_versus_newest.md"))
+    assert "| ref_metarl_wide_1 | 1 | 55 |" in (tmp_path / "out_keys" / "seeds_vs_training.md"
+                                                ).read_text()  # fmt: skip
+    (arm1 / "eval_it40").mkdir()
+    with np.load(arm1 / "eval" / "episodes.npz") as ep:
+        np.savez(
+            arm1 / "eval_it40" / "episodes.npz",
+            **{k.replace("wide_1/", "wide_1@40/", 1): np.asarray(ep[k]) for k in ep.files},
+        )
+    done = read(arm, tmp_path / "out_keys_ck", more=[arm1])
+    assert done.returncode == 0, done.stderr
+    paired = (tmp_path / "out_keys_ck" / "it40_versus_newest.md").read_text()
+    assert "## wide − it40 (paired)" in paired
+    # root key 0's seeds 0.1 m farther at the newest, root key 1's equal: t(3) over 4 pairs
+    assert "| none | +0.05 ± 0.09 |" in paired
+    (arm1 / "gpu.txt").write_text("NVIDIA H100 80GB HBM3, 81559 MiB, 580.178.04\n")
+    done = read(arm, tmp_path / "out_mixed", more=[arm1])
+    assert done.returncode == 2 and "one arm's root keys must share a card" in done.stderr
+    assert not (tmp_path / "out_mixed").exists()
     (arm / "gpu.txt").write_text("NVIDIA A100\n")
     done = read(arm, tmp_path / "out2")
     assert done.returncode == 2 and "set BASE=h100 or h200" in done.stderr
