@@ -109,9 +109,13 @@ class _TBWriter:
 
 
 #: Metrics a vmapped run also logs per seed, as ``<metric>/seed<k>``: a seed that learns apart
-#: from the others (one that never takes off) shows in its own return, falls, entropy
-#: temperature and residual size, not in their means.
-PER_SEED_METRICS = ("episode_return", "fall_rate", "alpha", "policy/action_abs")
+#: from the others (one that takes off late or never) shows in its own return, falls, entropy
+#: temperature, policy entropy and log-std, critic TD error and residual size, not in their
+#: means.
+PER_SEED_METRICS = (
+    "episode_return", "fall_rate", "alpha", "policy/entropy", "policy/policy_log_std",
+    "critic/td_abs", "policy/action_abs",
+)  # fmt: skip
 
 
 def seed_mean_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
