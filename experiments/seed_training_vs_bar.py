@@ -11,13 +11,17 @@ logged iterations, exceeds ``--take-off``; curve_ab.py's), its final training re
 the last ``--final-window`` logged iterations), its rise over the last ``--rise-over`` logged
 iterations (the final return minus the same window's mean that many iterations earlier: a seed
 still learning at the end), its cells at the walking bar and the locks it misses, and its fall
-rate on each hind hip. Then the seeds that miss the bar on a lock of ``--locks`` (default the
-hind-leg locks) against the others, on the take-off, the final return and the rise: each
+rate on each hind hip, and its entropy weight α early in training (the mean of its logged
+``alpha/seed<k>`` over the ``--alpha-window`` iterations up to ``--alpha-at``; runs that log
+α per seed only). Then the seeds that miss the bar on a lock of ``--locks`` (default the
+hind-leg locks) against the others, on the take-off, the final return, the rise and α: each
 group's median and values, and a two-sided permutation test of the difference of
 the groups' mean ranks (exact over every split of the seeds up to ``EXACT_MAX_SPLITS``, else
 ``MONTE_CARLO_SPLITS`` random splits from a fixed seed). A seed that never takes off ranks
-last (a median over such a seed reads "never"). The training return is the stochastic policy's
-on the run's own training locks.
+last (a median over such a seed reads "never"). Last, over the seeds that log α, Spearman's
+rank correlation of the take-off with that early α and its two-sided permutation p (exact
+up to ``EXACT_MAX_SPLITS`` orderings, else random ones). The training return is the
+stochastic policy's on the run's own training locks.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from faultquad.envs import faults
+from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import curve_ab  # noqa: E402
@@ -44,12 +49,24 @@ EXACT_MAX_SPLITS = 500_000
 MONTE_CARLO_SPLITS = 200_000
 
 
+def early_alpha(run: Path, seeds: int, at: int, window: int) -> list[float | None]:
+    """Per seed, the mean of its logged ``alpha/seed<k>`` over the iterations ``at - window + 1
+    .. at``; None for every seed where the run does not log α per seed there (older runs)."""
+    rows = [r for r in metrics_log.read_metrics(run) if at - window < r["step"] <= at]
+    keys = [f"alpha/seed{k}" for k in range(seeds)]
+    if not rows or any(k not in r for r in rows for k in keys):
+        return [None] * seeds
+    return [float(np.mean([r[k] for r in rows])) for k in keys]
+
+
 def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: int,
-              rise_over: int = 200, label: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+              rise_over: int = 200, label: str | None = None, alpha_at: int = 110,
+              alpha_window: int = 10) -> list[dict[str, Any]]:  # fmt: skip
     """One record per trained seed of ``job`` (named ``label``, default the folder's name): its
     take-off, final return, its rise over the last ``rise_over`` logged iterations (the final
     return minus the mean of the same window that many iterations earlier; None where the log
-    is shorter than both), bar per condition and hind-hip fall rates."""
+    is shorter than both), its α around iteration ``alpha_at`` (:func:`early_alpha`), bar per
+    condition and hind-hip fall rates."""
     runs = sorted(job.glob("run_*"))
     if len(runs) != 1:
         raise SystemExit(f"{job}: expected one run_* folder beside eval/, found {len(runs)}")
@@ -73,6 +90,7 @@ def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: i
     if logged >= final_window + rise_over:
         earlier = run["returns"][:, logged - final_window - rise_over : logged - rise_over]
         rise = [float(v) for v in final - np.nanmean(earlier, axis=1)]
+    alpha = early_alpha(runs[0], seeds, alpha_at, alpha_window)
     return [
         {
             "job": label or job.name,
@@ -80,6 +98,7 @@ def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: i
             "take_off": None if offs[k] is None else offs[k][0],
             "final_return": float(final[k]),
             "rise": rise[k],
+            "alpha": alpha[k],
             "missed": [c for i, c in enumerate(CONDITIONS) if not met[i, k]],
             "falls": {h: float(np.mean(by_lock[h]["fall_rate"][k])) for h in HIND_HIPS},
         }
@@ -121,9 +140,32 @@ def rank_test(a: np.ndarray, b: np.ndarray) -> tuple[float, str]:
     return float(np.mean(gap(sums) >= observed - 1e-9)), how
 
 
+def spearman_test(a: np.ndarray, b: np.ndarray) -> tuple[float, float, str]:
+    """Spearman's ρ of ``a`` and ``b`` (Pearson's on their mid-ranks), its two-sided
+    permutation p-value (``b``'s ranks reordered) and how that was computed."""
+    ra, rb = mid_ranks(a), mid_ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    norm = float(np.sqrt((ra**2).sum() * (rb**2).sum()))
+    if norm == 0.0:
+        raise SystemExit("Spearman's ρ: one of the two series is constant")
+    rho = float(ra @ rb) / norm
+    n = len(a)
+    if math.factorial(n) <= EXACT_MAX_SPLITS:
+        orders = np.array(list(itertools.permutations(range(n))))
+        how = f"exact, {len(orders)} orderings"
+    else:
+        rng = np.random.default_rng(0)
+        orders = np.argsort(rng.random((MONTE_CARLO_SPLITS, n)), axis=1)
+        how = f"{MONTE_CARLO_SPLITS} random orderings"
+    null = (rb[orders] @ ra) / norm
+    return rho, float(np.mean(np.abs(null) >= abs(rho) - 1e-9)), how
+
+
 def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: float,
-             take_off_window: int, final_window: int, rise_over: int = 200) -> str:  # fmt: skip
-    """The report: every seed's row, then the missing seeds against the others."""
+             take_off_window: int, final_window: int, rise_over: int = 200,
+             alpha_at: int = 110, alpha_window: int = 10) -> str:  # fmt: skip
+    """The report: every seed's row, the missing seeds against the others, and the take-off
+    against the early α."""
     lines = [
         "# The seeds that miss the bar, against their training curves",
         "",
@@ -131,12 +173,14 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         f"{take_off_window} logged iterations) exceeds {threshold:g}; final return: the mean "
         f"of the last {final_window} logged iterations; rise: the final return minus the "
         f"mean of the same {final_window} iterations {rise_over} logged iterations earlier "
-        f"(still learning at the end where it is large). Bar per seed and condition: "
-        f"{seed_table.BAR_TEXT}.",
+        f"(still learning at the end where it is large); α: the seed's entropy weight, the "
+        f"mean over iterations {alpha_at - alpha_window + 1}-{alpha_at} (— where the run does "
+        f"not log it per seed). Bar per seed and condition: {seed_table.BAR_TEXT}.",
         "",
         f"| job | seed | take-off (iteration) | final return | rise over the last {rise_over} "
-        "iterations | cells at the bar | missed | falls HL_hip / HR_hip |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"iterations | α at iteration {alpha_at} | cells at the bar | missed | falls HL_hip / "
+        "HR_hip |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for s in seeds:
         off = "never" if s["take_off"] is None else str(s["take_off"])
@@ -144,15 +188,16 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         cells = len(CONDITIONS) - len(s["missed"])
         falls = " / ".join(f"{s['falls'][h]:.2f}" for h in HIND_HIPS)
         rise = "—" if s["rise"] is None else f"{s['rise']:+.1f}"
+        alpha = "—" if s["alpha"] is None else f"{s['alpha']:.3f}"
         lines.append(f"| {s['job']} | {s['seed']} | {off} | {s['final_return']:.1f} | {rise} | "
-                     f"{cells}/{len(CONDITIONS)} | {missed} | {falls} |")  # fmt: skip
+                     f"{alpha} | {cells}/{len(CONDITIONS)} | {missed} | {falls} |")  # fmt: skip
     missing = [s for s in seeds if set(s["missed"]) & set(locks)]
     others = [s for s in seeds if not set(s["missed"]) & set(locks)]
     lines += ["", f"## Seeds missing the bar on {', '.join(locks)} ({len(missing)}) against the "
               f"others ({len(others)})", ""]  # fmt: skip
     if not missing or not others:
         lines.append("One group is empty: nothing to compare.")
-        return "\n".join(lines) + "\n"
+        return "\n".join(lines + _take_off_vs_alpha(seeds, alpha_at)) + "\n"
 
     # a seed that never takes off ranks after every one that does (and ties with the others)
     def value(s: dict[str, Any], key: str) -> float:
@@ -170,6 +215,8 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
                 ("final_return", "final return", "{:.1f}")]  # fmt: skip
     if all(s["rise"] is not None for s in seeds):
         criteria.append(("rise", f"rise over the last {rise_over} iterations", "{:+.1f}"))
+    if all(s["alpha"] is not None for s in seeds):
+        criteria.append(("alpha", f"α at iteration {alpha_at}", "{:.3f}"))
     for key, label, fmt in criteria:
         a = np.array([value(s, key) for s in missing])
         b = np.array([value(s, key) for s in others])
@@ -177,7 +224,24 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         per_seed = ", ".join(shown(v, fmt) for v in a)
         lines.append(f"| {label} | {shown(np.median(a), fmt)} | {per_seed} | "
                      f"{shown(np.median(b), fmt)} | {p:.3f} ({how}) |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _take_off_vs_alpha(seeds, alpha_at)) + "\n"
+
+
+def _take_off_vs_alpha(seeds: list[dict[str, Any]], alpha_at: int) -> list[str]:
+    """The report's last section: Spearman's ρ of the take-off (never: last) and the early α
+    over the seeds that log α per seed; nothing where fewer than 4 do."""
+    logged = [s for s in seeds if s["alpha"] is not None]
+    if len(logged) < 4:
+        return []
+    off = np.array([np.inf if s["take_off"] is None else float(s["take_off"]) for s in logged])
+    alpha = np.array([s["alpha"] for s in logged])
+    rho, p, how = spearman_test(off, alpha)
+    return [
+        "",
+        f"## Take-off against α at iteration {alpha_at} ({len(logged)} seeds that log it)",
+        "",
+        f"Spearman's ρ = {rho:+.2f}, two-sided permutation p = {p:.4f} ({how}).",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,6 +259,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="last logged iterations the final return is averaged over")  # fmt: skip
     p.add_argument("--rise-over", type=int, default=200,
                    help="logged iterations the late rise of the return spans")  # fmt: skip
+    p.add_argument("--alpha-at", type=int, default=110,
+                   help="iteration at which each seed's entropy weight α is read")  # fmt: skip
+    p.add_argument("--alpha-window", type=int, default=10,
+                   help="logged iterations up to --alpha-at that α is averaged over")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="markdown report to write")
     args = p.parse_args(argv)
     named = {"hind": HIND, "hind_hips": HIND_HIPS, "all": CONDITIONS}
@@ -203,16 +271,17 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         p.error(f"--locks {args.locks!r}: unknown {unknown}; allowed: {', '.join(named)} or a "
                 f"comma list of {', '.join(CONDITIONS)}")  # fmt: skip
-    for name in ("take_off_window", "final_window", "rise_over"):
+    for name in ("take_off_window", "final_window", "rise_over", "alpha_at", "alpha_window"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} {getattr(args, name)}: must be >= 1")
     windows = (args.take_off, args.take_off_window, args.final_window, args.rise_over)
+    alpha = {"alpha_at": args.alpha_at, "alpha_window": args.alpha_window}
     labels = [job.name for job in args.jobs]
     if len(set(labels)) < len(labels):  # two jobs of one name: matrix/ref_metarl, ...
         labels = [f"{job.parent.name}/{job.name}" for job in args.jobs]
     seeds = [s for job, label in zip(args.jobs, labels, strict=True)
-             for s in job_seeds(job, *windows, label=label)]  # fmt: skip
-    text = markdown(seeds, locks, *windows)
+             for s in job_seeds(job, *windows, label=label, **alpha)]  # fmt: skip
+    text = markdown(seeds, locks, *windows, **alpha)
     seed_table.write_report(args.out, text)
     return 0
 

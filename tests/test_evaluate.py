@@ -1247,12 +1247,20 @@ def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
     """experiments/seed_training_vs_bar.py: per seed, the take-off and final return of its own
     curve beside the locks it misses; the missing seeds against the others by an exact
     permutation test of mean ranks (closed form: the two latest of four seeds missing gives
-    p = 2 of 6 splits), a seed that never takes off ranking last."""
+    p = 2 of 6 splits), a seed that never takes off ranking last; the early α where the run logs
+    it per seed, and Spearman's ρ of the take-off with it (closed form: a reversed order of 4
+    is ρ = −1, met by 2 of the 24 orderings in |ρ|)."""
     svt = load_experiment("seed_training_vs_bar")
     np.testing.assert_allclose(svt.mid_ranks(np.array([5.0, 1.0, 5.0, 2.0])), [3.5, 1, 3.5, 2])
     p, how = svt.rank_test(np.array([30.0, 40.0]), np.array([10.0, 20.0]))
     assert (p, how) == (pytest.approx(2 / 6), "exact, 6 splits")
     assert svt.rank_test(np.array([20.0, 30.0]), np.array([10.0, 40.0]))[0] == 1.0
+    rho, p, how = svt.spearman_test(np.array([1.0, 2.0, 3.0, 4.0]), np.array([4.0, 3.0, 2, 1]))
+    assert (rho, p, how) == (pytest.approx(-1.0), pytest.approx(2 / 24), "exact, 24 orderings")
+    rho, _, _ = svt.spearman_test(np.array([1.0, 2.0, 3.0, np.inf]), np.array([1.0, 3, 2, 4]))
+    assert rho == pytest.approx(0.8)  # 1 - 6 * 2 / (4 * 15)
+    with pytest.raises(SystemExit, match="constant"):
+        svt.spearman_test(np.array([1.0, 2.0, 3.0]), np.array([1.0, 1.0, 1.0]))
     svt.EXACT_MAX_SPLITS = 1  # past it: random splits, near the exact value
     p, how = svt.rank_test(np.array([30.0, 40.0]), np.array([10.0, 20.0]))
     assert p == pytest.approx(2 / 6, abs=0.01) and how == "200000 random splits"
@@ -1292,17 +1300,34 @@ def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
     args = [str(job), "--take-off-window", "1", "--final-window", "2", "--out", str(out)]
     assert svt.main([*args, "--rise-over", "5"]) == 0
     text = out.read_text()
-    assert "| job | 3 | never | 0.0 | +0.0 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
-    assert "| job | 2 | 7 | 152.0 | +152.0 | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    assert "| job | 3 | never | 0.0 | +0.0 | — | 8/9 | HR_knee | 0.00 / 0.00 |" in text
+    assert "| job | 2 | 7 | 152.0 | +152.0 | — | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    assert "α at iteration 110 |" not in text.split("## Seeds missing")[1]  # not logged
+    assert "## Take-off against" not in text
     # seeds 2 and 3 miss a hind-leg lock and took off last (never ranks after 7): p = 2/6
     assert "| take-off (iteration) | never | 7, never | 3.5 | 0.333 (exact, 6 splits) |" in text
     assert "| rise over the last 5 iterations | +76.0 | +152.0, +0.0 | +37.8 |" in text
     assert svt.main(args) == 0  # the default 200 iterations: longer than the log
     text = out.read_text()
-    assert "| job | 2 | 7 | 152.0 | — | 8/9 | HL_hip | 0.33 / 0.00 |" in text
+    assert "| job | 2 | 7 | 152.0 | — | — | 8/9 | HL_hip | 0.33 / 0.00 |" in text
     assert "rise over the last 200 iterations |" not in text.split("## Seeds missing")[1]
     assert svt.main([*args, "--locks", "none"]) == 0
     assert "One group is empty" in out.read_text()
+    # the same run logging α per seed: iterations 3-5 averaged (--alpha-at 5, window 3); the
+    # later the take-off, the lower the α (seed 3, never, the lowest): ρ = −1
+    logged = [json.loads(r) for r in rows]
+    for r in logged:
+        r |= {f"alpha/seed{k}": (0.2 - 0.05 * k) * (1 + r["step"]) for k in range(4)}
+    (job / "run_m" / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in logged))
+    seeds = svt.job_seeds(job, 100.0, 1, 2, rise_over=5, alpha_at=5, alpha_window=3)
+    assert [s["alpha"] for s in seeds] == pytest.approx([0.2 * 5, 0.15 * 5, 0.1 * 5, 0.05 * 5])
+    assert svt.main([*args, "--alpha-at", "5", "--alpha-window", "3"]) == 0
+    text = out.read_text()
+    assert "| job | 3 | never | 0.0 | — | 0.250 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
+    assert "| α at iteration 5 | 0.375 | 0.500, 0.250 | 0.875 | 0.333 (exact, 6 splits) |" in text
+    assert "Spearman's ρ = -1.00, two-sided permutation p = 0.0833 (exact, 24 orderings)" in text
+    with pytest.raises(SystemExit):
+        svt.main([*args, "--alpha-window", "0"])
     shutil.copytree(job, tmp_path / "other" / "job")  # two jobs of one name: parent/name
     assert svt.main([str(job), str(tmp_path / "other" / "job"), *args[1:]]) == 0
     text = out.read_text()
