@@ -1336,6 +1336,62 @@ def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
         svt.main([*args, "--locks", "HL_foot"])
 
 
+def test_seed_curves_reads_each_seeds_metrics_at_chosen_iterations(tmp_path: Path) -> None:
+    """experiments/seed_curves.py: per metric every run logs per seed, each seed's mean over
+    the last --window logged iterations up to each --at (closed form on linear curves), the
+    seeds in order of take-off across runs (never: last); metrics a run does not log per seed
+    are named as left out; a one-seed run and two runs of one name are refused."""
+    sc = load_experiment("seed_curves")
+
+    def run(name: str, crossing: dict[int, int | None], alpha: bool) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        rows = []
+        for i in range(1, 21):
+            row = {"step": i, "wall_s": float(i), "env_steps": 10 * i}
+            for k, at in crossing.items():
+                row[f"episode_return/seed{k}"] = 150.0 if at is not None and i >= at else 0.0
+                row[f"fall_rate/seed{k}"] = 0.01 * k * i
+                if alpha:
+                    row[f"alpha/seed{k}"] = 0.1 + 0.01 * i
+            rows.append(json.dumps(row))
+        (d / "metrics.jsonl").write_text("\n".join(rows) + "\n")
+        return d
+
+    a = run("run_a", {0: 12, 1: None}, alpha=True)
+    b = run("run_b", {0: 5, 1: 8}, alpha=False)
+    out = tmp_path / "report" / "curves"
+    assert sc.main([str(a), str(b), "--at", "10,20", "--window", "4", "--take-off-window", "1",
+                    "--out", str(out)]) == 0  # fmt: skip
+    text = out.with_suffix(".md").read_text()
+    assert out.with_suffix(".png").is_file()
+    # run_b does not log α per seed: left out; return and fall rate are in
+    assert "Not logged per seed by every run, left out: alpha," in text
+    assert "## alpha" not in text and "## episode_return" in text and "## fall_rate" in text
+    falls = text.split("## fall_rate")[1]
+    rows = [line for line in falls.splitlines() if line.startswith("| run_")]
+    # take-off order across runs: b0 (5), b1 (8), a0 (12), a1 (never); fall rate 0.01 k i,
+    # the mean over iterations 7-10 is 0.085 k, over 17-20 0.185 k
+    assert rows == [
+        "| run_b | 0 | 5 | 0 | 0 |",
+        "| run_b | 1 | 8 | 0.085 | 0.185 |",
+        "| run_a | 0 | 12 | 0 | 0 |",
+        "| run_a | 1 | never | 0.085 | 0.185 |",
+    ]
+    assert "| run_a | 1 | never | 0 | 0 |" in text.split("## fall_rate")[0]  # its return
+    iteration = np.arange(1, 6)
+    np.testing.assert_allclose(sc.window_mean(iteration, iteration[None] * 1.0, 3.0, 2), [2.5])
+    assert np.isnan(sc.window_mean(iteration, iteration[None] * 1.0, 0.0, 2)).all()
+    one = tmp_path / "run_one"
+    one.mkdir()
+    (one / "metrics.jsonl").write_text(json.dumps({"step": 1, "wall_s": 1.0, "env_steps": 1,
+                                                   "episode_return": 1.0}) + "\n")  # fmt: skip
+    with pytest.raises(SystemExit):
+        sc.main([str(one), "--out", str(out)])
+    with pytest.raises(SystemExit):
+        sc.main([str(a), str(a), "--out", str(out)])
+
+
 def test_ordering_names_the_config_settings_in_which_runs_differ(tmp_path: Path) -> None:
     """ordering.py's training table is followed by the config settings in which the PEARL/SAC
     runs differ, one column per method: a stored config's missing field counts at the value
