@@ -16,6 +16,8 @@
 #   ordering.md            ordering.py: lock groups, at_bar, the config settings that differ
 #   curves.md / curves_*.png   curve_ab.py: training return at equal wall-clock, take-off
 #   seeds_vs_training.md   seed_training_vs_bar.py: each seed's misses beside its curve
+#   seed_curves.md / .png  seed_curves.py: the arm's per-seed training metrics (return, falls,
+#                          α, entropy, log-std, TD error, |action|) early on, by take-off
 #   itN_versus_newest.md   for each eval_itN (sweep_exports.py --step N) that every job of the
 #                          arm holds: seed_table.py --paired, the same seeds at iteration N
 #                          against their newest
@@ -77,6 +79,9 @@ python3 experiments/curve_ab.py "${curves[@]}" --at 120,180,240,300,330 --take-o
   --out "$out/curves" > /dev/null
 python3 experiments/seed_training_vs_bar.py "${dirs[@]}" "${arm_jobs[@]}" \
   --out "$out/seeds_vs_training.md" > /dev/null
+arm_runs=()
+for j in "${arm_jobs[@]}"; do arm_runs+=("$(ls -d "$j"/run_*)"); done
+python3 experiments/seed_curves.py "${arm_runs[@]}" --out "$out/seed_curves" > /dev/null
 for ck in "$job"/eval_it*; do  # checkpoints of the arm swept too (sweep_exports.py --step)
   [[ -d $ck ]] || continue
   it=${ck##*/eval_it}

@@ -737,13 +737,15 @@ def test_read_arm_reads_a_landed_arm_against_the_recipe_on_its_card(tmp_path: Pa
     assert "| recipe | 27/36 | 9 9 9 0 |" in done.stdout  # root key 1's seed 1 over (3.0 m)
     out = tmp_path / "out"
     assert {p.name for p in out.iterdir()} >= {"versus_recipe.md", "ordering.md", "curves.md",
-                                               "seeds_vs_training.md"}  # fmt: skip
+                                               "seeds_vs_training.md", "seed_curves.md",
+                                               "seed_curves.png"}  # fmt: skip
+    assert "| run_ref_metarl_wide_0 | 1 | 55 |" in (out / "seed_curves.md").read_text()
     assert "| recipe | 4 |" in (out / "ordering.md").read_text()
     # returns 2 per iteration: the mean of the last 10 first exceeds 100 at iteration 55; the
     # last 20 iterations (61-80) average 141; 81 logged iterations are too few for the rise
     # over 200
     seeds = (out / "seeds_vs_training.md").read_text()
-    assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | — | 0/9 |" in seeds
+    assert "| ref_metarl_wide_0 | 1 | 55 | 141.0 | — | — | 0/9 |" in seeds  # α: not logged
     assert not list(out.glob("it*_versus_newest.md"))  # no checkpoint swept: no paired table
     # a checkpoint of the arm swept as well (sweep_exports.py --step 40): the same seeds paired
     (arm / "eval_it40").mkdir()
