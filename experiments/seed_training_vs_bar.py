@@ -235,13 +235,11 @@ def _take_off_vs_alpha(seeds: list[dict[str, Any]], alpha_at: int) -> list[str]:
         return []
     off = np.array([np.inf if s["take_off"] is None else float(s["take_off"]) for s in logged])
     alpha = np.array([s["alpha"] for s in logged])
+    head = ["", f"## Take-off against α at iteration {alpha_at} ({len(logged)} seeds that log it)"]
+    if np.ptp(alpha) == 0 or len(set(off.tolist())) == 1:  # a fixed α (no --agent.learn-alpha)
+        return [*head, "", "No rank correlation: the α or the take-off is the same for every seed."]
     rho, p, how = spearman_test(off, alpha)
-    return [
-        "",
-        f"## Take-off against α at iteration {alpha_at} ({len(logged)} seeds that log it)",
-        "",
-        f"Spearman's ρ = {rho:+.2f}, two-sided permutation p = {p:.4f} ({how}).",
-    ]
+    return [*head, "", f"Spearman's ρ = {rho:+.2f}, two-sided permutation p = {p:.4f} ({how})."]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1326,6 +1326,11 @@ def test_seed_training_vs_bar_pairs_each_seeds_sweep_with_its_training_curve(
     assert "| job | 3 | never | 0.0 | — | 0.250 | 8/9 | HR_knee | 0.00 / 0.00 |" in text
     assert "| α at iteration 5 | 0.375 | 0.500, 0.250 | 0.875 | 0.333 (exact, 6 splits) |" in text
     assert "Spearman's ρ = -1.00, two-sided permutation p = 0.0833 (exact, 24 orderings)" in text
+    for r in logged:  # a fixed α, the same for every seed: no correlation to report
+        r |= {f"alpha/seed{k}": 0.1 for k in range(4)}
+    (job / "run_m" / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in logged))
+    assert svt.main([*args, "--alpha-at", "5", "--alpha-window", "3"]) == 0
+    assert "No rank correlation: the α or the take-off is the same" in out.read_text()
     with pytest.raises(SystemExit):
         svt.main([*args, "--alpha-window", "0"])
     shutil.copytree(job, tmp_path / "other" / "job")  # two jobs of one name: parent/name
