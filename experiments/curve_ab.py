@@ -31,7 +31,12 @@ from faultquad.training import metrics_log
 def load(path: Path) -> dict[str, Any]:
     """wall_s (N,), env_steps per seed (N,) and returns (seeds, N) of a run's metrics.jsonl, and
     the ``path`` it came from."""
-    rows = metrics_log.read_metrics(path)  # stored runs keep it gzipped
+    return from_records(metrics_log.read_metrics(path), path)  # stored runs keep it gzipped
+
+
+def from_records(rows: list[dict[str, Any]], path: Path) -> dict[str, Any]:
+    """:func:`load`'s curves from a run's records already read (``path``: where they came
+    from)."""
     seeds = metrics_log.seed_return_keys(rows)
     returns = np.array([[r.get(k, np.nan) for r in rows] for k in seeds], float)
     return {

@@ -38,10 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import curve_ab  # noqa: E402
 
 
-def seed_series(run: Path) -> dict[str, Any]:
-    """A run's iterations (N,) and, per metric of ``PER_SEED_METRICS`` it logs per seed for
-    every seed, the (seeds, N) values (NaN at an iteration that lacks it)."""
-    rows = metrics_log.read_metrics(run)
+def seed_series(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """A run's iterations (N,) and, per metric of ``PER_SEED_METRICS`` its records log per seed
+    for every seed, the (seeds, N) values (NaN at an iteration that lacks it)."""
     seeds = len(metrics_log.seed_return_keys(rows))
     out: dict[str, Any] = {"iteration": np.array([r["step"] for r in rows], int), "series": {}}
     for metric in metrics_log.PER_SEED_METRICS:
@@ -147,15 +146,17 @@ def main(argv: list[str] | None = None) -> int:
     labels = [(r.parent.name if r.is_file() else r.name) for r in args.runs]
     if len(set(labels)) < len(labels):
         p.error(f"runs {labels}: two runs of one name; pass distinct run folders")
-    loaded = [seed_series(r) for r in args.runs]
+    records = [metrics_log.read_metrics(r) for r in args.runs]
+    loaded = [seed_series(rows) for rows in records]
     for run, data in zip(args.runs, loaded, strict=True):
         if "episode_return" not in data["series"]:
             p.error(f"{run}: logs one seed's return only; a vmapped run of several seeds is needed")
     metrics = [m for m in metrics_log.PER_SEED_METRICS if all(m in d["series"] for d in loaded)]
     left_out = [m for m in metrics_log.PER_SEED_METRICS if m not in metrics]
     seeds = []
-    for label, run, data in zip(labels, args.runs, loaded, strict=True):
-        offs = curve_ab.take_off(curve_ab.load(run), args.take_off, args.take_off_window)
+    for label, run, rows, data in zip(labels, args.runs, records, loaded, strict=True):
+        curve = curve_ab.from_records(rows, run)
+        offs = curve_ab.take_off(curve, args.take_off, args.take_off_window)
         at = {  # metric: (len(--at), seeds)
             m: np.array(
                 [window_mean(data["iteration"], data["series"][m], a, args.window) for a in args.at]

@@ -6,22 +6,22 @@ own training curve.
 
 Each JOB folder is one GPU job as landed (``eval/episodes.npz`` of one method and its one
 ``run_*/metrics.jsonl(.gz)``); seed k of the sweep is seed k of the run. Per trained seed: its
-take-off (the first iteration whose training return, averaged over the last ``--take-off-window``
-logged iterations, exceeds ``--take-off``; curve_ab.py's), its final training return (mean over
-the last ``--final-window`` logged iterations), its rise over the last ``--rise-over`` logged
-iterations (the final return minus the same window's mean that many iterations earlier: a seed
-still learning at the end), its cells at the walking bar and the locks it misses, and its fall
-rate on each hind hip, and its entropy weight α early in training (the mean of its logged
-``alpha/seed<k>`` over the ``--alpha-window`` iterations up to ``--alpha-at``; runs that log
-α per seed only). Then the seeds that miss the bar on a lock of ``--locks`` (default the
-hind-leg locks) against the others, on the take-off, the final return, the rise and α: each
-group's median and values, and a two-sided permutation test of the difference of
-the groups' mean ranks (exact over every split of the seeds up to ``EXACT_MAX_SPLITS``, else
-``MONTE_CARLO_SPLITS`` random splits from a fixed seed). A seed that never takes off ranks
-last (a median over such a seed reads "never"). Last, over the seeds that log α, Spearman's
-rank correlation of the take-off with that early α and its two-sided permutation p (exact
-up to ``EXACT_MAX_SPLITS`` orderings, else random ones). The training return is the
-stochastic policy's on the run's own training locks.
+take-off (the first iteration whose training return, averaged over the last
+``--take-off-window`` logged iterations, exceeds ``--take-off``; curve_ab.py's), its final
+training return (mean over the last ``--final-window`` logged iterations), its rise over the
+last ``--rise-over`` logged iterations (the final return minus the same window's mean that many
+iterations earlier: a seed still learning at the end), its cells at the walking bar and the
+locks it misses, and its fall rate on each hind hip, and its entropy weight α early in training
+(the mean of its logged ``alpha/seed<k>`` over the last ``--alpha-window`` logged iterations up
+to ``--alpha-at``, ``seed_curves.py``'s reading; runs that log α per seed only). Then the seeds
+that miss the bar on a lock of ``--locks`` (default the hind-leg locks) against the others, on
+the take-off, the final return, the rise and α: each group's median and values, and a two-sided
+permutation test of the difference of the groups' mean ranks (exact over every split of the
+seeds up to ``EXACT_MAX_SPLITS``, else ``MONTE_CARLO_SPLITS`` random splits from a fixed seed).
+A seed that never takes off ranks last (a median over such a seed reads "never"). Last, over
+the seeds that log α, Spearman's rank correlation of the take-off with that early α and its
+two-sided permutation p (exact up to ``EXACT_MAX_SPLITS`` orderings, else random ones). The
+training return is the stochastic policy's on the run's own training locks.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from faultquad.training import metrics_log
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import curve_ab  # noqa: E402
+import seed_curves  # noqa: E402
 import seed_table  # noqa: E402
 
 CONDITIONS = (faults.HEALTHY, *faults.ALL8_LOCKS)
@@ -49,14 +50,15 @@ EXACT_MAX_SPLITS = 500_000
 MONTE_CARLO_SPLITS = 200_000
 
 
-def early_alpha(run: Path, seeds: int, at: int, window: int) -> list[float | None]:
-    """Per seed, the mean of its logged ``alpha/seed<k>`` over the iterations ``at - window + 1
-    .. at``; None for every seed where the run does not log α per seed there (older runs)."""
-    rows = [r for r in metrics_log.read_metrics(run) if at - window < r["step"] <= at]
-    keys = [f"alpha/seed{k}" for k in range(seeds)]
-    if not rows or any(k not in r for r in rows for k in keys):
+def early_alpha(rows: list[dict[str, Any]], seeds: int, at: int, window: int) -> list[float | None]:
+    """Per seed, the mean of its logged ``alpha/seed<k>`` over the last ``window`` logged
+    iterations up to ``at`` (``seed_curves.window_mean``); None for every seed where the run's
+    records do not log α per seed (older runs), or a seed none by then."""
+    data = seed_curves.seed_series(rows)
+    if "alpha" not in data["series"]:
         return [None] * seeds
-    return [float(np.mean([r[k] for r in rows])) for k in keys]
+    means = seed_curves.window_mean(data["iteration"], data["series"]["alpha"], at, window)
+    return [None if np.isnan(v) else float(v) for v in means]
 
 
 def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: int,
@@ -78,7 +80,8 @@ def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: i
     if missing:
         raise SystemExit(f"{job}/eval: conditions {missing} were not evaluated")
     met = seed_table.bar_met(by_lock, CONDITIONS)  # (conditions, seeds)
-    run = curve_ab.load(runs[0])
+    records = metrics_log.read_metrics(runs[0])
+    run = curve_ab.from_records(records, runs[0])
     seeds = met.shape[1]
     if run["returns"].shape[0] != seeds:
         raise SystemExit(f"{runs[0]}: logs {run['returns'].shape[0]} seeds' returns, its sweep "
@@ -90,7 +93,7 @@ def job_seeds(job: Path, threshold: float, take_off_window: int, final_window: i
     if logged >= final_window + rise_over:
         earlier = run["returns"][:, logged - final_window - rise_over : logged - rise_over]
         rise = [float(v) for v in final - np.nanmean(earlier, axis=1)]
-    alpha = early_alpha(runs[0], seeds, alpha_at, alpha_window)
+    alpha = early_alpha(records, seeds, alpha_at, alpha_window)
     return [
         {
             "job": label or job.name,
@@ -174,8 +177,8 @@ def markdown(seeds: list[dict[str, Any]], locks: tuple[str, ...], threshold: flo
         f"of the last {final_window} logged iterations; rise: the final return minus the "
         f"mean of the same {final_window} iterations {rise_over} logged iterations earlier "
         f"(still learning at the end where it is large); α: the seed's entropy weight, the "
-        f"mean over iterations {alpha_at - alpha_window + 1}-{alpha_at} (— where the run does "
-        f"not log it per seed). Bar per seed and condition: {seed_table.BAR_TEXT}.",
+        f"mean over the last {alpha_window} logged iterations up to {alpha_at} (— where the "
+        f"run does not log it per seed). Bar per seed and condition: {seed_table.BAR_TEXT}.",
         "",
         f"| job | seed | take-off (iteration) | final return | rise over the last {rise_over} "
         f"iterations | α at iteration {alpha_at} | cells at the bar | missed | falls HL_hip / "
