@@ -28,11 +28,12 @@ job=${1:?$usage}
 out=${2:?$usage}
 arm_jobs=("$job" "${@:3}")
 jobs=${JOBS:-results/ab_hindhip/jobs}
+card() { head -n 1 "$1/gpu.txt" | cut -d, -f1; }  # the card a landed job trained on
 for j in "${arm_jobs[@]}"; do
   [[ -d $j/eval && -f $j/gpu.txt ]] || { echo "$j: no eval/ or gpu.txt (a landed job?)" >&2; exit 2; }
-  [[ $(head -n 1 "$j/gpu.txt" | cut -d, -f1) == $(head -n 1 "$job/gpu.txt" | cut -d, -f1) ]] || {
-    echo "$j: trained on $(head -n 1 "$j/gpu.txt" | cut -d, -f1), $job on" \
-      "$(head -n 1 "$job/gpu.txt" | cut -d, -f1): one arm's root keys must share a card" >&2
+  [[ $(card "$j") == $(card "$job") ]] || {
+    echo "$j: trained on $(card "$j"), $job on $(card "$job"): one arm's root keys must share" \
+      "a card" >&2
     exit 2
   }
 done
@@ -85,15 +86,15 @@ python3 experiments/seed_curves.py "${arm_runs[@]}" --out "$out/seed_curves" > /
 for ck in "$job"/eval_it*; do  # checkpoints of the arm swept too (sweep_exports.py --step)
   [[ -d $ck ]] || continue
   it=${ck##*/eval_it}
-  pairs=(); new=(); old=()
-  for k in "${!arm_jobs[@]}"; do
-    j=${arm_jobs[$k]}
-    [[ -d $j/eval_it$it ]] || { echo "$j: no eval_it$it; iteration $it not paired" >&2; continue 2; }
-    pairs+=("o$k=$j/eval_it$it" "n$k=$j/eval"); old+=("o$k"); new+=("n$k")
-  done
   if (( ${#arm_jobs[@]} == 1 )); then
     pairs=("it$it=$ck" "$arm=$job/eval"); join_ck=()
-  else
+  else  # each root key's checkpoint and newest (o<k>, n<k>), joined in key order
+    pairs=(); new=(); old=()
+    for k in "${!arm_jobs[@]}"; do
+      j=${arm_jobs[$k]}
+      [[ -d $j/eval_it$it ]] || { echo "$j: no eval_it$it; iteration $it not paired" >&2; continue 2; }
+      pairs+=("o$k=$j/eval_it$it" "n$k=$j/eval"); old+=("o$k"); new+=("n$k")
+    done
     join_ck=(--join "it$it=$(IFS=,; echo "${old[*]}")" --join "$arm=$(IFS=,; echo "${new[*]}")")
   fi
   python3 experiments/seed_table.py "${pairs[@]}" "${join_ck[@]}" --paired "it$it,$arm" \
