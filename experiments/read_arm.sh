@@ -39,7 +39,7 @@ for j in "${arm_jobs[@]}"; do
 done
 base=${BASE:-}
 if [[ -z $base ]]; then
-  case $(head -n 1 "$job/gpu.txt") in
+  case $(card "$job") in
     *H100*) base=h100 ;;
     *H200*) base=h200 ;;
     *) echo "$job/gpu.txt: neither an H100 nor an H200; set BASE=h100 or h200" >&2; exit 2 ;;
@@ -62,10 +62,10 @@ for k in "${!recipe[@]}"; do
 done
 joined=$(IFS=,; echo "${keys[*]}")
 # the arm: one job loaded under its name, or several joined under it (a0, a1, ...)
-arm_evals=(); arm_keys=(); arm_join=()
+arm_evals=(); arm_keys=(); arm_join=(); arm_runs=()
 for k in "${!arm_jobs[@]}"; do
   j=${arm_jobs[$k]}
-  curves+=("${arm}_k$k=$(ls -d "$j"/run_*)")
+  arm_runs+=("$(ls -d "$j"/run_*)"); curves+=("${arm}_k$k=${arm_runs[$k]}")
   if (( ${#arm_jobs[@]} == 1 )); then arm_evals=("$arm=$j/eval"); else
     arm_evals+=("a$k=$j/eval"); arm_keys+=("a$k")
   fi
@@ -80,8 +80,6 @@ python3 experiments/curve_ab.py "${curves[@]}" --at 120,180,240,300,330 --take-o
   --out "$out/curves" > /dev/null
 python3 experiments/seed_training_vs_bar.py "${dirs[@]}" "${arm_jobs[@]}" \
   --out "$out/seeds_vs_training.md" > /dev/null
-arm_runs=()
-for j in "${arm_jobs[@]}"; do arm_runs+=("$(ls -d "$j"/run_*)"); done
 python3 experiments/seed_curves.py "${arm_runs[@]}" --out "$out/seed_curves" > /dev/null
 for ck in "$job"/eval_it*; do  # checkpoints of the arm swept too (sweep_exports.py --step)
   [[ -d $ck ]] || continue
